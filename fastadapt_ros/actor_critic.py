@@ -1,0 +1,77 @@
+"""The policy: an actor-critic on (normalised state, normalised belief features).
+
+Layout as in variBAD: tanh embeddings of the state and of the belief, a shared tanh trunk,
+then a Gaussian (continuous) or categorical (discrete) action head and a value head. Linear
+layers use the "normc" initialisation of the thesis (columns of unit norm, zero bias).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.distributions import Categorical, Distribution, Normal
+
+from fastadapt_ros.architecture import PolicyArchitecture
+
+
+def normc_(linear: nn.Linear, gain: float = 1.0) -> nn.Linear:
+    with torch.no_grad():
+        weight = torch.randn_like(linear.weight)
+        linear.weight.copy_(gain * weight / weight.norm(dim=1, keepdim=True))
+        linear.bias.zero_()
+    return linear
+
+
+class DiagonalGaussian(Normal):
+    """Independent Gaussian per action element: log-probabilities summed over the last dim."""
+
+    def log_prob(self, value):
+        return super().log_prob(value).sum(-1)
+
+    def entropy(self):
+        return super().entropy().sum(-1)
+
+    @property
+    def mode(self):
+        return self.mean
+
+
+@dataclass
+class PolicyOutput:
+    action: torch.Tensor
+    log_prob: torch.Tensor
+    value: torch.Tensor
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, arch: PolicyArchitecture, obs_size: int, belief_size: int,
+                 action_size: int, discrete: bool):
+        super().__init__()
+        self.arch = arch
+        self.discrete = discrete
+        self.state_embedding = self._embedding(obs_size, arch.state_embedding_dim)
+        self.belief_embedding = self._embedding(belief_size, arch.belief_embedding_dim)
+        width = (arch.state_embedding_dim or obs_size) + (arch.belief_embedding_dim or belief_size)
+        trunk: list[nn.Module] = []
+        for hidden in arch.layers:
+            trunk += [normc_(nn.Linear(width, hidden)), nn.Tanh()]
+            width = hidden
+        self.trunk = nn.Sequential(*trunk)
+        self.value_head = normc_(nn.Linear(width, 1))
+        self.action_head = normc_(nn.Linear(width, action_size), gain=0.01)
+        self.log_std = None if discrete else nn.Parameter(torch.full((action_size,), arch.initial_log_std))
+
+    @staticmethod
+    def _embedding(size: int, dim: int) -> nn.Module:
+        return nn.Sequential(normc_(nn.Linear(size, dim)), nn.Tanh()) if dim else nn.Identity()
+
+    def forward(self, obs: torch.Tensor, belief_features: torch.Tensor) -> tuple[Distribution, torch.Tensor]:
+        x = torch.cat((self.state_embedding(obs), self.belief_embedding(belief_features)), dim=-1)
+        x = self.trunk(x)
+        value = self.value_head(x).squeeze(-1)
+        logits = self.action_head(x)
+        if self.discrete:
+            return Categorical(logits=logits), value
+        mean = torch.tanh(logits) if self.arch.squash_action_mean else logits
+        return DiagonalGaussian(mean, self.log_std.exp().expand_as(mean)), value

@@ -1,0 +1,67 @@
+"""A variBAD agent: belief encoder + policy + input normalisers, and its one step function.
+
+``Agent.step`` is the single place where a transition turns into a new belief and an action.
+Training rollouts call it on batches of environments; ``policy_node`` calls it with a batch
+of one, so the deployed agent computes exactly what was trained.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fastadapt_ros.actor_critic import ActorCritic, PolicyOutput
+from fastadapt_ros.architecture import AgentArchitecture
+from fastadapt_ros.belief_encoder import Belief, BeliefEncoder
+from fastadapt_ros.running_normaliser import RunningNormaliser
+from fastadapt_ros.spaces import SpaceSpec
+
+
+class Agent(nn.Module):
+    def __init__(self, arch: AgentArchitecture, observation_space: SpaceSpec, action_space: SpaceSpec):
+        super().__init__()
+        if observation_space.is_discrete:
+            raise ValueError("observations must be a box of named real elements")
+        self.arch = arch
+        self.observation_space = observation_space
+        self.action_space = action_space
+        obs_size, action_size = observation_space.size, action_space.network_size
+        belief_size = 2 * arch.encoder.latent_dim
+        self.encoder = BeliefEncoder(arch.encoder, obs_size, action_size)
+        self.obs_normaliser = RunningNormaliser(obs_size)
+        self.belief_normaliser = RunningNormaliser(belief_size)
+        self.policy = ActorCritic(arch.policy, obs_size, belief_size, action_size, action_space.is_discrete)
+
+    def prior(self, batch_size: int) -> Belief:
+        return self.encoder.prior(batch_size)
+
+    def encoder_action(self, action: torch.Tensor) -> torch.Tensor:
+        """Actions as the encoder takes them: one-hot for discrete, else as they are."""
+        if self.action_space.is_discrete:
+            return F.one_hot(action.long().reshape(-1), self.action_space.n).to(torch.float32)
+        return action.to(torch.float32)
+
+    def update_belief(self, belief: Belief, action: torch.Tensor, reward: torch.Tensor,
+                      next_obs: torch.Tensor) -> Belief:
+        return self.encoder.update(belief, self.encoder_action(action), reward.reshape(-1, 1), next_obs)
+
+    def act(self, obs: torch.Tensor, belief: Belief, deterministic: bool) -> PolicyOutput:
+        dist, value = self.policy(self.obs_normaliser(obs), self.belief_normaliser(belief.features))
+        action = dist.mode if deterministic else dist.sample()
+        return PolicyOutput(action, dist.log_prob(action), value)
+
+    def step(self, belief: Belief, obs: torch.Tensor, prev_action: torch.Tensor, reward: torch.Tensor,
+             is_transition: torch.Tensor, new_task: torch.Tensor, deterministic: bool
+             ) -> tuple[Belief, PolicyOutput]:
+        """Advance a batch of B agents by one incoming message each.
+
+        obs [B, D] is the latest observation. Where ``new_task`` [B] is set the belief restarts
+        from the prior. Where ``is_transition`` [B] is set, obs was reached by ``prev_action``
+        with ``reward`` [B] and the belief is updated with that transition; elsewhere (an
+        episode start) the belief is kept. Returns the new belief and the policy's output for
+        acting from obs.
+        """
+        belief = self.prior(obs.shape[0]).where(new_task, belief)
+        updated = self.update_belief(belief, prev_action, reward, obs)
+        belief = updated.where(is_transition, belief)
+        return belief, self.act(obs, belief, deterministic)

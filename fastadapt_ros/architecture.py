@@ -1,0 +1,72 @@
+"""Network architectures of the deployed agent, with the thesis's per-environment defaults.
+
+The defaults are the variBAD columns of thesis table B.4 (Gridworld, CheetahDir, PointRobot);
+environments the table does not list use the CheetahDir column (MuJoCo locomotion).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class EncoderArchitecture:
+    """variBAD's recurrent encoder q(m | history)."""
+
+    latent_dim: int = 5
+    state_embedding_size: int = 32
+    #: 0 leaves the action out of the encoder's input (Gridworld).
+    action_embedding_size: int = 16
+    reward_embedding_size: int = 16
+    layers_before_gru: tuple[int, ...] = ()
+    gru_hidden_size: int = 128
+    layers_after_gru: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class PolicyArchitecture:
+    """Actor-critic on (state, belief)."""
+
+    #: Width of the tanh embedding of the normalised state; 0 feeds the state unembedded.
+    state_embedding_dim: int = 64
+    #: Width of the tanh embedding of the normalised belief; 0 feeds it unembedded.
+    belief_embedding_dim: int = 64
+    layers: tuple[int, ...] = (128, 128)
+    #: tanh on the Gaussian mean before sampling (thesis: norm_actions_pre_sampling).
+    squash_action_mean: bool = True
+    initial_log_std: float = 0.0
+
+
+@dataclass(frozen=True)
+class AgentArchitecture:
+    encoder: EncoderArchitecture = field(default_factory=EncoderArchitecture)
+    policy: PolicyArchitecture = field(default_factory=PolicyArchitecture)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "AgentArchitecture":
+        def tuples(d):
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+        return cls(EncoderArchitecture(**tuples(data["encoder"])),
+                   PolicyArchitecture(**tuples(data["policy"])))
+
+
+_MUJOCO = AgentArchitecture()
+DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
+    "Gridworld": AgentArchitecture(
+        EncoderArchitecture(latent_dim=5, state_embedding_size=8, action_embedding_size=0,
+                            reward_embedding_size=8, gru_hidden_size=64),
+        PolicyArchitecture(state_embedding_dim=16, belief_embedding_dim=16, layers=(32,),
+                           squash_action_mean=False),
+    ),
+    "SparsePointRobot": replace(
+        _MUJOCO, policy=replace(_MUJOCO.policy, layers=(128, 128, 128), squash_action_mean=False)
+    ),
+}
+
+
+def default_architecture(env_id: str) -> AgentArchitecture:
+    return DEFAULT_ARCHITECTURES.get(env_id, _MUJOCO)

@@ -1,0 +1,129 @@
+"""Self-describing agent checkpoints in safetensors format.
+
+A checkpoint is one ``.safetensors`` file: the agent's tensors (weights and normaliser
+statistics) and a JSON header under the metadata key ``fastadapt_ros`` with everything needed
+to rebuild and check the agent: format version, env id, algorithm, architecture, observation and
+action spaces (names and bounds), training config and frame count. safetensors holds only
+tensors and strings, so loading never executes code from the file.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.architecture import AgentArchitecture
+from fastadapt_ros.spaces import SpaceSpec
+
+FORMAT = "fastadapt_ros.agent"
+FORMAT_VERSION = 1
+METADATA_KEY = "fastadapt_ros"
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used; the message says why."""
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    env_id: str
+    algorithm: str
+    architecture: AgentArchitecture
+    observation_space: SpaceSpec
+    action_space: SpaceSpec
+    frames: int = 0
+    training_config: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "env_id": self.env_id,
+            "algorithm": self.algorithm,
+            "architecture": self.architecture.to_dict(),
+            "observation_space": self.observation_space.to_dict(),
+            "action_space": self.action_space.to_dict(),
+            "frames": self.frames,
+            "training_config": self.training_config,
+            "extra": self.extra,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "CheckpointInfo":
+        if data.get("format") != FORMAT:
+            raise CheckpointError(f"not a {FORMAT} checkpoint (format {data.get('format')!r})")
+        if data.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(
+                f"checkpoint format version {data.get('format_version')} is not supported "
+                f"(this build reads version {FORMAT_VERSION})"
+            )
+        return cls(data["env_id"], data["algorithm"], AgentArchitecture.from_dict(data["architecture"]),
+                   SpaceSpec.from_dict(data["observation_space"]), SpaceSpec.from_dict(data["action_space"]),
+                   int(data["frames"]), data["training_config"], data.get("extra", {}))
+
+
+def save_checkpoint(path, agent: Agent, info: CheckpointInfo) -> Path:
+    """Write atomically: a crash mid-write leaves the previous file at ``path`` intact."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in agent.state_dict().items()}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata={METADATA_KEY: json.dumps(info.to_dict())})
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_checkpoint_info(path) -> CheckpointInfo:
+    return _open(path)[1]
+
+
+def load_checkpoint(path) -> tuple[Agent, CheckpointInfo]:
+    """Rebuild the agent from a checkpoint; raise CheckpointError with the reason if unusable."""
+    tensors, info = _open(path, with_tensors=True)
+    try:
+        agent = Agent(info.architecture, info.observation_space, info.action_space)
+        agent.load_state_dict(tensors, strict=True)
+    except (RuntimeError, ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"{path}: weights do not match the described architecture: {e}") from e
+    for name, value in agent.state_dict().items():
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise CheckpointError(f"{path}: tensor {name} holds NaN or infinite values")
+    return agent.eval(), info
+
+
+def _open(path, with_tensors: bool = False):
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()} if with_tensors else None
+    except Exception as e:  # safetensors raises several types for a damaged file
+        raise CheckpointError(f"{path}: not a readable safetensors file: {e}") from e
+    if METADATA_KEY not in metadata:
+        raise CheckpointError(f"{path}: safetensors file without a '{METADATA_KEY}' header")
+    try:
+        info = CheckpointInfo.from_dict(json.loads(metadata[METADATA_KEY]))
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from e
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{path}: malformed checkpoint header: {e!r}") from e
+    return tensors, info

@@ -1,0 +1,65 @@
+"""Topic names, QoS profiles and message conversions shared by sim_node and policy_node.
+
+QoS choices (the loop is lockstep: one transition out, one action back):
+- ``transition``: reliable, transient-local, depth 1. At most one transition is outstanding,
+  so depth 1 loses nothing, and a policy node that starts (or restarts) late still receives
+  the transition the sim is waiting on.
+- ``action``, ``belief``: reliable, volatile, depth 10. Never replayed to late joiners (a stale
+  action must not be applied); reliable so recorders and the sim see every one.
+- ``env_info``, ``task``: reliable, transient-local, depth 1 (latched descriptions).
+- ``/clock``: best effort, depth 1, as ROS 2 clock publishers use.
+- ``joint_states``: reliable, depth 10, the joint_state_broadcaster's default.
+"""
+from __future__ import annotations
+
+import numpy as np
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
+
+from fastadapt_ros import wire_format
+
+TRANSITION_TOPIC = "transition"
+ACTION_TOPIC = "action"
+BELIEF_TOPIC = "belief"
+ENV_INFO_TOPIC = "env_info"
+TASK_TOPIC = "task"
+JOINT_STATES_TOPIC = "joint_states"
+
+TRANSITION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_QOS = TRANSITION_QOS
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def labelled_array(msg_type, values, label: str):
+    """A one-dimensional Float32/Float64MultiArray whose dimension carries ``label``."""
+    msg = msg_type()
+    msg.data = [float(v) for v in values]
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(msg.data), stride=len(msg.data))]
+    return msg
+
+
+def array_label(msg) -> str:
+    return msg.layout.dim[0].label if msg.layout.dim else ""
+
+
+def transition_msg(tr: wire_format.Transition, label: str) -> Float64MultiArray:
+    return labelled_array(Float64MultiArray, wire_format.encode_transition(tr), label)
+
+
+def belief_msg(mean: np.ndarray, logvar: np.ndarray) -> Float32MultiArray:
+    latent = len(mean)
+    msg = Float32MultiArray()
+    msg.layout.dim = [
+        MultiArrayDimension(label=wire_format.BELIEF_ROWS_LABEL, size=2, stride=2 * latent),
+        MultiArrayDimension(label=wire_format.BELIEF_COLUMNS_LABEL, size=latent, stride=latent),
+    ]
+    msg.data = np.concatenate((mean, logvar)).astype(np.float32).tolist()
+    return msg
+
+
+def belief_from_msg(msg: Float32MultiArray) -> tuple[np.ndarray, np.ndarray]:
+    data = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
+    return data[0], data[1]

@@ -1,0 +1,86 @@
+"""How transitions and beliefs are laid out in standard ROS messages (no ROS import here).
+
+Transition (``std_msgs/Float64MultiArray`` on ``transition``), one message per step, so a
+step's state, reward and episode flags can never be paired with another step's:
+
+    data   = [step, task, episode, t, reward, terminated, truncated, episode_start, new_task,
+              obs_0, ..., obs_{D-1}]
+    layout = one dimension of size 9 + D whose label is the comma-separated element names,
+             so every message names its elements and a mismatched stream is caught at once.
+
+- ``step`` counts messages from 0; ``task`` counts tasks; ``episode`` is the episode within the
+  task; ``t`` the step within the episode.
+- ``episode_start`` = 1: obs is a reset observation, reached by no action (reward is 0); the
+  agent keeps its belief (or restarts from the prior when ``new_task`` = 1) and acts.
+- otherwise obs and reward result from the previous action; after ``terminated`` or
+  ``truncated`` the next message is an episode start.
+The sim waits for exactly one action (``std_msgs/Float64MultiArray``, as ros2_control's forward
+command controller takes it; a discrete action is one element, its index) per message.
+
+Belief (``std_msgs/Float32MultiArray`` on ``belief``): a 2 x L array, row 0 the mean and row 1
+the log-variance, with dimensions labelled ``mean,logvar`` and ``latent``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+HEADER = ("step", "task", "episode", "t", "reward", "terminated", "truncated", "episode_start", "new_task")
+BELIEF_ROWS_LABEL = "mean,logvar"
+BELIEF_COLUMNS_LABEL = "latent"
+
+
+class WireFormatError(ValueError):
+    """A message that does not follow the wire format; the message says how."""
+
+
+@dataclass(frozen=True)
+class Transition:
+    step: int
+    task: int
+    episode: int
+    t: int
+    reward: float
+    terminated: bool
+    truncated: bool
+    episode_start: bool
+    new_task: bool
+    obs: np.ndarray
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+def transition_label(obs_names) -> str:
+    return ",".join((*HEADER, *obs_names))
+
+
+def obs_names_from_label(label: str) -> tuple[str, ...]:
+    names = tuple(label.split(","))
+    if names[: len(HEADER)] != HEADER:
+        raise WireFormatError(f"transition label does not start with {','.join(HEADER)}: {label[:120]!r}")
+    return names[len(HEADER):]
+
+
+def encode_transition(tr: Transition) -> list[float]:
+    header = [tr.step, tr.task, tr.episode, tr.t, tr.reward, tr.terminated, tr.truncated,
+              tr.episode_start, tr.new_task]
+    return [float(v) for v in header] + np.asarray(tr.obs, dtype=np.float64).tolist()
+
+
+def decode_transition(data, obs_size: int) -> Transition:
+    """Decode the data of a transition message whose label was already checked."""
+    values = np.asarray(data, dtype=np.float64)
+    if values.shape != (len(HEADER) + obs_size,):
+        raise WireFormatError(
+            f"transition has {values.size} elements, expected {len(HEADER)} + {obs_size} observations"
+        )
+    if not np.all(np.isfinite(values)):
+        bad = [i for i, v in enumerate(values) if not math.isfinite(v)]
+        raise WireFormatError(f"transition has non-finite elements at indices {bad}")
+    step, task, episode, t, reward, terminated, truncated, episode_start, new_task = values[: len(HEADER)]
+    return Transition(int(step), int(task), int(episode), int(t), float(reward), bool(terminated),
+                      bool(truncated), bool(episode_start), bool(new_task), values[len(HEADER):])

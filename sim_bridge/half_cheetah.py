@@ -1,0 +1,102 @@
+"""HalfCheetahDir and HalfCheetahVel, the meta-RL benchmarks of thesis section 6.3.3.
+
+Observation (20): joint positions without the root x, all joint velocities, and the torso's
+centre of mass (x, y, z), as in the benchmark implementation the thesis uses (HyperX's sparse
+variant explores on that x). Control cost 0.05 * |a|^2. No termination; H = 200.
+"""
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+from gymnasium.spaces import Box
+
+from sim_bridge.mujoco_robot import MujocoRobotMixin, qpos_names, qvel_names
+from sim_bridge.task_env import TaskEnv
+
+CTRL_COST_WEIGHT = 0.05
+MAX_TARGET_VELOCITY = 2.0
+
+
+class _HalfCheetahTaskEnv(MujocoRobotMixin, TaskEnv, HalfCheetahEnv):
+    horizon = 200
+    default_episodes_per_task = 2
+
+    def __init__(self):
+        HalfCheetahEnv.__init__(self, ctrl_cost_weight=CTRL_COST_WEIGHT)
+        size = len(self._observation_names())
+        self.observation_space = Box(-np.inf, np.inf, shape=(size,), dtype=np.float64)
+
+    def _observation_names(self) -> list[str]:
+        return qpos_names(self.model)[1:] + qvel_names(self.model) + ["torso/x", "torso/y", "torso/z"]
+
+    def _get_obs(self):
+        torso = self.data.body("torso").xpos
+        return np.concatenate((self.data.qpos[1:], self.data.qvel, torso))
+
+    @abc.abstractmethod
+    def task_reward(self, forward_velocity: float) -> float:
+        """The task-dependent part of the reward."""
+
+    def step(self, action):
+        x_before = self.data.qpos[0]
+        self.do_simulation(action, self.frame_skip)
+        forward_velocity = (self.data.qpos[0] - x_before) / self.dt
+        ctrl_cost = self.control_cost(action)
+        reward = self.task_reward(forward_velocity) - ctrl_cost
+        info = {"x_position": float(self.data.qpos[0]), "x_velocity": forward_velocity,
+                "reward_ctrl": -ctrl_cost}
+        return self._get_obs(), reward, False, False, info
+
+
+class HalfCheetahDir(_HalfCheetahTaskEnv):
+    """Run forwards (direction +1) or backwards (-1): reward = direction * velocity - ctrl."""
+
+    env_id = "HalfCheetahDir"
+    task_names = ("direction",)
+
+    def __init__(self):
+        super().__init__()
+        self._direction = 1.0
+
+    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
+        return np.array([rng.choice([-1.0, 1.0])])
+
+    def set_task(self, task) -> None:
+        task = self._check_task(task, 1)
+        if task[0] not in (-1.0, 1.0):
+            raise ValueError(f"HalfCheetahDir direction must be -1 or +1, got {task[0]}")
+        self._direction = float(task[0])
+
+    def get_task(self) -> np.ndarray:
+        return np.array([self._direction])
+
+    def task_reward(self, forward_velocity: float) -> float:
+        return self._direction * forward_velocity
+
+
+class HalfCheetahVel(_HalfCheetahTaskEnv):
+    """Run at a target velocity uniform in [0, 2]: reward = -|v - target| - ctrl."""
+
+    env_id = "HalfCheetahVel"
+    task_names = ("target_velocity",)
+
+    def __init__(self):
+        super().__init__()
+        self._target = 1.0
+
+    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
+        return np.array([rng.uniform(0.0, MAX_TARGET_VELOCITY)])
+
+    def set_task(self, task) -> None:
+        task = self._check_task(task, 1)
+        if not 0.0 <= task[0] <= MAX_TARGET_VELOCITY:
+            raise ValueError(f"HalfCheetahVel target must be in [0, {MAX_TARGET_VELOCITY}], got {task[0]}")
+        self._target = float(task[0])
+
+    def get_task(self) -> np.ndarray:
+        return np.array([self._target])
+
+    def task_reward(self, forward_velocity: float) -> float:
+        return -abs(forward_velocity - self._target)

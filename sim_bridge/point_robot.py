@@ -1,0 +1,67 @@
+"""Sparse 2D navigation (thesis section 6.3.2): a point robot looks for a goal on a semicircle.
+
+The goal is uniform on the upper half of the unit circle. The robot starts at the origin and
+moves by its action, clipped to [-0.1, 0.1] per axis. The reward is sparse: 1 - distance
+within ``GOAL_RADIUS`` of the goal (so it grows towards the goal), 0 elsewhere.
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from fastadapt_ros.spaces import SpaceSpec
+from sim_bridge.task_env import TaskEnv
+
+GOAL_RADIUS = 0.2
+MAX_STEP = 0.1
+
+
+def sparse_goal_reward(position: np.ndarray, goal: np.ndarray) -> float:
+    distance = float(np.linalg.norm(position - goal))
+    return 1.0 - distance if distance <= GOAL_RADIUS else 0.0
+
+
+class SparsePointRobot(TaskEnv):
+    env_id = "SparsePointRobot"
+    #: Simulated seconds per step (for /clock).
+    dt = 1.0
+    horizon = 100
+    default_episodes_per_task = 3
+    task_names = ("goal_x", "goal_y")
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-MAX_STEP, MAX_STEP, shape=(2,), dtype=np.float32)
+        self._goal = np.array([1.0, 0.0])
+        self._position = np.zeros(2)
+
+    @property
+    def observation_spec(self) -> SpaceSpec:
+        return SpaceSpec.box(("x", "y"), -np.inf, np.inf)
+
+    @property
+    def action_spec(self) -> SpaceSpec:
+        return SpaceSpec.box(("dx", "dy"), -MAX_STEP, MAX_STEP)
+
+    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
+        angle = rng.uniform(0.0, np.pi)
+        return np.array([np.cos(angle), np.sin(angle)])
+
+    def set_task(self, task) -> None:
+        task = self._check_task(task, 2)
+        if not np.isclose(np.linalg.norm(task), 1.0, atol=1e-6) or task[1] < -1e-9:
+            raise ValueError(f"SparsePointRobot goal {task} is not on the upper unit semicircle")
+        self._goal = task
+
+    def get_task(self) -> np.ndarray:
+        return self._goal.copy()
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._position = np.zeros(2)
+        return self._position.astype(np.float32), {}
+
+    def step(self, action):
+        self._position = self._position + np.clip(np.asarray(action, dtype=np.float64), -MAX_STEP, MAX_STEP)
+        reward = sparse_goal_reward(self._position, self._goal)
+        return self._position.astype(np.float32), reward, False, False, {}

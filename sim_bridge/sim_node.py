@@ -1,0 +1,227 @@
+"""ROS 2 node that runs a task distribution in lockstep with an agent.
+
+It publishes one ``transition`` per step and advances only when an ``action`` arrives: after
+each action it steps the simulation (or starts the next episode after a terminal step) and
+publishes that step's result. See ``fastadapt_ros.wire_format`` for the message layout and
+``fastadapt_ros.ros_interface`` for the QoS of every topic.
+"""
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, Header, String
+from std_srvs.srv import Trigger
+
+from fastadapt_ros import ros_interface as ri
+from fastadapt_ros.wire_format import Transition, transition_label
+from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
+from sim_bridge.registry import ENV_IDS, make_env
+
+
+def _describe(text: str, read_only: bool = True) -> ParameterDescriptor:
+    return ParameterDescriptor(description=text, read_only=read_only)
+
+
+class SimNode(Node):
+    def __init__(self, **node_kwargs):
+        super().__init__("sim_node", **node_kwargs)
+        env_id = self.declare_parameter(
+            "env", "HalfCheetahDir", _describe(f"task distribution: one of {', '.join(ENV_IDS)}")
+        ).value
+        self.env = make_env(env_id)
+        seed = self.declare_parameter("seed", 0, _describe("seed of task sampling and resets")).value
+        episodes = self.declare_parameter(
+            "episodes_per_task", self.env.default_episodes_per_task,
+            _describe("episodes per task (k of the BAMDP); default: the thesis's value for env"),
+        ).value
+        task = self.declare_parameter(
+            "task", [float("nan")],
+            _describe(f"fixed task {list(self.env.task_names)} for every task; [nan] samples each task"),
+        ).value
+        self._max_episodes = self.declare_parameter(
+            "max_episodes", 0, _describe("stop after this many episodes (0 runs forever)")
+        ).value
+        self._wait_warn_s = self.declare_parameter(
+            "wait_warning_s", 2.0, _describe("warn when no action came for this many seconds", False)
+        ).value
+        fixed_task = None if any(math.isnan(v) for v in task) else list(task)
+        self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task)
+
+        self._obs_label = transition_label(self.env.observation_spec.names)
+        self._action_spec = self.env.action_spec
+        self._transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.TRANSITION_QOS)
+        self._task_pub = self.create_publisher(Float64MultiArray, ri.TASK_TOPIC, ri.LATCHED_QOS)
+        self._clock_pub = self.create_publisher(Clock, "/clock", ri.CLOCK_QOS)
+        self._joint_pub = self.create_publisher(JointState, ri.JOINT_STATES_TOPIC, ri.STREAM_QOS)
+        env_info_pub = self.create_publisher(String, ri.ENV_INFO_TOPIC, ri.LATCHED_QOS)
+        env_info_pub.publish(String(data=json.dumps(self.env_info())))
+        self.create_subscription(Float64MultiArray, ri.ACTION_TOPIC, self._on_action, ri.STREAM_QOS)
+        self.create_service(Trigger, "~/reset_episode", self._on_reset_episode)
+        self.create_service(Trigger, "~/new_task", self._on_new_task)
+        self.create_timer(0.5, self._warn_if_waiting)
+
+        self.finished = threading.Event()
+        self.episode_returns: list[float] = []
+        self.steps_published = 0
+        self.actions_applied = 0
+        self.actions_rejected = 0
+        self._restart_request: str | None = None
+        self._episode_return = 0.0
+        self._sim_steps = 0
+        self._pending: StepResult | None = None
+        self._published_at = time.monotonic()
+        self._publish(self.bamdp.start_task())
+        self.get_logger().info(
+            f"{env_id}: {episodes} episode(s) per task of {self.env.horizon} steps, "
+            f"task {'fixed at ' + str(fixed_task) if fixed_task else 'sampled'}; waiting for actions on "
+            f"'{self.resolve_topic_name(ri.ACTION_TOPIC)}'"
+        )
+
+    def env_info(self) -> dict:
+        return {
+            "env_id": self.env.env_id,
+            "observation_space": self.env.observation_spec.to_dict(),
+            "action_space": self._action_spec.to_dict(),
+            "task_names": list(self.env.task_names),
+            "horizon": self.env.horizon,
+            "episodes_per_task": self.bamdp.episodes_per_task,
+            "dt": self.env.dt,
+        }
+
+    # -- the lockstep loop -------------------------------------------------------------------
+
+    def _on_action(self, msg: Float64MultiArray) -> None:
+        if self.finished.is_set():
+            return
+        action = self._parse_action(msg.data)
+        if action is None:
+            return
+        self.actions_applied += 1
+        pending = self._pending
+        if self._restart_request is not None:
+            request, self._restart_request = self._restart_request, None
+            self._log_episode_end(pending, note=f" (cut short by a {request} request)")
+            result = self.bamdp.start_task() if request == "new task" else self.bamdp.restart_episode()
+        elif pending.done:
+            self._log_episode_end(pending)
+            if self._max_episodes and len(self.episode_returns) >= self._max_episodes:
+                self.get_logger().info(f"finished {self._max_episodes} episodes")
+                self.finished.set()
+                return
+            result = self.bamdp.next_episode()
+        else:
+            result = self.bamdp.step(action)
+            self._sim_steps += 1
+            self._episode_return += result.reward
+        self._publish(result)
+
+    def _parse_action(self, data) -> np.ndarray | None:
+        action = np.asarray(data, dtype=np.float64)
+        spec = self._action_spec
+        problem = None
+        if action.shape != (spec.size,):
+            problem = f"{action.size} elements, expected {spec.size}"
+        elif not np.all(np.isfinite(action)):
+            problem = "non-finite elements"
+        elif spec.is_discrete and (action[0] != round(action[0]) or not 0 <= action[0] < spec.n):
+            problem = f"discrete action {action[0]} is not an index in [0, {spec.n})"
+        if problem:
+            self.actions_rejected += 1
+            self.get_logger().warn(f"ignoring action with {problem}; still waiting", throttle_duration_sec=1.0)
+            return None
+        return int(action[0]) if spec.is_discrete else np.clip(action, spec.low, spec.high)
+
+    def _publish(self, result: StepResult) -> None:
+        if result.new_task:
+            task = self.bamdp.task
+            self._task_pub.publish(ri.labelled_array(Float64MultiArray, task, ",".join(self.env.task_names)))
+        if result.episode_start:
+            self._episode_return = 0.0
+        self._pending = result
+        stamp = self._publish_sim_time()
+        joints = self.env.joint_state()
+        if joints is not None:
+            names, positions, velocities = joints
+            self._joint_pub.publish(JointState(name=names, position=positions, velocity=velocities,
+                                               header=Header(stamp=stamp)))
+        tr = Transition(self.steps_published, result.task_index, result.episode, result.t, result.reward,
+                        result.terminated, result.truncated, result.episode_start, result.new_task, result.obs)
+        self._transition_pub.publish(ri.transition_msg(tr, self._obs_label))
+        self.steps_published += 1
+        self._published_at = time.monotonic()
+
+    def _publish_sim_time(self):
+        seconds = self._sim_steps * self.env.dt
+        clock = Clock()
+        clock.clock.sec = int(seconds)
+        clock.clock.nanosec = int(round((seconds - int(seconds)) * 1e9)) % 1_000_000_000
+        self._clock_pub.publish(clock)
+        return clock.clock
+
+    def _log_episode_end(self, result: StepResult, note: str = "") -> None:
+        if result.episode_start:
+            return  # nothing was done in this episode yet
+        self.episode_returns.append(self._episode_return)
+        task = ", ".join(f"{n}={v:+.3g}" for n, v in zip(self.env.task_names, self.bamdp.task))
+        self.get_logger().info(
+            f"task {result.task_index} ({task}) episode {result.episode + 1}/{self.bamdp.episodes_per_task}: "
+            f"return {self._episode_return:.2f} over {result.t} steps{note}"
+        )
+
+    def _warn_if_waiting(self) -> None:
+        waited = time.monotonic() - self._published_at
+        if not self.finished.is_set() and waited > self._wait_warn_s:
+            self.get_logger().warn(
+                f"no action for step {self.steps_published - 1} for {waited:.0f} s "
+                f"({self.count_subscribers(ri.TRANSITION_TOPIC)} subscriber(s) on "
+                f"'{self.resolve_topic_name(ri.TRANSITION_TOPIC)}'); is a policy node running?",
+                throttle_duration_sec=5.0,
+            )
+
+    # -- services ------------------------------------------------------------------------------
+
+    def _request(self, what: str, response: Trigger.Response) -> Trigger.Response:
+        if self.finished.is_set():
+            response.success, response.message = False, "the simulation has finished"
+            return response
+        # Applied when the action for the pending step arrives, so that exactly one transition
+        # is ever outstanding and no in-flight action is paired with the wrong step.
+        self._restart_request = what
+        response.success = True
+        response.message = f"{what} starts at the next action (step {self.steps_published - 1} pending)"
+        return response
+
+    def _on_reset_episode(self, request, response):
+        return self._request("episode reset", response)
+
+    def _on_new_task(self, request, response):
+        return self._request("new task", response)
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimNode()
+        while rclpy.ok() and not node.finished.is_set():
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

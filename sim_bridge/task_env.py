@@ -1,0 +1,60 @@
+"""The interface every task distribution implements.
+
+A task environment is a gymnasium environment whose dynamics or reward depend on a task
+vector. The task is chosen by the caller (``sample_task`` with a seeded generator, then
+``set_task``); ``reset`` never changes it, so a multi-episode wrapper can keep one task across
+episodes.
+"""
+from __future__ import annotations
+
+import abc
+
+import gymnasium as gym
+import numpy as np
+
+from fastadapt_ros.spaces import SpaceSpec
+
+
+class TaskEnv(gym.Env, abc.ABC):
+    #: Registry name, stored in checkpoints and published by the sim node.
+    env_id: str
+    #: Steps per episode (the MDP horizon H).
+    horizon: int
+    #: Episodes per task in the thesis's BAMDP setting (k, so that H+ = k * H).
+    default_episodes_per_task: int
+    #: One name per element of the task vector.
+    task_names: tuple[str, ...]
+
+    @abc.abstractmethod
+    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
+        """Draw a task from the distribution, using only ``rng``."""
+
+    @abc.abstractmethod
+    def set_task(self, task) -> None:
+        """Fix the task for the following episodes (raises ValueError outside the support)."""
+
+    @abc.abstractmethod
+    def get_task(self) -> np.ndarray:
+        """The current task vector."""
+
+    @property
+    @abc.abstractmethod
+    def observation_spec(self) -> SpaceSpec:
+        """Named description of the observation space."""
+
+    @property
+    @abc.abstractmethod
+    def action_spec(self) -> SpaceSpec:
+        """Named description of the action space."""
+
+    def joint_state(self):
+        """(names, positions, velocities) of the robot's joints, or None for non-robots."""
+        return None
+
+    def _check_task(self, task, size: int) -> np.ndarray:
+        task = np.asarray(task, dtype=np.float64).reshape(-1)
+        if task.shape != (size,) or not np.all(np.isfinite(task)):
+            raise ValueError(
+                f"{self.env_id} task must be {size} finite numbers {self.task_names}, got {task}"
+            )
+        return task

@@ -1,0 +1,66 @@
+"""A node that records what the loop sends, and can drive a policy node itself."""
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+from rclpy.node import Node
+from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
+
+from fastadapt_ros import ros_interface as ri
+from fastadapt_ros.wire_format import Transition, decode_transition, obs_names_from_label
+
+
+class Probe(Node):
+    """Records transitions (by step), actions and beliefs (in arrival order)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("probe", **kwargs)
+        self.lock = threading.Lock()
+        self.transitions: dict[int, Transition] = {}
+        self.actions: list[np.ndarray] = []
+        self.beliefs: list[tuple[np.ndarray, np.ndarray]] = []
+        self.task_msgs: list[np.ndarray] = []
+        self.transition_sub = self.create_subscription(
+            Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.TRANSITION_QOS)
+        self.action_sub = self.create_subscription(
+            Float64MultiArray, ri.ACTION_TOPIC, self._on_action, ri.STREAM_QOS)
+        self.belief_sub = self.create_subscription(
+            Float32MultiArray, ri.BELIEF_TOPIC, self._on_belief, ri.STREAM_QOS)
+        self.create_subscription(Float64MultiArray, ri.TASK_TOPIC, self._on_task, ri.LATCHED_QOS)
+
+    def _on_transition(self, msg):
+        names = obs_names_from_label(ri.array_label(msg))
+        tr = decode_transition(msg.data, len(names))
+        with self.lock:
+            self.transitions[tr.step] = tr
+
+    def _on_action(self, msg):
+        with self.lock:
+            self.actions.append(np.asarray(msg.data))
+
+    def _on_belief(self, msg):
+        with self.lock:
+            self.beliefs.append(ri.belief_from_msg(msg))
+
+    def _on_task(self, msg):
+        with self.lock:
+            self.task_msgs.append(np.asarray(msg.data))
+
+
+class TransitionDriver(Probe):
+    """Stands in for a sim: publishes transitions it is given and collects the replies."""
+
+    def __init__(self, env_info: dict, **kwargs):
+        super().__init__(**kwargs)
+        self.destroy_subscription(self.transition_sub)
+        self.transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.TRANSITION_QOS)
+        env_pub = self.create_publisher(String, ri.ENV_INFO_TOPIC, ri.LATCHED_QOS)
+        env_pub.publish(String(data=json.dumps(env_info)))
+
+    def send(self, tr: Transition, label: str) -> None:
+        self.transition_pub.publish(ri.transition_msg(tr, label))
+
+    def send_raw(self, data, label: str) -> None:
+        self.transition_pub.publish(ri.labelled_array(Float64MultiArray, data, label))

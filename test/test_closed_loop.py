@@ -1,0 +1,61 @@
+"""sim_node and policy_node close the control loop over DDS, each in its own context."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+
+from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+from fastadapt_ros.policy_node import PolicyNode, default_checkpoint
+from probe import Probe
+from ros_harness import wait_for
+from sim_bridge.sim_node import SimNode
+
+EPISODES_PER_TASK = 2
+EPISODES = 3  # two tasks: the belief must reset at the second
+
+
+@pytest.mark.parametrize("env_id", ["HalfCheetahDir", "Gridworld"])
+def test_loop_runs_full_episodes_with_one_action_per_transition(ros, tmp_path, env_id):
+    checkpoint = default_checkpoint() if env_id == "HalfCheetahDir" else str(
+        make_untrained_checkpoint(env_id, tmp_path / f"{env_id}.safetensors", seed=3))
+    probe = ros.start(Probe)
+    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=checkpoint)])
+    # Every action and belief must reach the probe, so match it to the policy node first.
+    wait_for(lambda: probe.action_sub.get_publisher_count() == 1
+             and probe.belief_sub.get_publisher_count() == 1, 20, "probe matched to policy_node")
+    sim = ros.start(SimNode, parameter_overrides=[
+        Parameter("env", value=env_id), Parameter("seed", value=7),
+        Parameter("episodes_per_task", value=EPISODES_PER_TASK), Parameter("max_episodes", value=EPISODES)])
+    wait_for(sim.finished.is_set, 120, f"{EPISODES} episodes of {env_id}")
+    horizon = sim.env.horizon
+
+    messages = EPISODES * (horizon + 1)  # an episode start, then H transitions
+    assert sim.steps_published == messages
+    assert sim.actions_applied == messages and sim.actions_rejected == 0
+    assert policy.transitions_processed == messages and policy.transitions_rejected == 0
+    assert len(sim.episode_returns) == EPISODES
+    wait_for(lambda: len(probe.actions) == messages and len(probe.beliefs) == messages, 10,
+             "every action and belief at the probe")
+
+    # The episode structure as the agent saw it (the probe may have joined a few steps late).
+    for step, tr in probe.transitions.items():
+        episode, t = divmod(step, horizon + 1)
+        assert (tr.episode_start, tr.new_task) == (t == 0, t == 0 and episode % EPISODES_PER_TASK == 0)
+        assert tr.truncated == (t == horizon) and tr.episode == episode % EPISODES_PER_TASK
+
+    means = np.array([mean for mean, _ in probe.beliefs])
+    logvars = np.array([logvar for _, logvar in probe.beliefs])
+    second_task = EPISODES_PER_TASK * (horizon + 1)
+    for start in (0, second_task):  # the prior at each new task ...
+        assert np.all(means[start] == 0) and np.all(logvars[start] == 0)
+        # ... and the belief moves as transitions come in
+        assert np.abs(np.diff(means[start:start + horizon], axis=0)).max() > 1e-4
+    # Kept across the episodes of one task: the second episode starts from the first's belief.
+    assert np.array_equal(means[horizon + 1], means[horizon]) and np.any(means[horizon] != 0)
+    # Actions are in the sim's action space.
+    if sim.env.action_spec.is_discrete:
+        assert all(a.shape == (1,) and a[0] in range(sim.env.action_spec.n) for a in probe.actions)
+    else:
+        low, high = np.array(sim.env.action_spec.low), np.array(sim.env.action_spec.high)
+        assert all(a.shape == low.shape and np.all((a >= low) & (a <= high)) for a in probe.actions)
