@@ -1,0 +1,106 @@
+"""The agent runtime without ROS: belief filtering, policy heads, the step function."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.architecture import default_architecture
+from fastadapt_ros.running_normaliser import RunningNormaliser
+from fastadapt_ros.spaces import SpaceSpec
+from sim_bridge.registry import make_env
+
+
+def make_agent(env_id, seed=0):
+    env = make_env(env_id)
+    torch.manual_seed(seed)
+    return Agent(default_architecture(env_id), env.observation_spec, env.action_spec), env
+
+
+def random_transitions(agent, batch, steps, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(steps, batch, agent.observation_space.size, generator=g)
+    rewards = torch.randn(steps, batch, generator=g)
+    if agent.action_space.is_discrete:
+        actions = torch.randint(agent.action_space.n, (steps, batch), generator=g)
+    else:
+        actions = torch.rand(steps, batch, agent.action_space.size, generator=g) * 2 - 1
+    return obs, actions, rewards
+
+
+def test_prior_is_standard_normal_with_zero_hidden_state():
+    agent, _ = make_agent("HalfCheetahDir")
+    prior = agent.prior(3)
+    assert prior.mean.shape == (3, 5) and prior.hidden.shape == (3, 128)
+    assert torch.all(prior.mean == 0) and torch.all(prior.logvar == 0) and torch.all(prior.hidden == 0)
+
+
+@pytest.mark.parametrize("env_id", ["HalfCheetahDir", "Gridworld"])
+def test_stepwise_filtering_equals_the_sequence_pass(env_id):
+    agent, _ = make_agent(env_id)
+    obs, actions, rewards = random_transitions(agent, batch=4, steps=12)
+    with torch.no_grad():
+        encoded = torch.stack([agent.encoder_action(a) for a in actions])
+        seq = agent.encoder.sequence(agent.prior(4), encoded, rewards[..., None], obs)
+        belief = agent.prior(4)
+        for t in range(12):
+            belief = agent.update_belief(belief, actions[t], rewards[t], obs[t])
+            torch.testing.assert_close(belief.mean, seq[t].mean)
+            torch.testing.assert_close(belief.logvar, seq[t].logvar)
+    assert not torch.allclose(seq[0].mean, seq[-1].mean)
+
+
+def test_step_masks_reset_keep_and_update_per_environment():
+    agent, _ = make_agent("HalfCheetahDir")
+    obs, actions, rewards = random_transitions(agent, batch=3, steps=3)
+    with torch.no_grad():
+        belief = agent.prior(3)
+        for t in range(2):
+            belief, _ = agent.step(belief, obs[t], actions[t], rewards[t], torch.ones(3, dtype=torch.bool),
+                                   torch.zeros(3, dtype=torch.bool), True)
+        is_transition = torch.tensor([True, False, False])
+        new_task = torch.tensor([False, False, True])
+        after, out = agent.step(belief, obs[2], actions[2], rewards[2], is_transition, new_task, True)
+        updated = agent.update_belief(belief, actions[2], rewards[2], obs[2])
+    torch.testing.assert_close(after.mean[0], updated.mean[0])  # transition: filtered
+    torch.testing.assert_close(after.mean[1], belief.mean[1])  # episode start: kept
+    assert torch.all(after.mean[2] == 0) and torch.all(after.hidden[2] == 0)  # new task: prior
+    assert out.action.shape == (3, 6) and out.value.shape == (3,) and out.log_prob.shape == (3,)
+
+
+def test_policy_heads_deterministic_and_sampled():
+    cheetah, _ = make_agent("HalfCheetahDir")
+    grid, _ = make_agent("Gridworld")
+    with torch.no_grad():
+        obs = torch.randn(5, 20)
+        a1 = cheetah.act(obs, cheetah.prior(5), deterministic=True).action
+        a2 = cheetah.act(obs, cheetah.prior(5), deterministic=True).action
+        s = cheetah.act(obs, cheetah.prior(5), deterministic=False).action
+        assert torch.equal(a1, a2) and not torch.equal(a1, s)
+        assert torch.all(a1.abs() <= 1)  # squashed mean (thesis: norm_actions_pre_sampling)
+        out = grid.act(torch.randn(5, 2), grid.prior(5), deterministic=False)
+        assert out.action.dtype == torch.long and out.action.shape == (5,)
+        assert torch.all((out.action >= 0) & (out.action < 5))
+        assert torch.all(out.log_prob <= 0)
+
+
+def test_running_normaliser_matches_numpy_statistics():
+    norm = RunningNormaliser(3)
+    data = np.random.default_rng(0).normal(loc=[1, -2, 5], scale=[0.5, 3, 1], size=(1000, 3))
+    for chunk in np.split(data, 10):
+        norm.update(torch.as_tensor(chunk))
+    assert norm.mean.numpy() == pytest.approx(data.mean(0), rel=1e-6)
+    assert norm.var.numpy() == pytest.approx(data.var(0), rel=1e-6)
+    z = norm(torch.as_tensor(data[:5], dtype=torch.float32)).numpy()
+    assert z == pytest.approx((data[:5] - data.mean(0)) / data.std(0), abs=1e-4)
+
+
+def test_space_spec_round_trip_and_mismatch_reasons():
+    spec = SpaceSpec.box(["a", "b"], [-1, -np.inf], [1, np.inf])
+    assert SpaceSpec.from_dict(spec.to_dict()) == spec
+    other = SpaceSpec.box(["a", "c"], -1, 1)
+    assert any("names differ" in r for r in spec.mismatches(other, "observation"))
+    assert SpaceSpec.discrete(["x", "y"]).mismatches(spec, "action") == ["action space is box, expected discrete"]
+    with pytest.raises(ValueError):
+        SpaceSpec.box(["a", "a"], 0, 1)

@@ -1,0 +1,97 @@
+"""Self-describing checkpoints: round trip, atomic writes, refusal of unusable files."""
+from __future__ import annotations
+
+import json
+import pickle
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from fastadapt_ros import checkpoint as ckpt
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_info
+from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+
+
+@pytest.fixture
+def cheetah(tmp_path):
+    return make_untrained_checkpoint("HalfCheetahDir", tmp_path / "cheetah.safetensors", seed=4)
+
+
+def test_round_trip_describes_and_rebuilds_the_agent(cheetah, tmp_path):
+    agent, info = load_checkpoint(cheetah)
+    assert info.env_id == "HalfCheetahDir" and info.algorithm == "untrained" and info.frames == 0
+    assert info.observation_space.names[0] == "qpos/rootz" and info.action_space.names[0] == "bthigh"
+    assert info.architecture.encoder.gru_hidden_size == 128 and info.architecture.policy.layers == (128, 128)
+    again = make_untrained_checkpoint("HalfCheetahDir", tmp_path / "same.safetensors", seed=4)
+    other, _ = load_checkpoint(again)
+    obs = torch.randn(2, 20)
+    with torch.no_grad():
+        a = agent.act(obs, agent.prior(2), True).action
+        b = other.act(obs, other.prior(2), True).action
+    assert torch.equal(a, b)
+    assert read_checkpoint_info(cheetah) == info
+
+
+def test_a_failed_write_leaves_the_previous_checkpoint(cheetah, monkeypatch):
+    before = cheetah.read_bytes()
+    agent, info = load_checkpoint(cheetah)
+
+    def crash(tensors, path, metadata):
+        open(path, "wb").write(b"half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt, "save_file", crash)
+    with pytest.raises(OSError):
+        ckpt.save_checkpoint(cheetah, agent, info)
+    assert cheetah.read_bytes() == before
+    assert [p.name for p in cheetah.parent.iterdir()] == [cheetah.name]  # no temporary left
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
+def test_damaged_files_are_refused_with_a_reason(cheetah, damage):
+    data = cheetah.read_bytes()
+    cheetah.write_bytes({"truncated": data[: len(data) // 2], "garbage": b"\x00\xff" * 500, "empty": b""}[damage])
+    with pytest.raises(CheckpointError, match="not a readable safetensors file"):
+        load_checkpoint(cheetah)
+
+
+def test_a_pickle_is_refused_without_running_it(tmp_path):
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    evil = tmp_path / "evil.safetensors"
+    evil.write_bytes(pickle.dumps(Payload()))
+    with pytest.raises(CheckpointError):
+        load_checkpoint(evil)
+    torch.save({"weights": Payload()}, tmp_path / "evil.pt")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "evil.pt")
+    assert not marker.exists()
+
+
+def test_headers_and_weights_are_checked(cheetah, tmp_path):
+    agent, info = load_checkpoint(cheetah)
+    tensors = {k: v.contiguous() for k, v in agent.state_dict().items()}
+    cases = {
+        "no_header": (tensors, {}),
+        "future": (tensors, {ckpt.METADATA_KEY: json.dumps({**info.to_dict(), "format_version": 99})}),
+        "other_format": (tensors, {ckpt.METADATA_KEY: json.dumps({"format": "something else"})}),
+        "bad_json": (tensors, {ckpt.METADATA_KEY: "{not json"}),
+        "missing_weight": ({k: v for k, v in tensors.items() if "gru" not in k},
+                           {ckpt.METADATA_KEY: json.dumps(info.to_dict())}),
+        "nan_weight": ({**tensors, "policy.value_head.bias": torch.tensor([float("nan")])},
+                       {ckpt.METADATA_KEY: json.dumps(info.to_dict())}),
+    }
+    reasons = {"no_header": "header", "future": "version 99", "other_format": "not a fastadapt_ros.agent",
+               "bad_json": "malformed", "missing_weight": "do not match", "nan_weight": "NaN"}
+    for name, (t, metadata) in cases.items():
+        path = tmp_path / f"{name}.safetensors"
+        save_file(t, str(path), metadata=metadata)
+        with pytest.raises(CheckpointError, match=reasons[name]):
+            load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "absent.safetensors")

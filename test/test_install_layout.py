@@ -1,0 +1,84 @@
+"""The package installs where ``ros2 run`` looks, as colcon's ament_python build does it."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = ["setup.py", "setup.cfg", "package.xml", "resource", "fastadapt_ros", "sim_bridge",
+           "training", "checkpoints", "config"]
+
+
+def copy_sources(dst: Path) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in SOURCES:
+        src = ROOT / name
+        if src.is_dir():
+            shutil.copytree(src, dst / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy2(src, dst / name)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def colcon_style_install(tmp_path_factory):
+    """What ``colcon build`` runs for an ament_python package: setup.py install --prefix."""
+    src = copy_sources(tmp_path_factory.mktemp("src"))
+    prefix = tmp_path_factory.mktemp("install") / "fastadapt_ros"
+    subprocess.run(
+        [sys.executable, "setup.py", "egg_info", "--egg-base", str(src), "build", "--build-base",
+         str(src / "build"), "install", "--prefix", str(prefix), "--record", str(src / "install.log"),
+         "--single-version-externally-managed"],
+        cwd=src, check=True, capture_output=True, text=True,
+    )
+    return prefix
+
+
+def site_packages(prefix: Path) -> Path:
+    return Path(sysconfig.get_path("purelib", vars={"base": str(prefix), "platbase": str(prefix)}))
+
+
+def test_executables_and_ament_index_where_ros2_run_looks(colcon_style_install):
+    prefix = colcon_style_install
+    for exe in ("policy_node", "sim_node", "make_checkpoint"):
+        path = prefix / "lib" / "fastadapt_ros" / exe
+        assert path.is_file() and os.access(path, os.X_OK), path
+    assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "fastadapt_ros").is_file()
+    assert (prefix / "share" / "fastadapt_ros" / "package.xml").is_file()
+    assert (prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-untrained.safetensors").is_file()
+    assert (prefix / "share" / "fastadapt_ros" / "config" / "fastdds_fast_discovery.xml").is_file()
+    for package in ("fastadapt_ros", "sim_bridge", "training"):
+        assert (site_packages(prefix) / package / "__init__.py").is_file()
+
+
+def test_installed_policy_node_finds_its_share_checkpoint_and_stops_on_ctrl_c(colcon_style_install, ros_domain):
+    prefix = colcon_style_install
+    env = {**os.environ, "AMENT_PREFIX_PATH": str(prefix), "PYTHONPATH": str(site_packages(prefix)),
+           "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([str(prefix / "lib" / "fastadapt_ros" / "policy_node")], env=env, cwd="/",
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        first = proc.stdout.readline()  # blocks until the node logs its model (or dies)
+        expected = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-untrained.safetensors"
+        assert f"loaded {expected}" in first, first + proc.stdout.read()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_pip_installs_it_too(tmp_path):
+    src = copy_sources(tmp_path / "src")
+    target = tmp_path / "target"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+                    "--no-index", "--target", str(target), str(src)], check=True, capture_output=True, text=True)
+    assert (target / "fastadapt_ros" / "policy_node.py").is_file()
+    assert (target / "sim_bridge" / "sim_node.py").is_file()

@@ -1,0 +1,201 @@
+"""Reward functions, task samplers and the BAMDP wrapper against the thesis's specs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim_bridge import gridworld
+from sim_bridge.bamdp import MultiEpisodeEnv
+from sim_bridge.registry import ENV_IDS, make_env
+
+MUJOCO = ("HalfCheetahDir", "HalfCheetahVel", "AntDir", "AntGoal")
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return {env_id: make_env(env_id) for env_id in ENV_IDS}
+
+
+def tasks(env, seed, n=30):
+    rng = np.random.default_rng(seed)
+    return np.array([env.sample_task(rng) for _ in range(n)])
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_sampling_is_seeded_and_valid(envs, env_id):
+    env = envs[env_id]
+    assert env.env_id == env_id
+    a, b = tasks(env, 0), tasks(env, 1)
+    assert np.array_equal(a, tasks(env, 0))
+    assert not np.array_equal(a, b)
+    for task in a:
+        env.set_task(task)
+        assert np.array_equal(env.get_task(), task)
+    assert a.shape[1] == len(env.task_names)
+
+
+@pytest.mark.parametrize("env_id,bad", [
+    ("Gridworld", [0, 0]), ("Gridworld", [1, 1]), ("Gridworld", [5, 2]), ("Gridworld", [2.5, 3]),
+    ("SparsePointRobot", [0, -1]), ("SparsePointRobot", [0.5, 0.5]),
+    ("HalfCheetahDir", [0.5]), ("HalfCheetahVel", [2.5]), ("HalfCheetahVel", [-0.1]),
+    ("AntDir", [0.0]), ("AntGoal", [3.0, 0.5]), ("AntGoal", [1.0]), ("HalfCheetahDir", [float("nan")]),
+])
+def test_tasks_outside_the_support_are_refused(envs, env_id, bad):
+    with pytest.raises(ValueError):
+        envs[env_id].set_task(bad)
+
+
+def test_gridworld_goal_support_is_the_21_cells_away_from_the_start(envs):
+    env = envs["Gridworld"]
+    goals = {tuple(int(v) for v in t) for t in tasks(env, 0, n=2000)}
+    expected = {(x, y) for x in range(5) for y in range(5)} - {(0, 0), (1, 0), (0, 1), (1, 1)}
+    assert goals == expected and len(goals) == 21
+
+
+def test_gridworld_moves_and_rewards(envs):
+    env = envs["Gridworld"]
+    env.set_task([2, 0])
+    obs, _ = env.reset()
+    assert obs.tolist() == [0, 0]
+    names = gridworld.ACTION_NAMES
+    assert names == ("stay", "up", "right", "down", "left")
+    obs, r, *_ = env.step(names.index("left"))  # into the wall: stays
+    assert obs.tolist() == [0, 0] and r == pytest.approx(-0.1)
+    obs, r, *_ = env.step(names.index("up"))
+    assert obs.tolist() == [0, 1] and r == pytest.approx(-0.1)
+    env.step(names.index("down"))
+    env.step(names.index("right"))
+    obs, r, *_ = env.step(names.index("right"))
+    assert obs.tolist() == [2, 0] and r == 1.0
+    obs, r, *_ = env.step(names.index("stay"))  # the goal pays again while the agent stays
+    assert r == 1.0
+
+
+def test_point_robot_sparse_reward_and_goal_support(envs):
+    env = envs["SparsePointRobot"]
+    goals = tasks(env, 3, n=500)
+    assert np.allclose(np.linalg.norm(goals, axis=1), 1.0) and np.all(goals[:, 1] >= 0)
+    assert goals[:, 0].min() < -0.9 and goals[:, 0].max() > 0.9  # the whole semicircle
+    env.set_task([0.0, 1.0])
+    obs, _ = env.reset()
+    assert obs.tolist() == [0, 0]
+    obs, r, *_ = env.step([0.5, 0.5])  # clipped to 0.1 per axis
+    assert obs == pytest.approx([0.1, 0.1]) and r == 0.0
+    for _ in range(8):
+        obs, r, *_ = env.step([-0.0125, 0.1])
+    assert obs == pytest.approx([0.0, 0.9])
+    assert r == pytest.approx(1.0 - 0.1)  # within radius 0.2: 1 - distance
+    obs, r, *_ = env.step([0.0, -0.09])
+    assert r == pytest.approx(1.0 - 0.19)
+    obs, r, *_ = env.step([0.0, -0.02])
+    assert r == 0.0  # distance 0.21 > 0.2
+
+
+def run_actions(env, task, actions, seed=5):
+    env.set_task(task)
+    env.reset(seed=seed)
+    return [env.step(a) for a in actions]
+
+
+@pytest.mark.parametrize("env_id", ["HalfCheetahDir", "HalfCheetahVel"])
+def test_half_cheetah_rewards(envs, env_id):
+    env = envs[env_id]
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(20, 6))
+    task = [-1.0] if env_id == "HalfCheetahDir" else [1.3]
+    x_before = None
+    env.set_task(task)
+    env.reset(seed=5)
+    for a in actions:
+        x_before = env.data.qpos[0]
+        obs, reward, terminated, truncated, info = env.step(a)
+        velocity = (env.data.qpos[0] - x_before) / env.dt
+        ctrl = 0.05 * np.sum(a**2)
+        expected = -velocity - ctrl if env_id == "HalfCheetahDir" else -abs(velocity - 1.3) - ctrl
+        assert reward == pytest.approx(expected)
+        assert not terminated and not truncated
+        assert obs.shape == (20,) and obs[17] == pytest.approx(env.data.body("torso").xpos[0])
+    assert env.observation_spec.names[17] == "torso/x"
+
+
+def test_cheetah_directions_mirror_the_forward_reward(envs):
+    env = envs["HalfCheetahDir"]
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(10, 6))
+    forward = run_actions(env, [1.0], actions)
+    backward = run_actions(env, [-1.0], actions)
+    for (_, rf, *_), (_, rb, *_), a in zip(forward, backward, actions):
+        assert rf + rb == pytest.approx(-2 * 0.05 * np.sum(a**2))
+
+
+@pytest.mark.parametrize("env_id", ["AntDir", "AntGoal"])
+def test_ant_rewards(envs, env_id):
+    env = envs[env_id]
+    task = [1.0] if env_id == "AntDir" else [1.0, -2.0]
+    env.set_task(task)
+    env.reset(seed=2)
+    for a in np.random.default_rng(0).uniform(-1, 1, size=(10, 8)):
+        xy_before = env.data.body("torso").xpos[:2].copy()
+        obs, reward, terminated, _, _ = env.step(a)
+        xy = env.data.body("torso").xpos[:2]
+        costs = 0.5 * np.sum(a**2) + 5e-4 * np.sum(np.clip(env.data.cfrc_ext[1:], -1, 1) ** 2)
+        task_term = ((xy[0] - xy_before[0]) / env.dt + 1.0) if env_id == "AntDir" else -np.abs(xy - task).sum()
+        assert reward == pytest.approx(task_term - costs)
+        assert not terminated
+    assert obs.shape == (env.observation_spec.size,)
+    assert ("qpos/root/x" in env.observation_spec.names) == (env_id == "AntGoal")
+
+
+def test_ant_goal_is_uniform_over_the_disc(envs):
+    goals = tasks(envs["AntGoal"], 0, n=8000)
+    radii = np.linalg.norm(goals, axis=1)
+    assert radii.max() <= 3.0
+    assert np.mean(radii < 1.5) == pytest.approx(0.25, abs=0.02)  # area fraction (1.5 / 3)^2
+    assert np.mean(goals[:, 0] > 0) == pytest.approx(0.5, abs=0.03)
+
+
+@pytest.mark.parametrize("env_id", MUJOCO)
+def test_mujoco_joint_states_name_the_joints(envs, env_id):
+    names, positions, velocities = envs[env_id].joint_state()
+    assert len(names) == len(positions) == len(velocities) > 0
+    assert "root" not in names  # the free joint is not a JointState joint
+
+
+def test_bamdp_keeps_the_task_across_k_episodes_and_resets_between(envs):
+    env = envs["Gridworld"]
+    bamdp = MultiEpisodeEnv(env, episodes_per_task=4, seed=11)
+    seen_tasks = []
+    result = bamdp.start_task()
+    for task_index in range(6):
+        assert result.new_task and result.episode_start and result.task_index == task_index
+        task = bamdp.task.copy()
+        seen_tasks.append(tuple(task))
+        for episode in range(4):
+            assert result.episode_start and result.episode == episode and result.t == 0
+            assert result.obs.tolist() == [0, 0]  # reset to the start between episodes
+            assert result.new_task == (episode == 0)
+            for t in range(1, env.horizon + 1):
+                result = bamdp.step(2)
+                assert result.t == t and not result.episode_start
+                assert result.truncated == (t == env.horizon)
+                assert np.array_equal(bamdp.task, task)
+            result = bamdp.next_episode()
+    assert len(set(seen_tasks)) > 1
+
+
+def test_bamdp_fixed_task_and_restart(envs):
+    env = envs["HalfCheetahDir"]
+    bamdp = MultiEpisodeEnv(env, episodes_per_task=2, seed=0, fixed_task=[-1.0])
+    for _ in range(3):
+        bamdp.start_task()
+        assert bamdp.task.tolist() == [-1.0]
+    bamdp.step(np.zeros(6))
+    restarted = bamdp.restart_episode()
+    assert restarted.episode_start and not restarted.new_task and restarted.episode == 0
+    with pytest.raises(ValueError):
+        MultiEpisodeEnv(env, episodes_per_task=2, fixed_task=[0.3])
+    with pytest.raises(ValueError):
+        MultiEpisodeEnv(env, episodes_per_task=0)
+
+
+def test_unknown_env_names_the_choices():
+    with pytest.raises(ValueError, match="HalfCheetahDir"):
+        make_env("HalfCheetahBackflip")
