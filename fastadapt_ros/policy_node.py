@@ -26,7 +26,7 @@ from fastadapt_ros.belief_encoder import Belief
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
 from fastadapt_ros.spaces import SpaceSpec
 from fastadapt_ros.wire_format import (
-    WireFormatError, decode_transition, obs_names_from_label, transition_label,
+    WireFormatError, action_label, decode_transition, obs_names_from_label, transition_label,
 )
 
 DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-untrained.safetensors"
@@ -91,17 +91,19 @@ class PolicyNode(Node):
         self._lock = threading.Lock()
         self._stream_obs_names: tuple[str, ...] | None = None
         self._env_action_space: SpaceSpec | None = None
+        self._env_mismatch: str | None = None  # why the model cannot act in the announced env
         self._rejected_label: str | None = None
         self.transitions_processed = 0
         self.transitions_rejected = 0
         self._belief: Belief = self._model.agent.prior(1)
         self._prev_action: torch.Tensor | None = None  # what was last sent, whichever model sent it
         self._last_step = -1
+        self._last_action_msg: Float64MultiArray | None = None
         torch.set_num_threads(1)  # one small batch per message: threads only add latency
 
-        self._action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
-        self._belief_pub = self.create_publisher(Float32MultiArray, ri.BELIEF_TOPIC, ri.STREAM_QOS)
-        self.create_subscription(Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.TRANSITION_QOS)
+        self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
+        self.belief_pub = self.create_publisher(Float32MultiArray, ri.BELIEF_TOPIC, ri.STREAM_QOS)
+        self.create_subscription(Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.STREAM_QOS)
         self.create_subscription(String, ri.ENV_INFO_TOPIC, self._on_env_info, ri.LATCHED_QOS)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._log_model("loaded")
@@ -131,6 +133,7 @@ class PolicyNode(Node):
                     self._prev_action = None  # not an input the new encoder can take
                 self._model = new
                 self._belief = new.agent.prior(1)
+                self._env_mismatch = None  # a model that does not fit the env was refused above
             self._deterministic = staged.get("deterministic", self._deterministic)
             self._log_period = staged.get("log_period", self._log_period)
         if "model" in staged:
@@ -158,56 +161,78 @@ class PolicyNode(Node):
         except (ValueError, KeyError, TypeError) as e:
             self.get_logger().error(f"ignoring malformed env_info: {e!r}")
             return
-        self._env_action_space = action_space
-        reasons = self._model.mismatches(None, action_space)
+        with self._lock:
+            self._env_action_space = action_space
+            reasons = self._model.mismatches(None, action_space)
+            self._env_mismatch = f"env {info.get('env_id')}: " + "; ".join(reasons) if reasons else None
         if reasons:
-            self.get_logger().error(f"the model does not fit env {info.get('env_id')}: " + "; ".join(reasons))
+            self.get_logger().error(f"the model cannot act in {self._env_mismatch}")
 
     def _on_transition(self, msg: Float64MultiArray) -> None:
         with self._lock:
-            model = self._model
-            label = ri.array_label(msg)
-            if label != model.label:
-                self._reject_stream(label, model)
-                return
-            self._stream_obs_names = model.info.observation_space.names
-            try:
-                tr = decode_transition(msg.data, model.info.observation_space.size)
-            except WireFormatError as e:
-                self.transitions_rejected += 1
-                self.get_logger().warn(f"ignoring malformed transition: {e}", throttle_duration_sec=1.0)
-                return
-            if tr.step <= self._last_step and not tr.new_task:
-                self.transitions_rejected += 1
-                self.get_logger().warn(
-                    f"ignoring transition {tr.step}: not after step {self._last_step}", throttle_duration_sec=1.0
-                )
-                return
-            # Without the action that led to it (the node joined mid-episode) a transition
-            # cannot update the belief: act on it as on an episode start.
-            is_transition = not tr.episode_start and self._prev_action is not None
-            if self._last_step < 0 and not tr.new_task:
-                self.get_logger().warn("joined mid-task: the belief starts from the prior")
-            prev_action = self._prev_action if self._prev_action is not None else self._zero_action(model)
-            with torch.no_grad():
-                belief, out = model.agent.step(
-                    self._belief, torch.as_tensor(tr.obs, dtype=torch.float32)[None], prev_action,
-                    torch.tensor([tr.reward], dtype=torch.float32), torch.tensor([is_transition]),
-                    torch.tensor([tr.new_task]), self._deterministic,
-                )
-            self._belief, self._prev_action, self._last_step = belief, out.action, tr.step
-            self.transitions_processed += 1
-            action = out.action[0].numpy().astype(np.float64)
-            spec = model.info.action_space
-            values = [float(action)] if spec.is_discrete else np.clip(action, spec.low, spec.high)
-        self._action_pub.publish(ri.labelled_array(Float64MultiArray, values, "action"))
+            result = self._process(msg)
+        if result is None:
+            return
+        action_msg, tr, belief = result
+        self.action_pub.publish(action_msg)
+        if belief is None:
+            return
         mean, logvar = belief.mean[0].numpy(), belief.logvar[0].numpy()
-        self._belief_pub.publish(ri.belief_msg(mean, logvar))
+        self.belief_pub.publish(ri.belief_msg(mean, logvar))
         if self._log_period and tr.step % self._log_period == 0:
             self.get_logger().info(
                 f"step {tr.step} (task {tr.task} episode {tr.episode} t {tr.t}): belief mean "
                 f"{np.array2string(mean, precision=2)} logvar {np.array2string(logvar, precision=2)}"
             )
+
+    def _process(self, msg: Float64MultiArray):
+        """Check and apply one transition: (action message, transition, new belief or None)."""
+        model = self._model
+        label = ri.array_label(msg)
+        if label != model.label:
+            self._reject_stream(label, model)
+            return None
+        self._stream_obs_names = model.info.observation_space.names
+        if self._env_mismatch:
+            self.transitions_rejected += 1
+            self.get_logger().error(f"not acting: the model does not fit {self._env_mismatch}",
+                                    throttle_duration_sec=5.0)
+            return None
+        try:
+            tr = decode_transition(msg.data, model.info.observation_space.size)
+        except WireFormatError as e:
+            self.transitions_rejected += 1
+            self.get_logger().warn(f"ignoring malformed transition: {e}", throttle_duration_sec=1.0)
+            return None
+        if tr.step == self._last_step:
+            # The sim re-sent a step this node answered: the answer may have been lost (sent
+            # before the sim's subscription matched). Repeat it; the sim drops a late repeat.
+            return self._last_action_msg, tr, None
+        if tr.step < self._last_step and not tr.new_task:
+            self.transitions_rejected += 1
+            self.get_logger().warn(
+                f"ignoring transition {tr.step}: not after step {self._last_step}", throttle_duration_sec=1.0
+            )
+            return None
+        if self._last_step < 0 and not tr.new_task:
+            self.get_logger().warn("joined mid-task: the belief starts from the prior")
+        # Without the action that led to it (the node joined mid-episode) a transition cannot
+        # update the belief: act on it as on an episode start.
+        is_transition = not tr.episode_start and self._prev_action is not None
+        prev_action = self._prev_action if self._prev_action is not None else self._zero_action(model)
+        with torch.no_grad():
+            belief, out = model.agent.step(
+                self._belief, torch.as_tensor(tr.obs, dtype=torch.float32)[None], prev_action,
+                torch.tensor([tr.reward], dtype=torch.float32), torch.tensor([is_transition]),
+                torch.tensor([tr.new_task]), self._deterministic,
+            )
+        self._belief, self._prev_action, self._last_step = belief, out.action, tr.step
+        self.transitions_processed += 1
+        action = out.action[0].numpy().astype(np.float64)
+        spec = model.info.action_space
+        values = [float(action)] if spec.is_discrete else np.clip(action, spec.low, spec.high)
+        self._last_action_msg = ri.labelled_array(Float64MultiArray, values, action_label(tr.step))
+        return self._last_action_msg, tr, belief
 
     @staticmethod
     def _zero_action(model: LoadedModel) -> torch.Tensor:

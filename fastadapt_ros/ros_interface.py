@@ -1,14 +1,15 @@
 """Topic names, QoS profiles and message conversions shared by sim_node and policy_node.
 
 QoS choices (the loop is lockstep: one transition out, one action back):
-- ``transition``: reliable, transient-local, depth 1. At most one transition is outstanding,
-  so depth 1 loses nothing, and a policy node that starts (or restarts) late still receives
-  the transition the sim is waiting on.
-- ``action``, ``belief``: reliable, volatile, depth 10. Never replayed to late joiners (a stale
-  action must not be applied); reliable so recorders and the sim see every one.
+- ``transition``, ``action``, ``belief``: reliable, volatile, depth 100. Volatile so that no
+  stale transition or action is ever replayed to a node that joins late (it would be acted on
+  or applied twice); the sim instead re-sends the one pending transition while it waits, and
+  the policy node ignores a step it already answered. Depth 100 gives a slow extra subscriber
+  (a recorder) slack before a sample it has not acknowledged is dropped.
 - ``env_info``, ``task``: reliable, transient-local, depth 1 (latched descriptions).
 - ``/clock``: best effort, depth 1, as ROS 2 clock publishers use.
-- ``joint_states``: reliable, depth 10, the joint_state_broadcaster's default.
+- ``joint_states``: reliable, volatile, depth 100 (a reliable depth-10 subscriber, the
+  joint_state_broadcaster's default, matches it).
 """
 from __future__ import annotations
 
@@ -25,11 +26,10 @@ ENV_INFO_TOPIC = "env_info"
 TASK_TOPIC = "task"
 JOINT_STATES_TOPIC = "joint_states"
 
-TRANSITION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
-LATCHED_QOS = TRANSITION_QOS
-STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 

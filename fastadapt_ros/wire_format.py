@@ -14,8 +14,11 @@ step's state, reward and episode flags can never be paired with another step's:
   agent keeps its belief (or restarts from the prior when ``new_task`` = 1) and acts.
 - otherwise obs and reward result from the previous action; after ``terminated`` or
   ``truncated`` the next message is an episode start.
-The sim waits for exactly one action (``std_msgs/Float64MultiArray``, as ros2_control's forward
-command controller takes it; a discrete action is one element, its index) per message.
+Action (``std_msgs/Float64MultiArray`` on ``action``, as ros2_control's forward command
+controller takes it; a discrete action is one element, its index): one per transition, its
+single layout dimension labelled ``step=<step>`` with the step it answers. The sim applies an
+action labelled with another step than the one it waits on never (a late repeat); it applies an
+action without such a label (another publisher) to the pending step.
 
 Belief (``std_msgs/Float32MultiArray`` on ``belief``): a 2 x L array, row 0 the mean and row 1
 the log-variance, with dimensions labelled ``mean,logvar`` and ``latent``.
@@ -28,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 HEADER = ("step", "task", "episode", "t", "reward", "terminated", "truncated", "episode_start", "new_task")
+ACTION_STEP_PREFIX = "step="
 BELIEF_ROWS_LABEL = "mean,logvar"
 BELIEF_COLUMNS_LABEL = "latent"
 
@@ -52,6 +56,20 @@ class Transition:
     @property
     def done(self) -> bool:
         return self.terminated or self.truncated
+
+
+def action_label(step: int) -> str:
+    return f"{ACTION_STEP_PREFIX}{step}"
+
+
+def answered_step(label: str) -> int | None:
+    """The step an action says it answers, or None when its label names none."""
+    if label.startswith(ACTION_STEP_PREFIX):
+        try:
+            return int(label[len(ACTION_STEP_PREFIX):])
+        except ValueError:
+            return None
+    return None
 
 
 def transition_label(obs_names) -> str:

@@ -23,7 +23,7 @@ from std_msgs.msg import Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
-from fastadapt_ros.wire_format import Transition, transition_label
+from fastadapt_ros.wire_format import Transition, answered_step, transition_label
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import ENV_IDS, make_env
 
@@ -48,18 +48,17 @@ class SimNode(Node):
             "task", [float("nan")],
             _describe(f"fixed task {list(self.env.task_names)} for every task; [nan] samples each task"),
         ).value
-        self._max_episodes = self.declare_parameter(
-            "max_episodes", 0, _describe("stop after this many episodes (0 runs forever)")
-        ).value
-        self._wait_warn_s = self.declare_parameter(
-            "wait_warning_s", 2.0, _describe("warn when no action came for this many seconds", False)
-        ).value
+        self.declare_parameter("max_episodes", 0, _describe("stop after this many episodes (0 runs forever)", False))
+        self.declare_parameter(
+            "resend_period_s", 0.25,
+            _describe("re-send the pending transition this often while no action comes", False))
+        self.declare_parameter("wait_warning_s", 2.0, _describe("warn when no action came for this long", False))
         fixed_task = None if any(math.isnan(v) for v in task) else list(task)
         self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task)
 
         self._obs_label = transition_label(self.env.observation_spec.names)
         self._action_spec = self.env.action_spec
-        self._transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.TRANSITION_QOS)
+        self._transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.STREAM_QOS)
         self._task_pub = self.create_publisher(Float64MultiArray, ri.TASK_TOPIC, ri.LATCHED_QOS)
         self._clock_pub = self.create_publisher(Clock, "/clock", ri.CLOCK_QOS)
         self._joint_pub = self.create_publisher(JointState, ri.JOINT_STATES_TOPIC, ri.STREAM_QOS)
@@ -68,18 +67,20 @@ class SimNode(Node):
         self.create_subscription(Float64MultiArray, ri.ACTION_TOPIC, self._on_action, ri.STREAM_QOS)
         self.create_service(Trigger, "~/reset_episode", self._on_reset_episode)
         self.create_service(Trigger, "~/new_task", self._on_new_task)
-        self.create_timer(0.5, self._warn_if_waiting)
+        self.create_timer(0.1, self._while_waiting)
 
         self.finished = threading.Event()
         self.episode_returns: list[float] = []
         self.steps_published = 0
         self.actions_applied = 0
         self.actions_rejected = 0
+        self.stale_actions = 0
         self._restart_request: str | None = None
         self._episode_return = 0.0
         self._sim_steps = 0
         self._pending: StepResult | None = None
-        self._published_at = time.monotonic()
+        self._pending_msg: Float64MultiArray | None = None
+        self._published_at = self._sent_at = time.monotonic()
         self._publish(self.bamdp.start_task())
         self.get_logger().info(
             f"{env_id}: {episodes} episode(s) per task of {self.env.horizon} steps, "
@@ -103,6 +104,10 @@ class SimNode(Node):
     def _on_action(self, msg: Float64MultiArray) -> None:
         if self.finished.is_set():
             return
+        answered = answered_step(ri.array_label(msg))
+        if answered is not None and answered != self.steps_published - 1:
+            self.stale_actions += 1  # a repeat for a step already applied
+            return
         action = self._parse_action(msg.data)
         if action is None:
             return
@@ -110,12 +115,13 @@ class SimNode(Node):
         pending = self._pending
         if self._restart_request is not None:
             request, self._restart_request = self._restart_request, None
-            self._log_episode_end(pending, note=f" (cut short by a {request} request)")
+            self._log_episode_end(pending, note=f" (cut short: {request} requested)")
             result = self.bamdp.start_task() if request == "new task" else self.bamdp.restart_episode()
         elif pending.done:
             self._log_episode_end(pending)
-            if self._max_episodes and len(self.episode_returns) >= self._max_episodes:
-                self.get_logger().info(f"finished {self._max_episodes} episodes")
+            max_episodes = self.get_parameter("max_episodes").value
+            if max_episodes and len(self.episode_returns) >= max_episodes:
+                self.get_logger().info(f"finished {max_episodes} episodes")
                 self.finished.set()
                 return
             result = self.bamdp.next_episode()
@@ -156,9 +162,10 @@ class SimNode(Node):
                                                header=Header(stamp=stamp)))
         tr = Transition(self.steps_published, result.task_index, result.episode, result.t, result.reward,
                         result.terminated, result.truncated, result.episode_start, result.new_task, result.obs)
-        self._transition_pub.publish(ri.transition_msg(tr, self._obs_label))
+        self._pending_msg = ri.transition_msg(tr, self._obs_label)
+        self._transition_pub.publish(self._pending_msg)
         self.steps_published += 1
-        self._published_at = time.monotonic()
+        self._published_at = self._sent_at = time.monotonic()
 
     def _publish_sim_time(self):
         seconds = self._sim_steps * self.env.dt
@@ -178,9 +185,17 @@ class SimNode(Node):
             f"return {self._episode_return:.2f} over {result.t} steps{note}"
         )
 
-    def _warn_if_waiting(self) -> None:
-        waited = time.monotonic() - self._published_at
-        if not self.finished.is_set() and waited > self._wait_warn_s:
+    def _while_waiting(self) -> None:
+        if self.finished.is_set():
+            return
+        now = time.monotonic()
+        # A policy node that starts (or restarts) after a transition was sent never saw it:
+        # send the same step again. One that did see it ignores the repeat.
+        if now - self._sent_at > self.get_parameter("resend_period_s").value:
+            self._transition_pub.publish(self._pending_msg)
+            self._sent_at = now
+        waited = now - self._published_at
+        if waited > self.get_parameter("wait_warning_s").value:
             self.get_logger().warn(
                 f"no action for step {self.steps_published - 1} for {waited:.0f} s "
                 f"({self.count_subscribers(ri.TRANSITION_TOPIC)} subscriber(s) on "

@@ -9,21 +9,26 @@ from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
-from fastadapt_ros.wire_format import Transition, decode_transition, obs_names_from_label
+from fastadapt_ros.wire_format import Transition, answered_step, decode_transition, obs_names_from_label
 
 
 class Probe(Node):
-    """Records transitions (by step), actions and beliefs (in arrival order)."""
+    """Records transitions and actions by step, beliefs in arrival order.
+
+    A step's action can arrive twice (the policy node repeats it when the sim re-sends the step);
+    ``actions`` keeps one per step, ``action_count`` counts every message.
+    """
 
     def __init__(self, **kwargs):
         super().__init__("probe", **kwargs)
         self.lock = threading.Lock()
         self.transitions: dict[int, Transition] = {}
-        self.actions: list[np.ndarray] = []
+        self.actions: dict[int, np.ndarray] = {}
+        self.action_count = 0
         self.beliefs: list[tuple[np.ndarray, np.ndarray]] = []
         self.task_msgs: list[np.ndarray] = []
         self.transition_sub = self.create_subscription(
-            Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.TRANSITION_QOS)
+            Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.STREAM_QOS)
         self.action_sub = self.create_subscription(
             Float64MultiArray, ri.ACTION_TOPIC, self._on_action, ri.STREAM_QOS)
         self.belief_sub = self.create_subscription(
@@ -38,7 +43,8 @@ class Probe(Node):
 
     def _on_action(self, msg):
         with self.lock:
-            self.actions.append(np.asarray(msg.data))
+            self.actions[answered_step(ri.array_label(msg))] = np.asarray(msg.data)
+            self.action_count += 1
 
     def _on_belief(self, msg):
         with self.lock:
@@ -55,7 +61,7 @@ class TransitionDriver(Probe):
     def __init__(self, env_info: dict, **kwargs):
         super().__init__(**kwargs)
         self.destroy_subscription(self.transition_sub)
-        self.transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.TRANSITION_QOS)
+        self.transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.STREAM_QOS)
         env_pub = self.create_publisher(String, ri.ENV_INFO_TOPIC, ri.LATCHED_QOS)
         env_pub.publish(String(data=json.dumps(env_info)))
 

@@ -47,8 +47,8 @@ def loop(ros, tmp_path):
     driver = ros.start(TransitionDriver, env_info=info)
     policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(paths["a"]))])
     wait_for(lambda: driver.transition_pub.get_subscription_count() == 1
-             and driver.action_sub.get_publisher_count() == 1
-             and driver.belief_sub.get_publisher_count() == 1, 20, "driver matched to policy_node")
+             and policy.action_pub.get_subscription_count() == 1
+             and policy.belief_pub.get_subscription_count() == 1, 20, "driver matched to policy_node")
     client = driver.create_client(SetParameters, "/policy_node/set_parameters")
     assert client.wait_for_service(timeout_sec=20)
     return driver, policy, client, paths, transition_label(env.observation_spec.names)
@@ -72,14 +72,14 @@ def test_swap_accepted_resets_belief_and_new_model_acts_and_bad_swaps_leave_it_a
         nonlocal prev_action, step
         tr = Transition(step, 0, 0, 0 if episode_start else step, float(rng.normal()), False, False,
                         episode_start, new_task, rng.normal(size=20))
-        before = len(driver.actions)
+        before = len(driver.beliefs)
         driver.send(tr, label)
-        wait_for(lambda: len(driver.actions) == before + 1 and len(driver.beliefs) == before + 1, 10,
+        wait_for(lambda: step in driver.actions and len(driver.beliefs) == before + 1, 10,
                  f"the action for step {step}")
         expected_action, expected_mean = replica.step(tr, prev_action)
-        np.testing.assert_allclose(driver.actions[-1], expected_action, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(driver.actions[step], expected_action, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(driver.beliefs[-1][0], expected_mean, rtol=1e-5, atol=1e-6)
-        prev_action = driver.actions[-1]
+        prev_action = driver.actions[step]
         step += 1
 
     send_and_check(replica, episode_start=True, new_task=True)
@@ -115,8 +115,24 @@ def test_mismatched_stream_is_refused_without_acting(loop):
     wait_for(lambda: policy.transitions_rejected == 2, 10, "the short transition to be refused")
     driver.send_raw([1.0, 0, 0, 1, float("nan")] + [0.0] * 24, label)
     wait_for(lambda: policy.transitions_rejected == 3, 10, "the NaN transition to be refused")
-    assert driver.actions == [] and policy.transitions_processed == 0
+    assert driver.actions == {} and policy.transitions_processed == 0
     # A checkpoint for another stream is refused once the stream is known.
     driver.send(Transition(1, 0, 0, 0, 0.0, False, False, True, True, np.zeros(20)), label)
-    wait_for(lambda: len(driver.actions) == 1, 10, "an action for a fitting transition")
+    wait_for(lambda: 1 in driver.actions, 10, "an action for a fitting transition")
     assert not set_checkpoint(client, paths["grid"]).successful
+
+
+def test_a_model_that_does_not_fit_the_announced_action_space_does_not_act(ros, tmp_path):
+    env = make_env(ENV)
+    path = make_untrained_checkpoint(ENV, tmp_path / "a.safetensors", 1)
+    actions = {**env.action_spec.to_dict(), "names": ["j0", "j1", "j2", "j3", "j4", "j5"]}
+    info = {"env_id": "SomeOtherRobot", "observation_space": env.observation_spec.to_dict(),
+            "action_space": actions}
+    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(path))])
+    driver = ros.start(TransitionDriver, env_info=info)
+    wait_for(lambda: policy._env_action_space is not None, 20, "env_info at the policy node")
+    wait_for(lambda: driver.transition_pub.get_subscription_count() == 1, 20, "policy_node subscribed")
+    driver.send(Transition(0, 0, 0, 0, 0.0, False, False, True, True, np.zeros(20)),
+                transition_label(env.observation_spec.names))
+    wait_for(lambda: policy.transitions_rejected == 1, 10, "the transition to be refused")
+    assert driver.actions == {} and policy.transitions_processed == 0

@@ -17,15 +17,20 @@ EPISODES = 3  # two tasks: the belief must reset at the second
 
 @pytest.mark.parametrize("env_id", ["HalfCheetahDir", "Gridworld"])
 def test_loop_runs_full_episodes_with_one_action_per_transition(ros, tmp_path, env_id):
-    checkpoint = default_checkpoint() if env_id == "HalfCheetahDir" else str(
-        make_untrained_checkpoint(env_id, tmp_path / f"{env_id}.safetensors", seed=3))
+    # HalfCheetahDir runs both nodes with their defaults: they must find and fit each other.
+    policy_params, sim_params = [], []
+    if env_id != "HalfCheetahDir":
+        checkpoint = make_untrained_checkpoint(env_id, tmp_path / f"{env_id}.safetensors", seed=3)
+        policy_params = [Parameter("checkpoint", value=str(checkpoint))]
+        sim_params = [Parameter("env", value=env_id), Parameter("seed", value=7)]
     probe = ros.start(Probe)
-    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=checkpoint)])
+    policy = ros.start(PolicyNode, parameter_overrides=policy_params)
+    assert policy.get_parameter("checkpoint").value == default_checkpoint() or policy_params
     # Every action and belief must reach the probe, so match it to the policy node first.
-    wait_for(lambda: probe.action_sub.get_publisher_count() == 1
-             and probe.belief_sub.get_publisher_count() == 1, 20, "probe matched to policy_node")
-    sim = ros.start(SimNode, parameter_overrides=[
-        Parameter("env", value=env_id), Parameter("seed", value=7),
+    wait_for(lambda: probe.action_sub.get_publisher_count() == 1 and probe.belief_sub.get_publisher_count() == 1
+             and policy.action_pub.get_subscription_count() == 1
+             and policy.belief_pub.get_subscription_count() == 1, 20, "probe matched to policy_node")
+    sim = ros.start(SimNode, parameter_overrides=sim_params + [
         Parameter("episodes_per_task", value=EPISODES_PER_TASK), Parameter("max_episodes", value=EPISODES)])
     wait_for(sim.finished.is_set, 120, f"{EPISODES} episodes of {env_id}")
     horizon = sim.env.horizon
@@ -35,8 +40,9 @@ def test_loop_runs_full_episodes_with_one_action_per_transition(ros, tmp_path, e
     assert sim.actions_applied == messages and sim.actions_rejected == 0
     assert policy.transitions_processed == messages and policy.transitions_rejected == 0
     assert len(sim.episode_returns) == EPISODES
-    wait_for(lambda: len(probe.actions) == messages and len(probe.beliefs) == messages, 10,
-             "every action and belief at the probe")
+    wait_for(lambda: len(probe.beliefs) == messages, 10, "every belief at the probe")
+    assert sorted(probe.actions) == list(range(messages))  # one answer per step ...
+    assert probe.action_count - messages == sim.stale_actions  # ... repeats only of re-sent steps
 
     # The episode structure as the agent saw it (the probe may have joined a few steps late).
     for step, tr in probe.transitions.items():
@@ -55,7 +61,7 @@ def test_loop_runs_full_episodes_with_one_action_per_transition(ros, tmp_path, e
     assert np.array_equal(means[horizon + 1], means[horizon]) and np.any(means[horizon] != 0)
     # Actions are in the sim's action space.
     if sim.env.action_spec.is_discrete:
-        assert all(a.shape == (1,) and a[0] in range(sim.env.action_spec.n) for a in probe.actions)
+        assert all(a.shape == (1,) and a[0] in range(sim.env.action_spec.n) for a in probe.actions.values())
     else:
         low, high = np.array(sim.env.action_spec.low), np.array(sim.env.action_spec.high)
-        assert all(a.shape == low.shape and np.all((a >= low) & (a <= high)) for a in probe.actions)
+        assert all(a.shape == low.shape and np.all((a >= low) & (a <= high)) for a in probe.actions.values())
