@@ -16,7 +16,6 @@ import numpy as np
 import rclpy
 import torch
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
@@ -257,20 +256,11 @@ class PolicyNode(Node):
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
     try:
-        node = PolicyNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        ri.run_node(PolicyNode, args)
     except CheckpointError as e:
         rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {e}")
-        raise SystemExit(1)
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

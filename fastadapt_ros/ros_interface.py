@@ -14,6 +14,8 @@ QoS choices (the loop is lockstep: one transition out, one action back):
 from __future__ import annotations
 
 import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
 
@@ -63,3 +65,25 @@ def belief_msg(mean: np.ndarray, logvar: np.ndarray) -> Float32MultiArray:
 def belief_from_msg(msg: Float32MultiArray) -> tuple[np.ndarray, np.ndarray]:
     data = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
     return data[0], data[1]
+
+
+def run_node(make_node, args=None, finished=lambda node: False) -> None:
+    """A node's ``main``: spin until Ctrl-C, an external shutdown or ``finished(node)``.
+
+    The node is destroyed and the context shut down however the loop ends.
+    """
+    rclpy.init(args=args)
+    executor = SingleThreadedExecutor()
+    node = None
+    try:
+        node = make_node()
+        executor.add_node(node)
+        while rclpy.ok() and not finished(node):
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()  # before the node goes, so nothing waits on its entities
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()

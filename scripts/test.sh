@@ -6,7 +6,7 @@ python=$("$root/scripts/setup_env.sh")
 source "$root/scripts/ros_env.sh"
 cd "$root"
 set +e
-"$python" -m pytest -p no:cacheprovider "$@"
+PYTHONFAULTHANDLER=1 "$python" -m pytest -p no:cacheprovider "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then

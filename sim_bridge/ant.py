@@ -15,7 +15,7 @@ from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.spaces import Box
 
 from sim_bridge.mujoco_robot import MujocoRobotMixin, qpos_names, qvel_names
-from sim_bridge.task_env import TaskEnv
+from sim_bridge.task_env import DirectionTaskMixin, TaskEnv
 
 GOAL_DISC_RADIUS = 3.0
 SURVIVE_REWARD = 1.0
@@ -55,26 +55,8 @@ class _AntTaskEnv(MujocoRobotMixin, TaskEnv, AntEnv):
         return self._get_obs(), reward, False, False, info
 
 
-class AntDir(_AntTaskEnv):
+class AntDir(DirectionTaskMixin, _AntTaskEnv):
     env_id = "AntDir"
-    task_names = ("direction",)
-
-    def __init__(self):
-        super().__init__()
-        self._direction = 1.0
-
-    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
-        return np.array([rng.choice([-1.0, 1.0])])
-
-    def set_task(self, task) -> None:
-        task = self._check_task(task, 1)
-        if task[0] not in (-1.0, 1.0):
-            raise ValueError(f"AntDir direction must be -1 or +1, got {task[0]}")
-        self._direction = float(task[0])
-
-    def get_task(self) -> np.ndarray:
-        return np.array([self._direction])
-
     def task_reward(self, xy_before, xy_after) -> float:
         return self._direction * (xy_after[0] - xy_before[0]) / self.dt + SURVIVE_REWARD
 

@@ -13,7 +13,7 @@ from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.spaces import Box
 
 from sim_bridge.mujoco_robot import MujocoRobotMixin, qpos_names, qvel_names
-from sim_bridge.task_env import TaskEnv
+from sim_bridge.task_env import DirectionTaskMixin, TaskEnv
 
 CTRL_COST_WEIGHT = 0.05
 MAX_TARGET_VELOCITY = 2.0
@@ -50,28 +50,10 @@ class _HalfCheetahTaskEnv(MujocoRobotMixin, TaskEnv, HalfCheetahEnv):
         return self._get_obs(), reward, False, False, info
 
 
-class HalfCheetahDir(_HalfCheetahTaskEnv):
+class HalfCheetahDir(DirectionTaskMixin, _HalfCheetahTaskEnv):
     """Run forwards (direction +1) or backwards (-1): reward = direction * velocity - ctrl."""
 
     env_id = "HalfCheetahDir"
-    task_names = ("direction",)
-
-    def __init__(self):
-        super().__init__()
-        self._direction = 1.0
-
-    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
-        return np.array([rng.choice([-1.0, 1.0])])
-
-    def set_task(self, task) -> None:
-        task = self._check_task(task, 1)
-        if task[0] not in (-1.0, 1.0):
-            raise ValueError(f"HalfCheetahDir direction must be -1 or +1, got {task[0]}")
-        self._direction = float(task[0])
-
-    def get_task(self) -> np.ndarray:
-        return np.array([self._direction])
-
     def task_reward(self, forward_velocity: float) -> float:
         return self._direction * forward_velocity
 

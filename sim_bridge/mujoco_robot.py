@@ -31,7 +31,8 @@ def qvel_names(model: mujoco.MjModel) -> list[str]:
 
 
 def actuator_spec(model: mujoco.MjModel) -> SpaceSpec:
-    names = [model.actuator(i).name for i in range(model.nu)]
+    # An unnamed actuator (gymnasium's Ant) is named after the joint it drives.
+    names = [model.actuator(i).name or model.joint(model.actuator_trnid[i, 0]).name for i in range(model.nu)]
     low, high = model.actuator_ctrlrange.T
     return SpaceSpec.box(names, low, high)
 

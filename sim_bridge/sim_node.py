@@ -13,9 +13,7 @@ import threading
 import time
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -87,6 +85,10 @@ class SimNode(Node):
             f"task {'fixed at ' + str(fixed_task) if fixed_task else 'sampled'}; waiting for actions on "
             f"'{self.resolve_topic_name(ri.ACTION_TOPIC)}'"
         )
+
+    def destroy_node(self):
+        self.env.close()
+        return super().destroy_node()
 
     def env_info(self) -> dict:
         return {
@@ -224,18 +226,7 @@ class SimNode(Node):
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimNode()
-        while rclpy.ok() and not node.finished.is_set():
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    ri.run_node(SimNode, args, finished=lambda node: node.finished.is_set())
 
 
 if __name__ == "__main__":

@@ -58,3 +58,25 @@ class TaskEnv(gym.Env, abc.ABC):
                 f"{self.env_id} task must be {size} finite numbers {self.task_names}, got {task}"
             )
         return task
+
+
+class DirectionTaskMixin:
+    """Tasks "run forwards" (+1) and "run backwards" (-1), equally likely."""
+
+    task_names = ("direction",)
+
+    def __init__(self):
+        super().__init__()
+        self._direction = 1.0
+
+    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
+        return np.array([rng.choice([-1.0, 1.0])])
+
+    def set_task(self, task) -> None:
+        task = self._check_task(task, 1)
+        if task[0] not in (-1.0, 1.0):
+            raise ValueError(f"{self.env_id} direction must be -1 or +1, got {task[0]}")
+        self._direction = float(task[0])
+
+    def get_task(self) -> np.ndarray:
+        return np.array([self._direction])

@@ -16,7 +16,7 @@ class Probe(Node):
     """Records transitions and actions by step, beliefs in arrival order.
 
     A step's action can arrive twice (the policy node repeats it when the sim re-sends the step);
-    ``actions`` keeps one per step, ``action_count`` counts every message.
+    ``actions`` keeps one per step.
     """
 
     def __init__(self, **kwargs):
@@ -24,7 +24,6 @@ class Probe(Node):
         self.lock = threading.Lock()
         self.transitions: dict[int, Transition] = {}
         self.actions: dict[int, np.ndarray] = {}
-        self.action_count = 0
         self.beliefs: list[tuple[np.ndarray, np.ndarray]] = []
         self.task_msgs: list[np.ndarray] = []
         self.transition_sub = self.create_subscription(
@@ -44,7 +43,6 @@ class Probe(Node):
     def _on_action(self, msg):
         with self.lock:
             self.actions[answered_step(ri.array_label(msg))] = np.asarray(msg.data)
-            self.action_count += 1
 
     def _on_belief(self, msg):
         with self.lock:

@@ -95,3 +95,19 @@ def test_headers_and_weights_are_checked(cheetah, tmp_path):
             load_checkpoint(path)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "absent.safetensors")
+
+
+@pytest.mark.parametrize("env_id", ["Gridworld", "SparsePointRobot", "HalfCheetahVel", "AntDir", "AntGoal"])
+def test_the_command_writes_a_loadable_checkpoint_for_every_env(tmp_path, env_id, capsys):
+    from fastadapt_ros.make_checkpoint import main
+    from sim_bridge.registry import make_env
+
+    main(["--env", env_id, "--out", str(tmp_path / "agent.safetensors")])
+    assert capsys.readouterr().out.strip() == str(tmp_path / "agent.safetensors")
+    agent, info = load_checkpoint(tmp_path / "agent.safetensors")
+    env = make_env(env_id)
+    assert info.env_id == env_id
+    assert info.observation_space == env.observation_spec and info.action_space == env.action_spec
+    with torch.no_grad():
+        out = agent.act(torch.zeros(1, env.observation_spec.size), agent.prior(1), deterministic=True)
+    assert out.action.shape[0] == 1

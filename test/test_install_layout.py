@@ -58,18 +58,24 @@ def test_executables_and_ament_index_where_ros2_run_looks(colcon_style_install):
         assert (site_packages(prefix) / package / "__init__.py").is_file()
 
 
-def test_installed_policy_node_finds_its_share_checkpoint_and_stops_on_ctrl_c(colcon_style_install, ros_domain):
+@pytest.mark.parametrize("executable", ["policy_node", "sim_node"])
+def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_style_install, ros_domain, executable):
     prefix = colcon_style_install
     env = {**os.environ, "AMENT_PREFIX_PATH": str(prefix), "PYTHONPATH": str(site_packages(prefix)),
            "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([str(prefix / "lib" / "fastadapt_ros" / "policy_node")], env=env, cwd="/",
+    checkpoint = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-untrained.safetensors"
+    expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir: 2 episode(s) per task"}
+    proc = subprocess.Popen([str(prefix / "lib" / "fastadapt_ros" / executable)], env=env, cwd="/",
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        first = proc.stdout.readline()  # blocks until the node logs its model (or dies)
-        expected = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-untrained.safetensors"
-        assert f"loaded {expected}" in first, first + proc.stdout.read()
+        seen = []
+        for line in proc.stdout:  # until the node says it is up (or dies)
+            seen.append(line)
+            if expected[executable] in line:
+                break
+        assert expected[executable] in seen[-1], "".join(seen)
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=20) == 0
+        assert proc.wait(timeout=20) == 0, proc.stdout.read()
     finally:
         proc.kill()
         proc.wait()
