@@ -20,7 +20,6 @@ setup(
     maintainer_email="maintainers@fastadapt-ros.dev",
     description="Meta-train fast-adapting agents and run them on ROS 2.",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "policy_node = fastadapt_ros.policy_node:main",

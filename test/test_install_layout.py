@@ -1,4 +1,4 @@
-"""The package installs where ``ros2 run`` looks, as colcon's ament_python build does it."""
+"""``colcon build`` installs the package where ``ros2 run`` looks, and pip installs it too."""
 from __future__ import annotations
 
 import os
@@ -28,25 +28,23 @@ def copy_sources(dst: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def colcon_style_install(tmp_path_factory):
-    """What ``colcon build`` runs for an ament_python package: setup.py install --prefix."""
-    src = copy_sources(tmp_path_factory.mktemp("src"))
-    prefix = tmp_path_factory.mktemp("install") / "fastadapt_ros"
-    subprocess.run(
-        [sys.executable, "setup.py", "egg_info", "--egg-base", str(src), "build", "--build-base",
-         str(src / "build"), "install", "--prefix", str(prefix), "--record", str(src / "install.log"),
-         "--single-version-externally-managed"],
-        cwd=src, check=True, capture_output=True, text=True,
-    )
-    return prefix
+def colcon_install(tmp_path_factory):
+    """``colcon build`` of the package in a fresh workspace; returns the package's install prefix."""
+    workspace = tmp_path_factory.mktemp("ws")
+    copy_sources(workspace / "src" / "fastadapt_ros")
+    colcon = Path(sys.executable).with_name("colcon")
+    build = subprocess.run([str(colcon), "build", "--event-handlers", "console_direct-"], cwd=workspace,
+                           capture_output=True, text=True)
+    assert build.returncode == 0, build.stdout + build.stderr
+    return workspace / "install" / "fastadapt_ros"
 
 
 def site_packages(prefix: Path) -> Path:
     return Path(sysconfig.get_path("purelib", vars={"base": str(prefix), "platbase": str(prefix)}))
 
 
-def test_executables_and_ament_index_where_ros2_run_looks(colcon_style_install):
-    prefix = colcon_style_install
+def test_executables_and_ament_index_where_ros2_run_looks(colcon_install):
+    prefix = colcon_install
     for exe in ("policy_node", "sim_node", "make_checkpoint"):
         path = prefix / "lib" / "fastadapt_ros" / exe
         assert path.is_file() and os.access(path, os.X_OK), path
@@ -59,13 +57,14 @@ def test_executables_and_ament_index_where_ros2_run_looks(colcon_style_install):
 
 
 @pytest.mark.parametrize("executable", ["policy_node", "sim_node"])
-def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_style_install, ros_domain, executable):
-    prefix = colcon_style_install
-    env = {**os.environ, "AMENT_PREFIX_PATH": str(prefix), "PYTHONPATH": str(site_packages(prefix)),
-           "PYTHONUNBUFFERED": "1"}
+def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_install, ros_domain, executable):
+    prefix = colcon_install
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     checkpoint = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-untrained.safetensors"
     expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir: 2 episode(s) per task"}
-    proc = subprocess.Popen([str(prefix / "lib" / "fastadapt_ros" / executable)], env=env, cwd="/",
+    # As `ros2 run fastadapt_ros <executable>` in a shell that sourced the workspace.
+    command = f"source {prefix.parent / 'setup.bash'} && exec {prefix / 'lib' / 'fastadapt_ros' / executable}"
+    proc = subprocess.Popen(["bash", "-c", command], env=env, cwd="/",
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         seen = []
