@@ -23,7 +23,7 @@ from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.belief_encoder import Belief
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
-from fastadapt_ros.spaces import SpaceSpec
+from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
 from fastadapt_ros.wire_format import (
     WireFormatError, action_label, decode_transition, obs_names_from_label, transition_label,
 )
@@ -63,10 +63,9 @@ class LoadedModel:
 
     def mismatches(self, obs_names, action_space: SpaceSpec | None) -> list[str]:
         reasons = []
-        if obs_names is not None:
-            stream = SpaceSpec.box(obs_names, -np.inf, np.inf)
-            reasons += [r for r in self.info.observation_space.mismatches(stream, "observation")
-                        if "bounds" not in r]
+        expected = self.info.observation_space.names
+        if obs_names is not None and tuple(obs_names) != expected:
+            reasons.append(describe_name_difference(expected, obs_names, "observation"))
         if action_space is not None:
             reasons += self.info.action_space.mismatches(action_space, "action")
         return reasons
@@ -244,10 +243,8 @@ class PolicyNode(Node):
             return  # said once per distinct stream; counted every time
         self._rejected_label = label
         try:
-            names = obs_names_from_label(label)
-            stream = SpaceSpec.box(names, -np.inf, np.inf)
-            reasons = model.info.observation_space.mismatches(stream, "observation")
-        except (WireFormatError, ValueError) as e:
+            reasons = model.mismatches(obs_names_from_label(label), None)
+        except WireFormatError as e:
             reasons = [str(e)]
         self.get_logger().error(
             f"refusing the transition stream: it does not fit {model.path} "

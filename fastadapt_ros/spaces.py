@@ -71,9 +71,7 @@ class SpaceSpec:
             return [f"{what} space is {other.kind}, expected {self.kind}"]
         reasons = []
         if self.names != other.names:
-            reasons.append(
-                f"{what} element names differ: expected {list(self.names)}, got {list(other.names)}"
-            )
+            reasons.append(describe_name_difference(self.names, other.names, what))
         if not self.is_discrete and reasons == [] and (
             not np.allclose(self.low, other.low) or not np.allclose(self.high, other.high)
         ):
@@ -95,3 +93,12 @@ class SpaceSpec:
         low = [-np.inf if v is None else float(v) for v in data["low"]]
         high = [np.inf if v is None else float(v) for v in data["high"]]
         return cls.box(data["names"], low, high)
+
+
+def describe_name_difference(expected, got, what: str) -> str:
+    """A short account of how two element name lists differ (they can be 100 names long)."""
+    expected, got = tuple(expected), tuple(got)
+    first = next((i for i, (a, b) in enumerate(zip(expected, got)) if a != b), min(len(expected), len(got)))
+    shown = lambda names: repr(names[first]) if first < len(names) else "nothing"  # noqa: E731
+    return (f"{what} element names differ: expected {len(expected)}, got {len(got)}; "
+            f"first difference at element {first}: expected {shown(expected)}, got {shown(got)}")

@@ -100,7 +100,8 @@ def test_space_spec_round_trip_and_mismatch_reasons():
     spec = SpaceSpec.box(["a", "b"], [-1, -np.inf], [1, np.inf])
     assert SpaceSpec.from_dict(spec.to_dict()) == spec
     other = SpaceSpec.box(["a", "c"], -1, 1)
-    assert any("names differ" in r for r in spec.mismatches(other, "observation"))
+    assert spec.mismatches(other, "observation") == [
+        "observation element names differ: expected 2, got 2; first difference at element 1: expected 'b', got 'c'"]
     assert SpaceSpec.discrete(["x", "y"]).mismatches(spec, "action") == ["action space is box, expected discrete"]
     with pytest.raises(ValueError):
         SpaceSpec.box(["a", "a"], 0, 1)
