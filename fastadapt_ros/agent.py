@@ -31,9 +31,23 @@ class Agent(nn.Module):
         self.obs_normaliser = RunningNormaliser(obs_size)
         self.belief_normaliser = RunningNormaliser(belief_size)
         self.policy = ActorCritic(arch.policy, obs_size, belief_size, action_size, action_space.is_discrete)
+        if not action_space.is_discrete:
+            self._bounds = (torch.tensor(action_space.low, dtype=torch.float32),
+                            torch.tensor(action_space.high, dtype=torch.float32))
 
     def prior(self, batch_size: int) -> Belief:
         return self.encoder.prior(batch_size)
+
+    def applied_action(self, action: torch.Tensor) -> torch.Tensor:
+        """The action as the environment applies it: clipped to the space's bounds.
+
+        This, not the raw Gaussian sample, is what the encoder is given as the previous action,
+        so that a recorded stream of applied actions reproduces the beliefs.
+        """
+        if self.action_space.is_discrete:
+            return action
+        low, high = self._bounds
+        return torch.maximum(torch.minimum(action, high), low)
 
     def encoder_action(self, action: torch.Tensor) -> torch.Tensor:
         """Actions as the encoder takes them: one-hot for discrete, else as they are."""

@@ -224,11 +224,10 @@ class PolicyNode(Node):
                 torch.tensor([tr.reward], dtype=torch.float32), torch.tensor([is_transition]),
                 torch.tensor([tr.new_task]), self._deterministic,
             )
-        self._belief, self._prev_action, self._last_step = belief, out.action, tr.step
+        applied = model.agent.applied_action(out.action)
+        self._belief, self._prev_action, self._last_step = belief, applied, tr.step
         self.transitions_processed += 1
-        action = out.action[0].numpy().astype(np.float64)
-        spec = model.info.action_space
-        values = [float(action)] if spec.is_discrete else np.clip(action, spec.low, spec.high)
+        values = applied[0].numpy().astype(np.float64).reshape(-1)
         self._last_action_msg = ri.labelled_array(Float64MultiArray, values, action_label(tr.step))
         return self._last_action_msg, tr, belief
 

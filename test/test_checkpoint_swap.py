@@ -34,7 +34,7 @@ class OfflineReplica:
             self.belief, out = self.agent.step(
                 self.belief, torch.as_tensor(tr.obs, dtype=torch.float32)[None], prev,
                 torch.tensor([tr.reward]), torch.tensor([is_transition]), torch.tensor([tr.new_task]), True)
-        return np.clip(out.action[0].numpy(), -1, 1), self.belief.mean[0].numpy()
+        return self.agent.applied_action(out.action)[0].numpy(), self.belief.mean[0].numpy()
 
 
 @pytest.fixture

@@ -1,0 +1,144 @@
+"""Training pieces on tiny known cases, and short runs that write checkpoints the node runs."""
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+from torch.distributions import Normal, kl_divergence
+
+from fastadapt_ros.checkpoint import load_checkpoint
+from training.config import TrainConfig, apply_overrides, default_config
+from training.meta_train import train
+from training.ppo import compute_gae, ppo_loss
+from training.vae import RewardDecoder, elbo_loss, gaussian_kl
+
+
+def test_kl_of_identical_gaussians_is_zero_and_matches_torch():
+    mean, logvar = torch.randn(4, 5), torch.randn(4, 5)
+    assert torch.allclose(gaussian_kl(mean, logvar, mean, logvar), torch.zeros(4), atol=1e-6)
+    m2, lv2 = torch.randn(4, 5), torch.randn(4, 5)
+    expected = kl_divergence(Normal(mean, (0.5 * logvar).exp()), Normal(m2, (0.5 * lv2).exp())).sum(-1)
+    assert torch.allclose(gaussian_kl(mean, logvar, m2, lv2), expected, atol=1e-5)
+
+
+def tiny_vae(env_id="HalfCheetahDir", **vae):
+    from fastadapt_ros.agent import Agent
+    from sim_bridge.registry import make_env
+
+    config = default_config(env_id)
+    config = replace(config, vae=replace(config.vae, subsample_elbos=0, subsample_decodes=0, **vae))
+    env = make_env(env_id)
+    torch.manual_seed(0)
+    agent = Agent(config.architecture, env.observation_spec, env.action_spec)
+    enc = config.architecture.encoder
+    decoder = RewardDecoder(config.vae, enc.latent_dim, env.observation_spec.size, env.action_spec.network_size,
+                            enc.state_embedding_size, enc.action_embedding_size or 16)
+    steps, batch = 7, 3
+    data = {"prev_obs": torch.randn(steps, batch, 20), "actions": torch.rand(steps, batch, 6) * 2 - 1,
+            "rewards": torch.randn(steps, batch), "next_obs": torch.randn(steps, batch, 20)}
+    return config, agent, decoder, data
+
+
+def test_elbo_is_the_filtering_kl_chain_plus_whole_trajectory_reconstruction():
+    config, agent, decoder, data = tiny_vae()
+    loss, stats = elbo_loss(agent, decoder, config.vae, data, torch.Generator().manual_seed(5))
+
+    # By hand: posteriors q_0 (prior) .. q_T; every q_t decodes all T rewards.
+    steps, batch = data["rewards"].shape
+    beliefs = agent.encoder.sequence(agent.prior(batch), data["actions"], data["rewards"][..., None], data["next_obs"])
+    means = [agent.prior(batch).mean] + [b.mean for b in beliefs]
+    logvars = [agent.prior(batch).logvar] + [b.logvar for b in beliefs]
+    kl = sum(gaussian_kl(means[t], logvars[t], means[t - 1], logvars[t - 1]) for t in range(1, steps + 1)).mean()
+    noise = torch.randn((steps + 1, batch, 5), generator=torch.Generator().manual_seed(5))
+    rec = 0
+    for t in range(steps + 1):
+        z = means[t] + (0.5 * logvars[t]).exp() * noise[t]
+        for j in range(steps):
+            prediction = decoder(z, data["prev_obs"][j], data["actions"][j], data["next_obs"][j])
+            rec = rec + (prediction - data["rewards"][j]) ** 2
+    rec = rec.mean()
+    assert stats["vae/kl"] == pytest.approx(kl.item(), rel=1e-5)
+    assert stats["vae/reward_reconstruction"] == pytest.approx(rec.item(), rel=1e-5)
+    assert loss.item() == pytest.approx(rec.item() + config.vae.kl_weight * kl.item(), rel=1e-5)
+
+
+def test_kl_gradient_reaches_the_encoder_through_both_posteriors():
+    config, agent, decoder, data = tiny_vae(rew_loss_coef=0.0)
+    loss, _ = elbo_loss(agent, decoder, config.vae, data)
+    loss.backward()
+    assert agent.encoder.gru.weight_ih_l0.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in decoder.parameters())
+
+
+def test_gae_against_hand_computed_values():
+    rewards = torch.tensor([[1.0], [2.0], [3.0]])
+    values = torch.tensor([[0.5], [1.0], [1.5]])
+    last = torch.tensor([2.0])
+    ones = torch.ones(3, 1)
+    gamma, lam = 0.9, 0.8
+    d2 = 3 + 0.9 * 2.0 - 1.5
+    d1 = 2 + 0.9 * 1.5 - 1.0
+    d0 = 1 + 0.9 * 1.0 - 0.5
+    a2, a1 = d2, d1 + 0.72 * d2
+    a0 = d0 + 0.72 * a1
+    returns = compute_gae(rewards, values, last, ones, ones, gamma, lam, use_proper_time_limits=True)
+    assert returns[:, 0].tolist() == pytest.approx([a0 + 0.5, a1 + 1.0, a2 + 1.5])
+    # The episode ends after step 1 (mask 0): no bootstrapping from step 2's value.
+    masks = torch.tensor([[1.0], [0.0], [1.0]])
+    returns = compute_gae(rewards, values, last, masks, ones, gamma, lam, use_proper_time_limits=False)
+    e1 = 2 - 1.0
+    assert returns[:, 0].tolist() == pytest.approx([d0 + 0.72 * e1 + 0.5, e1 + 1.0, d2 + 1.5])
+    # Ended by the time limit, with proper time limits: that step learns nothing (target = value).
+    returns = compute_gae(rewards, values, last, masks, masks, gamma, lam, use_proper_time_limits=True)
+    assert returns[:, 0].tolist() == pytest.approx([d0 + 0.5, 1.0, d2 + 1.5])
+
+
+class FixedPolicy(torch.nn.Module):
+    """A policy whose distribution and values the test sets."""
+
+    def __init__(self, mean, values):
+        super().__init__()
+        self.mean, self.values = mean, values
+
+    def forward(self, obs, beliefs):
+        return Normal(self.mean, torch.ones_like(self.mean)), self.values
+
+
+def test_ppo_loss_against_hand_computed_values():
+    config = default_config("HalfCheetahDir").ppo
+    actions = torch.tensor([0.0, 0.0])
+    policy = FixedPolicy(torch.tensor([0.0, 1.0]), torch.tensor([1.0, 2.0]))
+    new_log_probs = Normal(policy.mean, 1.0).log_prob(actions)
+    old_log_probs = new_log_probs - torch.log(torch.tensor([1.5, 0.5]))  # ratios 1.5 and 0.5
+    advantages, returns = torch.tensor([1.0, -2.0]), torch.tensor([2.0, 2.0])
+    loss, stats = ppo_loss(policy, None, None, actions, old_log_probs, returns, advantages, config)
+    # clip 0.1: min(1.5 * 1, 1.1 * 1) = 1.1 and min(0.5 * -2, 0.9 * -2) = -1.8
+    policy_loss = -(1.1 - 1.8) / 2
+    value_loss = 0.5 * ((2 - 1) ** 2 + 0) / 2
+    entropy = Normal(0.0, 1.0).entropy().item()
+    assert stats["ppo/policy_loss"] == pytest.approx(policy_loss)
+    assert stats["ppo/value_loss"] == pytest.approx(value_loss)
+    assert loss.item() == pytest.approx(policy_loss + 0.5 * value_loss - config.entropy_coef * entropy)
+    assert stats["ppo/clip_fraction"] == 1.0
+
+
+@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir"])
+def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id):
+    small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
+             "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10"]
+    steps = 60 if env_id == "Gridworld" else 400
+    config = apply_overrides(default_config(env_id), small + [f"ppo.num_steps={steps}", f"num_frames={3 * 2 * steps}"])
+    trainer = train(config, tmp_path, log=lambda line: None)
+    assert trainer.frames == 3 * 2 * steps and trainer.iteration == 3
+    rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
+    assert [int(r["frames"]) for r in rows] == [2 * steps, 4 * steps, 6 * steps]
+    assert all(float(r["vae/loss"]) > 0 for r in rows) and "return/episode_2" in rows[0]
+    assert json.loads((tmp_path / "config.json").read_text())["env_id"] == env_id
+    agent, info = load_checkpoint(tmp_path / "agent.safetensors")
+    assert info.algorithm == "varibad" and info.frames == trainer.frames
+    assert TrainConfig.from_dict(info.training_config) == config
+    # The checkpoint holds the trained weights.
+    assert torch.equal(agent.encoder.gru.weight_hh_l0, trainer.agent.encoder.gru.weight_hh_l0)

@@ -1,0 +1,162 @@
+"""Typed training configuration with the thesis's per-environment defaults (table B.4).
+
+Every field can be overridden on the command line as ``--set section.field=value`` (for
+example ``--set ppo.lr=3e-4 --set vae.kl_weight=1``); the resolved config is saved as
+``config.json`` next to the run's logs and checkpoints.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from fastadapt_ros.architecture import AgentArchitecture, default_architecture
+
+ALGORITHMS = ("varibad",)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    num_processes: int = 16
+    #: Environment steps per process between updates (policy_num_steps).
+    num_steps: int = 800
+    epochs: int = 16
+    num_minibatch: int = 4
+    clip: float = 0.1
+    lr: float = 7e-4
+    eps: float = 1e-8
+    value_loss_coef: float = 0.5
+    entropy_coef: float = 0.01
+    gamma: float = 0.97
+    gae_lambda: float = 0.9
+    max_grad_norm: float = 0.5
+    #: Bootstrap at the BAMDP's time limit instead of treating it as terminal.
+    use_proper_time_limits: bool = True
+    #: Normalise rewards by a running std of the discounted return (norm_rew_for_policy).
+    normalise_rewards: bool = True
+    normalise_state: bool = True
+    normalise_belief: bool = True
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    lr: float = 1e-3
+    #: Trajectories (whole BAMDP rollouts) kept for VAE training.
+    buffer_size: int = 10_000
+    batch_num_trajs: int = 10
+    num_updates: int = 1
+    #: Frames collected before the first VAE update.
+    precollect_len: int = 5000
+    kl_weight: float = 0.1
+    #: Number of ELBO terms (posteriors) and decoded transitions sampled per trajectory (0: all).
+    subsample_elbos: int = 50
+    subsample_decodes: int = 50
+    avg_elbo_terms: bool = False
+    avg_reconstruction_terms: bool = False
+    reward_decoder_layers: tuple[int, ...] = (64, 32)
+    #: "gaussian" (squared error) or "bernoulli" (is the reward the goal reward?).
+    reward_likelihood: str = "gaussian"
+    decoder_input_prev_state: bool = True
+    decoder_input_action: bool = True
+    rew_loss_coef: float = 1.0
+    encoder_max_grad_norm: float = 1.0
+    decoder_max_grad_norm: float = 1.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    env_id: str = "HalfCheetahDir"
+    algorithm: str = "varibad"
+    seed: int = 0
+    num_frames: int = 10_000_000
+    episodes_per_task: int = 2
+    architecture: AgentArchitecture = field(default_factory=AgentArchitecture)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    #: Iterations between log rows and between checkpoints.
+    log_interval: int = 10
+    save_interval: int = 100
+    #: Torch threads for training (the machine has 2 cores).
+    num_threads: int = 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        return _from_dict(cls, data)
+
+
+def _from_dict(cls, data):
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in fields(cls):
+        if f.name not in data:
+            continue
+        value, hint = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[f.name] = AgentArchitecture.from_dict(value) if hint is AgentArchitecture else _from_dict(hint, value)
+        elif typing.get_origin(hint) is tuple:
+            kwargs[f.name] = tuple(value)
+        else:
+            kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
+    """The thesis's variBAD hyperparameters for ``env_id`` (table B.4)."""
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
+    base = TrainConfig(env_id=env_id, algorithm=algorithm, architecture=default_architecture(env_id))
+    if env_id == "Gridworld":
+        return replace(
+            base, num_frames=20_000_000, episodes_per_task=4,
+            ppo=PPOConfig(num_steps=60, epochs=2, num_minibatch=4, clip=0.05, entropy_coef=0.01, gamma=0.95,
+                          gae_lambda=0.95, use_proper_time_limits=False),
+            vae=VAEConfig(buffer_size=100_000, batch_num_trajs=25, num_updates=3, kl_weight=0.01,
+                          subsample_elbos=0, subsample_decodes=0, reward_decoder_layers=(32, 32),
+                          reward_likelihood="bernoulli", decoder_input_prev_state=False,
+                          decoder_input_action=False, encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0),
+        )
+    if env_id == "SparsePointRobot":
+        return replace(
+            base, episodes_per_task=3,
+            ppo=PPOConfig(num_steps=200, epochs=2, num_minibatch=8, entropy_coef=0.001, gamma=0.99),
+            vae=VAEConfig(batch_num_trajs=15, num_updates=3, kl_weight=1.0, subsample_elbos=0, subsample_decodes=0,
+                          decoder_input_prev_state=False, decoder_input_action=False,
+                          encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0),
+        )
+    return base  # MuJoCo locomotion: the CheetahDir column
+
+
+def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """Apply ``section.field=value`` strings; values are parsed as JSON when they can be."""
+    data = config.to_dict()
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        *path, last = key.split(".")
+        node = data
+        for part in path:
+            if not isinstance(node, dict) or part not in node:
+                raise ValueError(f"unknown config section {key!r}")
+            node = node[part]
+        if not isinstance(node, dict) or last not in node:
+            raise ValueError(f"unknown config field {key!r}")
+        old = node[last]
+        if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(old) is not type(value) and not (isinstance(old, (list, tuple)) and isinstance(value, list)):
+            raise ValueError(f"{key} must be a {type(old).__name__}, got {value!r}")
+        node[last] = value
+    return TrainConfig.from_dict(data)

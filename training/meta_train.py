@@ -1,0 +1,221 @@
+"""Meta-train a variBAD agent.
+
+    python -m training.meta_train --env Gridworld [--set ppo.lr=3e-4 ...] [--out runs/NAME]
+
+Each iteration rolls out ``ppo.num_processes`` BAMDPs in lockstep through ``Agent.step`` (the
+function the policy node runs), adds the finished trajectories to the VAE buffer, trains the
+VAE (encoder + reward decoder) on its own optimiser, then the policy with PPO on detached
+beliefs. The run directory gets ``config.json``, ``progress.csv`` and checkpoints that
+``policy_node`` loads.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
+from training.config import TrainConfig, apply_overrides, default_config
+from training.ppo import PPO, Rollout
+from training.return_scaler import ReturnScaler
+from training.vae import RewardDecoder, TrajectoryBuffer, elbo_loss
+from training.vec_env import VecBAMDP
+
+
+class Trainer:
+    def __init__(self, config: TrainConfig, run_dir: Path):
+        self.config = config
+        self.run_dir = Path(run_dir)
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed)
+        torch.set_num_threads(config.num_threads)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed)
+        obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
+        self.agent = Agent(config.architecture, obs_spec, action_spec)
+        enc = config.architecture.encoder
+        self.decoder = RewardDecoder(config.vae, enc.latent_dim, obs_spec.size, action_spec.network_size,
+                                     enc.state_embedding_size, enc.action_embedding_size or 16)
+        self.vae_optimiser = torch.optim.Adam([*self.agent.encoder.parameters(), *self.decoder.parameters()],
+                                              lr=config.vae.lr)
+        self.ppo = PPO(self.agent.policy, config.ppo)
+        self.return_scaler = ReturnScaler(len(self.envs), config.ppo.gamma)
+        self.buffer = TrajectoryBuffer(config.vae.buffer_size, self.envs.bamdp_steps, obs_spec.size,
+                                       action_spec.network_size)
+        self.frames = 0
+        self.iteration = 0
+        self._episode_returns: dict[int, list[float]] = defaultdict(list)
+        self._reset_rollout_state()
+
+    # -- rollout -------------------------------------------------------------------------------
+
+    def _reset_rollout_state(self) -> None:
+        obs, new_task = self.envs.start_tasks()
+        n = len(self.envs)
+        self.obs = obs
+        self.belief, self.out = self.agent.step(
+            self.agent.prior(n), obs, self._no_action(n), torch.zeros(n), torch.zeros(n, dtype=torch.bool),
+            new_task, deterministic=False)
+        self._trajectory: list[dict[str, torch.Tensor]] = []
+        self._episode = 0
+        self._running_return = torch.zeros(n)
+
+    def _no_action(self, n: int) -> torch.Tensor:
+        spec = self.envs.action_spec
+        return torch.zeros(n, dtype=torch.long) if spec.is_discrete else torch.zeros(n, spec.size)
+
+    @torch.no_grad()
+    def collect(self) -> Rollout:
+        steps, n = self.config.ppo.num_steps, len(self.envs)
+        record = defaultdict(list)
+        for _ in range(steps):
+            action = self.out.action
+            record["obs"].append(self.obs)
+            record["beliefs"].append(self.belief.features)
+            record["actions"].append(action)
+            record["log_probs"].append(self.out.log_prob)
+            record["values"].append(self.out.value)
+            applied = self.agent.applied_action(action)
+            next_obs, reward, episode_over = self.envs.step(applied)
+            self._trajectory.append({"prev_obs": self.obs, "actions": self.agent.encoder_action(applied),
+                                     "rewards": reward, "next_obs": next_obs})
+            self._running_return += reward
+            # The transition updates the belief; the policy then acts from next_obs, as the node does.
+            self.belief, self.out = self.agent.step(self.belief, next_obs, applied, reward,
+                                                    torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool),
+                                                    deterministic=False)
+            bamdp_over = False
+            if episode_over:
+                self._episode_returns[self._episode].extend(self._running_return.tolist())
+                self._running_return.zero_()
+                bamdp_over = self._episode + 1 == self.envs.episodes_per_task
+                if bamdp_over:
+                    self._finish_trajectories()
+                self._episode = 0 if bamdp_over else self._episode + 1
+                next_obs, new_task = self.envs.next_episodes()
+                # An episode start: no transition, the belief is kept (or reset at a new task).
+                self.belief, self.out = self.agent.step(self.belief, next_obs, applied, torch.zeros(n),
+                                                        torch.zeros(n, dtype=torch.bool), new_task,
+                                                        deterministic=False)
+            record["rewards"].append(self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards
+                                     else reward)
+            record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
+            self.obs = next_obs
+        self.frames += steps * n
+        stacked = {k: torch.stack(v) for k, v in record.items()}
+        # Every BAMDP end is a time limit: no env terminates early.
+        return Rollout(**stacked, bad_masks=stacked["masks"].clone(), last_value=self.out.value)
+
+    def _finish_trajectories(self) -> None:
+        trajectory = {k: torch.stack([step[k] for step in self._trajectory]) for k in self._trajectory[0]}
+        self.buffer.add(trajectory)
+        self._trajectory = []
+
+    # -- updates -------------------------------------------------------------------------------
+
+    def update_vae(self) -> dict[str, float]:
+        c = self.config.vae
+        if self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
+            return {}
+        stats: dict[str, float] = {}
+        for _ in range(c.num_updates):
+            loss, stats = elbo_loss(self.agent, self.decoder, c, self.buffer.sample(c.batch_num_trajs, self.generator),
+                                    self.generator)
+            self.vae_optimiser.zero_grad()
+            loss.backward()
+            if c.encoder_max_grad_norm > 0:
+                nn.utils.clip_grad_norm_(self.agent.encoder.parameters(), c.encoder_max_grad_norm)
+            if c.decoder_max_grad_norm > 0:
+                nn.utils.clip_grad_norm_(self.decoder.parameters(), c.decoder_max_grad_norm)
+            self.vae_optimiser.step()
+        return stats
+
+    def update_policy(self, rollout: Rollout) -> dict[str, float]:
+        c = self.config.ppo
+        identity = nn.Identity()
+        stats = self.ppo.update(rollout, self.agent.obs_normaliser if c.normalise_state else identity,
+                                self.agent.belief_normaliser if c.normalise_belief else identity, self.generator)
+        # Statistics move after the update, so the update saw the inputs as the rollout did.
+        if c.normalise_state:
+            self.agent.obs_normaliser.update(rollout.obs)
+        if c.normalise_belief:
+            self.agent.belief_normaliser.update(rollout.beliefs)
+        return stats
+
+    def iterate(self) -> dict[str, float]:
+        rollout = self.collect()
+        stats = {**self.update_vae(), **self.update_policy(rollout)}
+        self.iteration += 1
+        return stats
+
+    # -- outputs -------------------------------------------------------------------------------
+
+    def pop_episode_returns(self) -> dict[str, float]:
+        returns = {f"return/episode_{k + 1}": float(np.mean(v)) for k, v in sorted(self._episode_returns.items())}
+        if len(returns) == self.envs.episodes_per_task:
+            returns["return/bamdp"] = sum(returns.values())
+        self._episode_returns.clear()
+        return returns
+
+    def save(self, path: Path) -> Path:
+        info = CheckpointInfo(self.config.env_id, self.config.algorithm, self.config.architecture,
+                              self.envs.observation_spec, self.envs.action_spec, self.frames,
+                              self.config.to_dict(), {"episodes_per_task": self.config.episodes_per_task})
+        return save_checkpoint(path, self.agent, info)
+
+
+def train(config: TrainConfig, run_dir: Path, log=print) -> Trainer:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(config.to_json())
+    trainer = Trainer(config, run_dir)
+    frames_per_iteration = config.ppo.num_steps * config.ppo.num_processes
+    iterations = math.ceil(config.num_frames / frames_per_iteration)
+    start = time.monotonic()
+    with open(run_dir / "progress.csv", "w", newline="") as f:
+        writer = None
+        while trainer.iteration < iterations:
+            stats = trainer.iterate()
+            last = trainer.iteration == iterations
+            if trainer.iteration % config.log_interval == 0 or last:
+                elapsed = time.monotonic() - start
+                fps = trainer.frames / elapsed
+                row = {"iteration": trainer.iteration, "frames": trainer.frames, "fps": round(fps, 1),
+                       "wall_s": round(elapsed, 1), **trainer.pop_episode_returns(), **stats}
+                if writer is None:
+                    writer = csv.DictWriter(f, fieldnames=list(row), extrasaction="ignore", restval="")
+                    writer.writeheader()
+                writer.writerow(row)
+                f.flush()
+                eta = (config.num_frames - trainer.frames) / max(fps, 1e-9)
+                ret = row.get("return/bamdp", float("nan"))
+                log(f"{trainer.frames:>10d}/{config.num_frames} frames  {fps:7.0f} frames/s  "
+                    f"ETA {eta / 60:6.1f} min  BAMDP return {ret:8.2f}")
+            if trainer.iteration % config.save_interval == 0 or last:
+                trainer.save(run_dir / "agent.safetensors")
+    return trainer
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", required=True, help="task distribution, e.g. Gridworld or HalfCheetahDir")
+    parser.add_argument("--algorithm", default="varibad")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field, e.g. ppo.lr=3e-4 (repeatable)")
+    parser.add_argument("--out", type=Path, help="run directory (default runs/ENV-ALGORITHM-seedN)")
+    args = parser.parse_args(argv)
+    config = apply_overrides(default_config(args.env, args.algorithm), args.overrides)
+    run_dir = args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
+    train(config, run_dir)
+    print(f"checkpoint: {run_dir / 'agent.safetensors'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,100 @@
+"""PPO with GAE on (state, belief) inputs, as variBAD trains its policy.
+
+The belief features are stored with the rollout and detached: by default the RL loss does not
+flow into the encoder (thesis section 6.2).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from fastadapt_ros.actor_critic import ActorCritic
+from training.config import PPOConfig
+
+
+@dataclass
+class Rollout:
+    """[T, N, ...] tensors of one rollout of N environments, plus the value after it."""
+
+    obs: torch.Tensor
+    beliefs: torch.Tensor
+    actions: torch.Tensor
+    log_probs: torch.Tensor
+    values: torch.Tensor
+    rewards: torch.Tensor
+    #: 0 where the step ended the BAMDP (no bootstrapping across it).
+    masks: torch.Tensor
+    #: 0 where it ended by the time limit, which proper time limits bootstrap through.
+    bad_masks: torch.Tensor
+    last_value: torch.Tensor
+
+
+def compute_gae(rewards, values, last_value, masks, bad_masks, gamma: float, lam: float,
+                use_proper_time_limits: bool) -> torch.Tensor:
+    """Return targets (advantage + value) for each step, by generalised advantage estimation.
+
+    ``masks[t]`` is 0 when step t ended the episode: no bootstrapping across it (the next state
+    in the rollout belongs to a new task). With proper time limits a step that ended by the time
+    limit (``bad_masks[t]`` = 0) is not taken as terminal either: its successor is unknown, so
+    its advantage is set to 0 (its target is its own value) instead of learning a false end.
+    """
+    returns = torch.zeros_like(rewards)
+    gae = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + gamma * next_value * masks[t] - values[t]
+        gae = delta + gamma * lam * masks[t] * gae
+        if use_proper_time_limits:
+            gae = gae * bad_masks[t]
+        returns[t] = gae + values[t]
+        next_value = values[t]
+    return returns
+
+
+def ppo_loss(policy: ActorCritic, obs, beliefs, actions, old_log_probs, returns, advantages,
+             config: PPOConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    dist, values = policy(obs, beliefs)
+    log_probs = dist.log_prob(actions)
+    ratio = torch.exp(log_probs - old_log_probs)
+    clipped = torch.clamp(ratio, 1.0 - config.clip, 1.0 + config.clip)
+    policy_loss = -torch.min(ratio * advantages, clipped * advantages).mean()
+    value_loss = 0.5 * (returns - values).pow(2).mean()
+    entropy = dist.entropy().mean()
+    loss = policy_loss + config.value_loss_coef * value_loss - config.entropy_coef * entropy
+    return loss, {"ppo/policy_loss": policy_loss.item(), "ppo/value_loss": value_loss.item(),
+                  "ppo/entropy": entropy.item(), "ppo/clip_fraction": ((ratio - 1).abs() > config.clip).float().mean().item()}
+
+
+class PPO:
+    def __init__(self, policy: ActorCritic, config: PPOConfig):
+        self.policy = policy
+        self.config = config
+        self.optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr, eps=config.eps)
+
+    def update(self, rollout: Rollout, normalise_obs, normalise_belief,
+               generator: torch.Generator | None = None) -> dict[str, float]:
+        c = self.config
+        returns = compute_gae(rollout.rewards, rollout.values, rollout.last_value, rollout.masks,
+                              rollout.bad_masks, c.gamma, c.gae_lambda, c.use_proper_time_limits)
+        advantages = returns - rollout.values
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-5)
+        flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+        obs, beliefs = normalise_obs(flat(rollout.obs)), normalise_belief(flat(rollout.beliefs))
+        actions, old_log_probs = flat(rollout.actions), flat(rollout.log_probs)
+        returns, advantages = flat(returns), flat(advantages)
+        size = returns.shape[0]
+        batch = size // c.num_minibatch
+        stats: dict[str, float] = {}
+        for _ in range(c.epochs):
+            order = torch.randperm(size, generator=generator)
+            for start in range(0, batch * c.num_minibatch, batch):
+                idx = order[start:start + batch]
+                loss, stats = ppo_loss(self.policy, obs[idx], beliefs[idx], actions[idx], old_log_probs[idx],
+                                       returns[idx], advantages[idx], c)
+                self.optimiser.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.policy.parameters(), c.max_grad_norm)
+                self.optimiser.step()
+        return stats

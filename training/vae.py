@@ -1,0 +1,126 @@
+"""variBAD's VAE objective: decode the whole trajectory from the belief at every timestep.
+
+For a trajectory of T transitions the encoder gives posteriors q_0 (the prior N(0, I)), q_1,
+..., q_T. ELBO_t decodes the rewards of *all* T transitions, past and future, from a sample of
+q_t, and regularises q_t towards the previous posterior q_{t-1} (a filtering KL, gradients
+through both sides). The loss is the sum over t of -ELBO_t, optionally on subsampled t and
+decoded transitions for long horizons.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fastadapt_ros.agent import Agent
+from training.config import VAEConfig
+
+
+def gaussian_kl(mean_q, logvar_q, mean_p, logvar_p) -> torch.Tensor:
+    """KL(N(mean_q, exp(logvar_q)) || N(mean_p, exp(logvar_p))), summed over the last dim."""
+    return 0.5 * torch.sum(
+        logvar_p - logvar_q + (torch.exp(logvar_q) + (mean_q - mean_p) ** 2) / torch.exp(logvar_p) - 1.0, dim=-1
+    )
+
+
+class RewardDecoder(nn.Module):
+    """p(r | m, s, a, s'): reward from a latent task sample and the transition."""
+
+    def __init__(self, config: VAEConfig, latent_dim: int, obs_size: int, action_size: int,
+                 state_embedding_size: int, action_embedding_size: int):
+        super().__init__()
+        self.config = config
+        self.state_embedding = nn.Linear(obs_size, state_embedding_size)
+        self.action_embedding = nn.Linear(action_size, action_embedding_size) if config.decoder_input_action else None
+        width = latent_dim + state_embedding_size * (2 if config.decoder_input_prev_state else 1)
+        width += action_embedding_size if config.decoder_input_action else 0
+        layers: list[nn.Module] = []
+        for hidden in config.reward_decoder_layers:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.trunk = nn.Sequential(*layers)
+        self.head = nn.Linear(width, 1)
+
+    def forward(self, latent, prev_obs, action, next_obs) -> torch.Tensor:
+        """Predicted reward (or goal logit, for a Bernoulli likelihood); inputs broadcast."""
+        parts = [latent, F.relu(self.state_embedding(next_obs))]
+        if self.config.decoder_input_prev_state:
+            parts.append(F.relu(self.state_embedding(prev_obs)))
+        if self.action_embedding is not None:
+            parts.append(F.relu(self.action_embedding(action)))
+        shape = torch.broadcast_shapes(*(p.shape[:-1] for p in parts))
+        x = torch.cat([p.expand(*shape, p.shape[-1]) for p in parts], dim=-1)
+        return self.head(self.trunk(x)).squeeze(-1)
+
+    def reconstruction_loss(self, prediction: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+        """Negative log-likelihood (up to a constant) of each reward; ``reward`` broadcasts."""
+        reward = reward.expand_as(prediction)
+        if self.config.reward_likelihood == "bernoulli":
+            return F.binary_cross_entropy_with_logits(prediction, (reward > 0).to(prediction.dtype), reduction="none")
+        return (prediction - reward) ** 2
+
+
+def _subsample(n: int, k: int, generator: torch.Generator | None) -> torch.Tensor:
+    if k <= 0 or k >= n:
+        return torch.arange(n)
+    return torch.randperm(n, generator=generator)[:k].sort().values
+
+
+def elbo_loss(agent: Agent, decoder: RewardDecoder, config: VAEConfig, batch: dict[str, torch.Tensor],
+              generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """The negative ELBO summed over timesteps, averaged over the trajectories of ``batch``.
+
+    ``batch`` holds [T, B, ...] tensors: prev_obs, actions (as the encoder takes them),
+    rewards [T, B], next_obs.
+    """
+    prev_obs, actions, rewards, next_obs = (batch[k] for k in ("prev_obs", "actions", "rewards", "next_obs"))
+    steps, trajectories = rewards.shape
+    prior = agent.prior(trajectories)
+    posteriors = agent.encoder.sequence(prior, actions, rewards[..., None], next_obs)
+    means = torch.stack([prior.mean] + [p.mean for p in posteriors])  # [T+1, B, L]
+    logvars = torch.stack([prior.logvar] + [p.logvar for p in posteriors])
+
+    elbo_t = _subsample(steps + 1, config.subsample_elbos, generator)
+    decode_t = _subsample(steps, config.subsample_decodes, generator)
+    std = torch.exp(0.5 * logvars[elbo_t])
+    latent = means[elbo_t] + std * torch.randn(std.shape, generator=generator)  # [E, B, L]
+    prediction = decoder(latent[:, None], prev_obs[decode_t][None], actions[decode_t][None],
+                         next_obs[decode_t][None])  # [E, D, B]
+    rec = decoder.reconstruction_loss(prediction, rewards[decode_t][None])
+    rec = rec.mean(1) if config.avg_reconstruction_terms else rec.sum(1)  # [E, B]
+
+    # KL(q_t || q_{t-1}) for t >= 1; for t = 0 the posterior is the prior itself (KL = 0).
+    kl_all = torch.cat([torch.zeros(1, trajectories),
+                        gaussian_kl(means[1:], logvars[1:], means[:-1], logvars[:-1])])
+    kl = kl_all[elbo_t]
+    reduce = (lambda x: x.mean(0)) if config.avg_elbo_terms else (lambda x: x.sum(0))  # noqa: E731
+    rec_loss, kl_loss = reduce(rec).mean(), reduce(kl).mean()
+    loss = config.rew_loss_coef * rec_loss + config.kl_weight * kl_loss
+    return loss, {"vae/reward_reconstruction": rec_loss.item(), "vae/kl": kl_loss.item(), "vae/loss": loss.item()}
+
+
+class TrajectoryBuffer:
+    """The most recent complete BAMDP trajectories, for VAE training (a ring of ``capacity``)."""
+
+    def __init__(self, capacity: int, steps: int, obs_size: int, action_size: int):
+        self.capacity = capacity
+        shape = (steps, capacity)
+        self.data = {
+            "prev_obs": torch.zeros(*shape, obs_size), "actions": torch.zeros(*shape, action_size),
+            "rewards": torch.zeros(*shape), "next_obs": torch.zeros(*shape, obs_size),
+        }
+        self.size = 0
+        self._next = 0
+
+    def add(self, trajectories: dict[str, torch.Tensor]) -> None:
+        """Add [T, N, ...] trajectories, overwriting the oldest when full."""
+        n = trajectories["rewards"].shape[1]
+        index = (self._next + torch.arange(n)) % self.capacity
+        for key, value in trajectories.items():
+            self.data[key][:, index] = value
+        self._next = int((self._next + n) % self.capacity)
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        index = torch.randint(self.size, (n,), generator=generator)
+        return {key: value[:, index] for key, value in self.data.items()}

@@ -1,0 +1,57 @@
+"""Many BAMDPs of one task distribution stepped together in one process, as batched tensors.
+
+All environments share the horizon and none terminates early, so episode and BAMDP boundaries
+fall on the same step everywhere; the rollout relies on that and checks it.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
+from sim_bridge.registry import make_env
+
+
+class VecBAMDP:
+    def __init__(self, env_id: str, num_envs: int, episodes_per_task: int, seed: int):
+        self.envs = [MultiEpisodeEnv(make_env(env_id), episodes_per_task, seed=seed * 10_000 + i)
+                     for i in range(num_envs)]
+        first = self.envs[0].env
+        self.observation_spec, self.action_spec = first.observation_spec, first.action_spec
+        self.horizon = first.horizon
+        self.episodes_per_task = episodes_per_task
+        self.bamdp_steps = episodes_per_task * first.horizon
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def start_tasks(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._starts([env.start_task() for env in self.envs])
+
+    def next_episodes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._starts([env.next_episode() for env in self.envs])
+
+    def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """Step every env with (already clipped) actions.
+
+        Returns next observations [N, D], rewards [N] and whether the episode ended.
+        """
+        values = actions.numpy()
+        if self.action_spec.is_discrete:
+            results = [env.step(int(a)) for env, a in zip(self.envs, values)]
+        else:
+            results = [env.step(a.astype(np.float64)) for env, a in zip(self.envs, values)]
+        done = {r.done for r in results}
+        if len(done) != 1:
+            raise RuntimeError("episodes ended on different steps: all envs must share one fixed horizon")
+        return self._obs(results), torch.tensor([r.reward for r in results], dtype=torch.float32), done.pop()
+
+    def tasks(self) -> np.ndarray:
+        return np.stack([env.task for env in self.envs])
+
+    @staticmethod
+    def _obs(results: list[StepResult]) -> torch.Tensor:
+        return torch.as_tensor(np.stack([r.obs for r in results]), dtype=torch.float32)
+
+    def _starts(self, results: list[StepResult]):
+        return self._obs(results), torch.tensor([r.new_task for r in results])
