@@ -38,6 +38,12 @@ class Agent(nn.Module):
     def prior(self, batch_size: int) -> Belief:
         return self.encoder.prior(batch_size)
 
+    def null_action(self, batch_size: int) -> torch.Tensor:
+        """A stand-in previous action where there is none (``step`` ignores it there)."""
+        if self.action_space.is_discrete:
+            return torch.zeros(batch_size, dtype=torch.long)
+        return torch.zeros(batch_size, self.action_space.size)
+
     def applied_action(self, action: torch.Tensor) -> torch.Tensor:
         """The action as the environment applies it: clipped to the space's bounds.
 

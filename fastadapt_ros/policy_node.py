@@ -217,7 +217,7 @@ class PolicyNode(Node):
         # Without the action that led to it (the node joined mid-episode) a transition cannot
         # update the belief: act on it as on an episode start.
         is_transition = not tr.episode_start and self._prev_action is not None
-        prev_action = self._prev_action if self._prev_action is not None else self._zero_action(model)
+        prev_action = self._prev_action if self._prev_action is not None else model.agent.null_action(1)
         with torch.no_grad():
             belief, out = model.agent.step(
                 self._belief, torch.as_tensor(tr.obs, dtype=torch.float32)[None], prev_action,
@@ -230,11 +230,6 @@ class PolicyNode(Node):
         values = applied[0].numpy().astype(np.float64).reshape(-1)
         self._last_action_msg = ri.labelled_array(Float64MultiArray, values, action_label(tr.step))
         return self._last_action_msg, tr, belief
-
-    @staticmethod
-    def _zero_action(model: LoadedModel) -> torch.Tensor:
-        spec = model.info.action_space
-        return torch.zeros(1, dtype=torch.long) if spec.is_discrete else torch.zeros(1, spec.size)
 
     def _reject_stream(self, label: str, model: LoadedModel) -> None:
         self.transitions_rejected += 1

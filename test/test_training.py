@@ -135,7 +135,8 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id):
     assert trainer.frames == 3 * 2 * steps and trainer.iteration == 3
     rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
     assert [int(r["frames"]) for r in rows] == [2 * steps, 4 * steps, 6 * steps]
-    assert all(float(r["vae/loss"]) > 0 for r in rows) and "return/episode_2" in rows[0]
+    assert all(float(r["vae/loss"]) > 0 for r in rows) and all(r["return/episode_2"] for r in rows)
+    assert rows[-1]["eval/episode_1"] and rows[-1]["eval/episode_3"]  # more episodes than trained
     assert json.loads((tmp_path / "config.json").read_text())["env_id"] == env_id
     agent, info = load_checkpoint(tmp_path / "agent.safetensors")
     assert info.algorithm == "varibad" and info.frames == trainer.frames

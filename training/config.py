@@ -75,8 +75,10 @@ class TrainConfig:
     architecture: AgentArchitecture = field(default_factory=AgentArchitecture)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
-    #: Iterations between log rows and between checkpoints.
+    #: Iterations between log rows, evaluations (on held-out tasks) and checkpoints.
     log_interval: int = 10
+    eval_interval: int = 50
+    eval_tasks: int = 32
     save_interval: int = 100
     #: Torch threads for training (the machine has 2 cores).
     num_threads: int = 2
@@ -99,8 +101,10 @@ def _from_dict(cls, data):
         if f.name not in data:
             continue
         value, hint = data[f.name], hints[f.name]
-        if dataclasses.is_dataclass(hint):
-            kwargs[f.name] = AgentArchitecture.from_dict(value) if hint is AgentArchitecture else _from_dict(hint, value)
+        if hint is AgentArchitecture:
+            kwargs[f.name] = AgentArchitecture.from_dict(value)
+        elif dataclasses.is_dataclass(hint):
+            kwargs[f.name] = _from_dict(hint, value)
         elif typing.get_origin(hint) is tuple:
             kwargs[f.name] = tuple(value)
         else:

@@ -24,6 +24,8 @@ from torch import nn
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
+from training import ppo, vae
+from training.evaluate import default_eval_episodes, episode_returns
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
 from training.vae import RewardDecoder, TrajectoryBuffer, elbo_loss
@@ -62,15 +64,11 @@ class Trainer:
         n = len(self.envs)
         self.obs = obs
         self.belief, self.out = self.agent.step(
-            self.agent.prior(n), obs, self._no_action(n), torch.zeros(n), torch.zeros(n, dtype=torch.bool),
+            self.agent.prior(n), obs, self.agent.null_action(n), torch.zeros(n), torch.zeros(n, dtype=torch.bool),
             new_task, deterministic=False)
         self._trajectory: list[dict[str, torch.Tensor]] = []
         self._episode = 0
         self._running_return = torch.zeros(n)
-
-    def _no_action(self, n: int) -> torch.Tensor:
-        spec = self.envs.action_spec
-        return torch.zeros(n, dtype=torch.long) if spec.is_discrete else torch.zeros(n, spec.size)
 
     @torch.no_grad()
     def collect(self) -> Rollout:
@@ -178,9 +176,14 @@ def train(config: TrainConfig, run_dir: Path, log=print) -> Trainer:
     trainer = Trainer(config, run_dir)
     frames_per_iteration = config.ppo.num_steps * config.ppo.num_processes
     iterations = math.ceil(config.num_frames / frames_per_iteration)
+    k, eval_episodes = config.episodes_per_task, default_eval_episodes(config.episodes_per_task)
+    columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
+               + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
+               + list(vae.STATS) + list(ppo.STATS))
     start = time.monotonic()
     with open(run_dir / "progress.csv", "w", newline="") as f:
-        writer = None
+        writer = csv.DictWriter(f, fieldnames=columns, restval="")
+        writer.writeheader()
         while trainer.iteration < iterations:
             stats = trainer.iterate()
             last = trainer.iteration == iterations
@@ -189,15 +192,15 @@ def train(config: TrainConfig, run_dir: Path, log=print) -> Trainer:
                 fps = trainer.frames / elapsed
                 row = {"iteration": trainer.iteration, "frames": trainer.frames, "fps": round(fps, 1),
                        "wall_s": round(elapsed, 1), **trainer.pop_episode_returns(), **stats}
-                if writer is None:
-                    writer = csv.DictWriter(f, fieldnames=list(row), extrasaction="ignore", restval="")
-                    writer.writeheader()
+                if trainer.iteration % config.eval_interval == 0 or last:
+                    returns = episode_returns(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
+                                              config.seed, deterministic=True)
+                    row.update({f"eval/episode_{i + 1}": float(v) for i, v in enumerate(returns.mean(0))})
                 writer.writerow(row)
                 f.flush()
                 eta = (config.num_frames - trainer.frames) / max(fps, 1e-9)
-                ret = row.get("return/bamdp", float("nan"))
                 log(f"{trainer.frames:>10d}/{config.num_frames} frames  {fps:7.0f} frames/s  "
-                    f"ETA {eta / 60:6.1f} min  BAMDP return {ret:8.2f}")
+                    f"ETA {eta / 60:6.1f} min  BAMDP return {row.get('return/bamdp', float('nan')):8.2f}")
             if trainer.iteration % config.save_interval == 0 or last:
                 trainer.save(run_dir / "agent.safetensors")
     return trainer

@@ -14,6 +14,10 @@ from fastadapt_ros.actor_critic import ActorCritic
 from training.config import PPOConfig
 
 
+#: What ``ppo_loss`` reports, in this order.
+STATS = ("ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "ppo/clip_fraction")
+
+
 @dataclass
 class Rollout:
     """[T, N, ...] tensors of one rollout of N environments, plus the value after it."""
@@ -63,8 +67,8 @@ def ppo_loss(policy: ActorCritic, obs, beliefs, actions, old_log_probs, returns,
     value_loss = 0.5 * (returns - values).pow(2).mean()
     entropy = dist.entropy().mean()
     loss = policy_loss + config.value_loss_coef * value_loss - config.entropy_coef * entropy
-    return loss, {"ppo/policy_loss": policy_loss.item(), "ppo/value_loss": value_loss.item(),
-                  "ppo/entropy": entropy.item(), "ppo/clip_fraction": ((ratio - 1).abs() > config.clip).float().mean().item()}
+    clip_fraction = ((ratio - 1).abs() > config.clip).float().mean()
+    return loss, dict(zip(STATS, (policy_loss.item(), value_loss.item(), entropy.item(), clip_fraction.item())))
 
 
 class PPO:

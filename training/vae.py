@@ -16,6 +16,10 @@ from fastadapt_ros.agent import Agent
 from training.config import VAEConfig
 
 
+#: What ``elbo_loss`` reports, in this order.
+STATS = ("vae/reward_reconstruction", "vae/kl", "vae/loss")
+
+
 def gaussian_kl(mean_q, logvar_q, mean_p, logvar_p) -> torch.Tensor:
     """KL(N(mean_q, exp(logvar_q)) || N(mean_p, exp(logvar_p))), summed over the last dim."""
     return 0.5 * torch.sum(
@@ -96,7 +100,7 @@ def elbo_loss(agent: Agent, decoder: RewardDecoder, config: VAEConfig, batch: di
     reduce = (lambda x: x.mean(0)) if config.avg_elbo_terms else (lambda x: x.sum(0))  # noqa: E731
     rec_loss, kl_loss = reduce(rec).mean(), reduce(kl).mean()
     loss = config.rew_loss_coef * rec_loss + config.kl_weight * kl_loss
-    return loss, {"vae/reward_reconstruction": rec_loss.item(), "vae/kl": kl_loss.item(), "vae/loss": loss.item()}
+    return loss, dict(zip(STATS, (rec_loss.item(), kl_loss.item(), loss.item())))
 
 
 class TrajectoryBuffer:

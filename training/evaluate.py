@@ -1,0 +1,81 @@
+"""Evaluate a checkpoint on held-out tasks, for more episodes per task than it was trained for.
+
+    python -m training.evaluate CHECKPOINT [--tasks 100] [--episodes K] [--seed 0] [--sample]
+
+Prints the mean return of each episode k of the BAMDP with a 95% confidence interval. The
+trainer logs the same numbers (``eval/episode_k``) through the same function.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+import torch
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.checkpoint import load_checkpoint
+from training.vec_env import VecBAMDP
+
+#: Offsets the task seed so evaluation tasks are fresh draws, not the training tasks' stream.
+HELD_OUT_SEED_OFFSET = 1_000_003
+
+
+@torch.no_grad()
+def episode_returns(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
+                    deterministic: bool) -> np.ndarray:
+    """Returns [num_tasks, episodes]: the agent rolled out through ``Agent.step``, one BAMDP per task."""
+    envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET)
+    n = len(envs)
+    yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
+    obs, new_task = envs.start_tasks()
+    belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task, deterministic)
+    returns = np.zeros((n, episodes))
+    for episode in range(episodes):
+        for _ in range(envs.horizon):
+            applied = agent.applied_action(out.action)
+            obs, reward, _ = envs.step(applied)
+            returns[:, episode] += reward.numpy()
+            belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic)
+        if episode + 1 < episodes:
+            obs, new_task = envs.next_episodes()
+            belief, out = agent.step(belief, obs, applied, torch.zeros(n), no, new_task, deterministic)
+    return returns
+
+
+def default_eval_episodes(trained_episodes: int) -> int:
+    """More episodes than trained: 1.5 x, and at least one more."""
+    return max(trained_episodes + 1, math.ceil(1.5 * trained_episodes))
+
+
+def confidence_interval(values: np.ndarray) -> tuple[float, float, float]:
+    """Mean and 95% normal-approximation interval over the first axis."""
+    mean = float(values.mean())
+    half = 1.96 * float(values.std(ddof=1)) / math.sqrt(len(values)) if len(values) > 1 else float("nan")
+    return mean, mean - half, mean + half
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--tasks", type=int, default=100, help="held-out tasks to roll out")
+    parser.add_argument("--episodes", type=int, help="episodes per task (default: 1.5 x trained, at least +1)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean/mode")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    agent, info = load_checkpoint(args.checkpoint)
+    trained = int(info.extra.get("episodes_per_task", 1))
+    episodes = args.episodes or default_eval_episodes(trained)
+    returns = episode_returns(agent, info.env_id, args.tasks, episodes, args.seed, deterministic=not args.sample)
+    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} held-out tasks, "
+          f"{'sampled' if args.sample else 'deterministic'} actions; trained on {trained} episode(s) per task")
+    for k in range(episodes):
+        mean, low, high = confidence_interval(returns[:, k])
+        print(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")
+    mean, low, high = confidence_interval(returns[:, :trained].sum(1))
+    print(f"  first {trained} episode(s) together: {mean:.2f}  95% CI [{low:.2f}, {high:.2f}]")
+
+
+if __name__ == "__main__":
+    main()
