@@ -26,11 +26,12 @@ class Agent(nn.Module):
         self.observation_space = observation_space
         self.action_space = action_space
         obs_size, action_size = observation_space.size, action_space.network_size
-        belief_size = 2 * arch.encoder.latent_dim
+        condition_size = arch.policy_condition_size
         self.encoder = BeliefEncoder(arch.encoder, obs_size, action_size)
         self.obs_normaliser = RunningNormaliser(obs_size)
-        self.belief_normaliser = RunningNormaliser(belief_size)
-        self.policy = ActorCritic(arch.policy, obs_size, belief_size, action_size, action_space.is_discrete)
+        # Normalises what the policy conditions on: the belief features (or the oracle's task).
+        self.belief_normaliser = RunningNormaliser(condition_size)
+        self.policy = ActorCritic(arch.policy, obs_size, condition_size, action_size, action_space.is_discrete)
         if not action_space.is_discrete:
             self._bounds = (torch.tensor(action_space.low, dtype=torch.float32),
                             torch.tensor(action_space.high, dtype=torch.float32))
@@ -65,23 +66,37 @@ class Agent(nn.Module):
                       next_obs: torch.Tensor) -> Belief:
         return self.encoder.update(belief, self.encoder_action(action), reward.reshape(-1, 1), next_obs)
 
-    def act(self, obs: torch.Tensor, belief: Belief, deterministic: bool) -> PolicyOutput:
-        dist, value = self.policy(self.obs_normaliser(obs), self.belief_normaliser(belief.features))
+    @property
+    def is_oracle(self) -> bool:
+        return self.arch.oracle_task_dim > 0
+
+    def policy_condition(self, belief: Belief, task: torch.Tensor | None) -> torch.Tensor:
+        """What the policy conditions on: the belief features, or the true task for the oracle."""
+        if not self.is_oracle:
+            return belief.features
+        if task is None:
+            raise ValueError("a multi-task oracle acts on the true task, and none was given")
+        return task.to(torch.float32)
+
+    def act(self, obs: torch.Tensor, belief: Belief, deterministic: bool,
+            task: torch.Tensor | None = None) -> PolicyOutput:
+        condition = self.policy_condition(belief, task)
+        dist, value = self.policy(self.obs_normaliser(obs), self.belief_normaliser(condition))
         action = dist.mode if deterministic else dist.sample()
         return PolicyOutput(action, dist.log_prob(action), value)
 
     def step(self, belief: Belief, obs: torch.Tensor, prev_action: torch.Tensor, reward: torch.Tensor,
-             is_transition: torch.Tensor, new_task: torch.Tensor, deterministic: bool
-             ) -> tuple[Belief, PolicyOutput]:
+             is_transition: torch.Tensor, new_task: torch.Tensor, deterministic: bool,
+             task: torch.Tensor | None = None) -> tuple[Belief, PolicyOutput]:
         """Advance a batch of B agents by one incoming message each.
 
         obs [B, D] is the latest observation. Where ``new_task`` [B] is set the belief restarts
         from the prior. Where ``is_transition`` [B] is set, obs was reached by ``prev_action``
         with ``reward`` [B] and the belief is updated with that transition; elsewhere (an
         episode start) the belief is kept. Returns the new belief and the policy's output for
-        acting from obs.
+        acting from obs. ``task`` [B, n] is only for the multi-task oracle.
         """
         belief = self.prior(obs.shape[0]).where(new_task, belief)
         updated = self.update_belief(belief, prev_action, reward, obs)
         belief = updated.where(is_transition, belief)
-        return belief, self.act(obs, belief, deterministic)
+        return belief, self.act(obs, belief, deterministic, task)

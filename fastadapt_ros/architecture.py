@@ -41,6 +41,14 @@ class PolicyArchitecture:
 class AgentArchitecture:
     encoder: EncoderArchitecture = field(default_factory=EncoderArchitecture)
     policy: PolicyArchitecture = field(default_factory=PolicyArchitecture)
+    #: 0: the policy conditions on the belief. n > 0: on the true task (n numbers) instead, the
+    #: multi-task oracle baseline; it needs the task, so it is for evaluation, not deployment.
+    oracle_task_dim: int = 0
+
+    @property
+    def policy_condition_size(self) -> int:
+        """Width of what the policy conditions on besides the state."""
+        return self.oracle_task_dim or 2 * self.encoder.latent_dim
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -50,8 +58,8 @@ class AgentArchitecture:
         def tuples(d):
             return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
-        return cls(EncoderArchitecture(**tuples(data["encoder"])),
-                   PolicyArchitecture(**tuples(data["policy"])))
+        return cls(EncoderArchitecture(**tuples(data["encoder"])), PolicyArchitecture(**tuples(data["policy"])),
+                   data.get("oracle_task_dim", 0))
 
 
 _MUJOCO = AgentArchitecture()

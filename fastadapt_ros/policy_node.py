@@ -59,6 +59,9 @@ class LoadedModel:
     @classmethod
     def load(cls, path: str) -> "LoadedModel":
         agent, info = load_checkpoint(path)
+        if agent.is_oracle:
+            raise CheckpointError(f"{path}: a multi-task oracle acts on the true task, which a deployed "
+                                  "agent never sees; it is for evaluation only")
         return cls(path, agent, info, transition_label(info.observation_space.names))
 
     def mismatches(self, obs_names, action_space: SpaceSpec | None) -> list[str]:

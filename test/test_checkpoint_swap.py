@@ -9,13 +9,15 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 
-from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.checkpoint import CheckpointInfo, load_checkpoint, save_checkpoint
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.policy_node import PolicyNode
 from fastadapt_ros.wire_format import Transition, transition_label
 from probe import TransitionDriver
 from ros_harness import wait_for
 from sim_bridge.registry import make_env
+from training.config import default_config
 
 ENV = "HalfCheetahDir"
 
@@ -42,6 +44,10 @@ def loop(ros, tmp_path):
     env = make_env(ENV)
     paths = {name: make_untrained_checkpoint(e, tmp_path / f"{name}.safetensors", seed)
              for name, e, seed in (("a", ENV, 1), ("b", ENV, 2), ("grid", "Gridworld", 0))}
+    oracle = default_config(ENV, "oracle").architecture
+    paths["oracle"] = save_checkpoint(
+        tmp_path / "oracle.safetensors", Agent(oracle, env.observation_spec, env.action_spec),
+        CheckpointInfo(ENV, "oracle", oracle, env.observation_spec, env.action_spec))
     info = {"env_id": ENV, "observation_space": env.observation_spec.to_dict(),
             "action_space": env.action_spec.to_dict()}
     driver = ros.start(TransitionDriver, env_info=info)
@@ -97,6 +103,7 @@ def test_swap_accepted_resets_belief_and_new_model_acts_and_bad_swaps_leave_it_a
     corrupt = tmp_path / "corrupt.safetensors"
     corrupt.write_bytes(paths["b"].read_bytes()[:5000])
     for bad, why in ((paths["grid"], "observation"), (corrupt, "not a readable safetensors"),
+                     (paths["oracle"], "oracle acts on the true task"),
                      (tmp_path / "missing.safetensors", "no such checkpoint")):
         result = set_checkpoint(client, bad)
         assert not result.successful and why in result.reason, result.reason

@@ -125,21 +125,25 @@ def test_ppo_loss_against_hand_computed_values():
     assert stats["ppo/clip_fraction"] == 1.0
 
 
-@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir"])
-def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id):
+@pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
+                                              ("HalfCheetahDir", "oracle")])
+def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10"]
     steps = 60 if env_id == "Gridworld" else 400
-    config = apply_overrides(default_config(env_id), small + [f"ppo.num_steps={steps}", f"num_frames={3 * 2 * steps}"])
+    config = apply_overrides(default_config(env_id, algorithm),
+                             small + [f"ppo.num_steps={steps}", f"num_frames={3 * 2 * steps}"])
     trainer = train(config, tmp_path, log=lambda line: None)
     assert trainer.frames == 3 * 2 * steps and trainer.iteration == 3
     rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
     assert [int(r["frames"]) for r in rows] == [2 * steps, 4 * steps, 6 * steps]
-    assert all(float(r["vae/loss"]) > 0 for r in rows) and all(r["return/episode_2"] for r in rows)
+    assert all(r["return/episode_2"] and r["ppo/value_loss"] for r in rows)
+    assert all((float(r["vae/loss"]) > 0) if algorithm == "varibad" else r["vae/loss"] == "" for r in rows)
     assert rows[-1]["eval/episode_1"] and rows[-1]["eval/episode_3"]  # more episodes than trained
     assert json.loads((tmp_path / "config.json").read_text())["env_id"] == env_id
     agent, info = load_checkpoint(tmp_path / "agent.safetensors")
-    assert info.algorithm == "varibad" and info.frames == trainer.frames
+    assert info.algorithm == algorithm and info.frames == trainer.frames
+    assert agent.is_oracle == (algorithm == "oracle")
     assert TrainConfig.from_dict(info.training_config) == config
     # The checkpoint holds the trained weights.
     assert torch.equal(agent.encoder.gru.weight_hh_l0, trainer.agent.encoder.gru.weight_hh_l0)

@@ -14,7 +14,9 @@ from typing import Any
 
 from fastadapt_ros.architecture import AgentArchitecture, default_architecture
 
-ALGORITHMS = ("varibad",)
+#: varibad: the thesis's method. oracle: the multi-task upper bound, a policy that sees the true
+#: task (same PPO settings, no VAE).
+ALGORITHMS = ("varibad", "oracle")
 
 
 @dataclass(frozen=True)
@@ -113,10 +115,15 @@ def _from_dict(cls, data):
 
 
 def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
-    """The thesis's variBAD hyperparameters for ``env_id`` (table B.4)."""
+    """The thesis's variBAD hyperparameters for ``env_id`` (table B.4), also used by the oracle."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
-    base = TrainConfig(env_id=env_id, algorithm=algorithm, architecture=default_architecture(env_id))
+    architecture = default_architecture(env_id)
+    if algorithm == "oracle":
+        from sim_bridge.registry import make_env
+
+        architecture = replace(architecture, oracle_task_dim=len(make_env(env_id).task_names))
+    base = TrainConfig(env_id=env_id, algorithm=algorithm, architecture=architecture)
     if env_id == "Gridworld":
         return replace(
             base, num_frames=20_000_000, episodes_per_task=4,

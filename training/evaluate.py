@@ -29,17 +29,19 @@ def episode_returns(agent: Agent, env_id: str, num_tasks: int, episodes: int, se
     n = len(envs)
     yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     obs, new_task = envs.start_tasks()
-    belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task, deterministic)
+    task = envs.tasks() if agent.is_oracle else None  # one task per env throughout
+    belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task,
+                             deterministic, task)
     returns = np.zeros((n, episodes))
     for episode in range(episodes):
         for _ in range(envs.horizon):
             applied = agent.applied_action(out.action)
             obs, reward, _ = envs.step(applied)
             returns[:, episode] += reward.numpy()
-            belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic)
+            belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic, task)
         if episode + 1 < episodes:
             obs, new_task = envs.next_episodes()
-            belief, out = agent.step(belief, obs, applied, torch.zeros(n), no, new_task, deterministic)
+            belief, out = agent.step(belief, obs, applied, torch.zeros(n), no, new_task, deterministic, task)
     return returns
 
 

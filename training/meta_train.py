@@ -63,12 +63,16 @@ class Trainer:
         obs, new_task = self.envs.start_tasks()
         n = len(self.envs)
         self.obs = obs
+        self.task = self._oracle_task()
         self.belief, self.out = self.agent.step(
             self.agent.prior(n), obs, self.agent.null_action(n), torch.zeros(n), torch.zeros(n, dtype=torch.bool),
-            new_task, deterministic=False)
+            new_task, deterministic=False, task=self.task)
         self._trajectory: list[dict[str, torch.Tensor]] = []
         self._episode = 0
         self._running_return = torch.zeros(n)
+
+    def _oracle_task(self) -> torch.Tensor | None:
+        return self.envs.tasks() if self.agent.is_oracle else None
 
     @torch.no_grad()
     def collect(self) -> Rollout:
@@ -77,7 +81,7 @@ class Trainer:
         for _ in range(steps):
             action = self.out.action
             record["obs"].append(self.obs)
-            record["beliefs"].append(self.belief.features)
+            record["beliefs"].append(self.agent.policy_condition(self.belief, self.task))
             record["actions"].append(action)
             record["log_probs"].append(self.out.log_prob)
             record["values"].append(self.out.value)
@@ -89,7 +93,7 @@ class Trainer:
             # The transition updates the belief; the policy then acts from next_obs, as the node does.
             self.belief, self.out = self.agent.step(self.belief, next_obs, applied, reward,
                                                     torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool),
-                                                    deterministic=False)
+                                                    deterministic=False, task=self.task)
             bamdp_over = False
             if episode_over:
                 self._episode_returns[self._episode].extend(self._running_return.tolist())
@@ -99,10 +103,11 @@ class Trainer:
                     self._finish_trajectories()
                 self._episode = 0 if bamdp_over else self._episode + 1
                 next_obs, new_task = self.envs.next_episodes()
+                self.task = self._oracle_task()
                 # An episode start: no transition, the belief is kept (or reset at a new task).
                 self.belief, self.out = self.agent.step(self.belief, next_obs, applied, torch.zeros(n),
                                                         torch.zeros(n, dtype=torch.bool), new_task,
-                                                        deterministic=False)
+                                                        deterministic=False, task=self.task)
             record["rewards"].append(self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards
                                      else reward)
             record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
@@ -121,8 +126,8 @@ class Trainer:
 
     def update_vae(self) -> dict[str, float]:
         c = self.config.vae
-        if self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
-            return {}
+        if self.agent.is_oracle or self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
+            return {}  # the oracle has no belief to learn
         stats: dict[str, float] = {}
         for _ in range(c.num_updates):
             loss, stats = elbo_loss(self.agent, self.decoder, c, self.buffer.sample(c.batch_num_trajs, self.generator),

@@ -46,8 +46,9 @@ class VecBAMDP:
             raise RuntimeError("episodes ended on different steps: all envs must share one fixed horizon")
         return self._obs(results), torch.tensor([r.reward for r in results], dtype=torch.float32), done.pop()
 
-    def tasks(self) -> np.ndarray:
-        return np.stack([env.task for env in self.envs])
+    def tasks(self) -> torch.Tensor:
+        """The current task of every env, [N, task size] (for the oracle and for plots)."""
+        return torch.as_tensor(np.stack([env.task for env in self.envs]), dtype=torch.float32)
 
     @staticmethod
     def _obs(results: list[StepResult]) -> torch.Tensor:
