@@ -1,4 +1,4 @@
-"""A variBAD agent: belief encoder + policy + input normalisers, and its one step function.
+"""A variBAD agent: belief encoder, policy, input normalisers and reward decoder, and its step function.
 
 ``Agent.step`` is the single place where a transition turns into a new belief and an action.
 Training rollouts call it on batches of environments; ``policy_node`` calls it with a batch
@@ -13,6 +13,7 @@ from torch import nn
 from fastadapt_ros.actor_critic import ActorCritic, PolicyOutput
 from fastadapt_ros.architecture import AgentArchitecture
 from fastadapt_ros.belief_encoder import Belief, BeliefEncoder
+from fastadapt_ros.reward_decoder import RewardDecoder
 from fastadapt_ros.running_normaliser import RunningNormaliser
 from fastadapt_ros.spaces import SpaceSpec
 
@@ -32,6 +33,8 @@ class Agent(nn.Module):
         # Normalises what the policy conditions on: the belief features (or the oracle's task).
         self.belief_normaliser = RunningNormaliser(condition_size)
         self.policy = ActorCritic(arch.policy, obs_size, condition_size, action_size, action_space.is_discrete)
+        self.reward_decoder = None if arch.reward_decoder is None else RewardDecoder(
+            arch.reward_decoder, arch.encoder.latent_dim, obs_size, action_size)
         if not action_space.is_discrete:
             self._bounds = (torch.tensor(action_space.low, dtype=torch.float32),
                             torch.tensor(action_space.high, dtype=torch.float32))

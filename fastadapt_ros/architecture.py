@@ -38,9 +38,24 @@ class PolicyArchitecture:
 
 
 @dataclass(frozen=True)
+class RewardDecoderArchitecture:
+    """variBAD's reward decoder p(r | m, s, a, s'), trained with the encoder (the VAE)."""
+
+    layers: tuple[int, ...] = (64, 32)
+    #: "gaussian" (squared error) or "bernoulli" (the probability that the reward is the goal's).
+    likelihood: str = "gaussian"
+    input_prev_state: bool = True
+    input_action: bool = True
+    state_embedding_size: int = 32
+    action_embedding_size: int = 16
+
+
+@dataclass(frozen=True)
 class AgentArchitecture:
     encoder: EncoderArchitecture = field(default_factory=EncoderArchitecture)
     policy: PolicyArchitecture = field(default_factory=PolicyArchitecture)
+    #: None for agents without a learned belief model (the oracle).
+    reward_decoder: RewardDecoderArchitecture | None = field(default_factory=RewardDecoderArchitecture)
     #: 0: the policy conditions on the belief. n > 0: on the true task (n numbers) instead, the
     #: multi-task oracle baseline; it needs the task, so it is for evaluation, not deployment.
     oracle_task_dim: int = 0
@@ -58,8 +73,9 @@ class AgentArchitecture:
         def tuples(d):
             return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
+        decoder = data.get("reward_decoder")
         return cls(EncoderArchitecture(**tuples(data["encoder"])), PolicyArchitecture(**tuples(data["policy"])),
-                   data.get("oracle_task_dim", 0))
+                   RewardDecoderArchitecture(**tuples(decoder)) if decoder else None, data.get("oracle_task_dim", 0))
 
 
 _MUJOCO = AgentArchitecture()
@@ -69,9 +85,12 @@ DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
                             reward_embedding_size=8, gru_hidden_size=64),
         PolicyArchitecture(state_embedding_dim=16, belief_embedding_dim=16, layers=(32,),
                            squash_action_mean=False),
+        RewardDecoderArchitecture(layers=(32, 32), likelihood="bernoulli", input_prev_state=False,
+                                  input_action=False, state_embedding_size=8, action_embedding_size=0),
     ),
     "SparsePointRobot": replace(
-        _MUJOCO, policy=replace(_MUJOCO.policy, layers=(128, 128, 128), squash_action_mean=False)
+        _MUJOCO, policy=replace(_MUJOCO.policy, layers=(128, 128, 128), squash_action_mean=False),
+        reward_decoder=RewardDecoderArchitecture(input_prev_state=False, input_action=False),
     ),
 }
 

@@ -13,7 +13,7 @@ from fastadapt_ros.checkpoint import load_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
 from training.meta_train import train
 from training.ppo import compute_gae, ppo_loss
-from training.vae import RewardDecoder, elbo_loss, gaussian_kl
+from training.vae import elbo_loss, gaussian_kl
 
 
 def test_kl_of_identical_gaussians_is_zero_and_matches_torch():
@@ -33,9 +33,7 @@ def tiny_vae(env_id="HalfCheetahDir", **vae):
     env = make_env(env_id)
     torch.manual_seed(0)
     agent = Agent(config.architecture, env.observation_spec, env.action_spec)
-    enc = config.architecture.encoder
-    decoder = RewardDecoder(config.vae, enc.latent_dim, env.observation_spec.size, env.action_spec.network_size,
-                            enc.state_embedding_size, enc.action_embedding_size or 16)
+    decoder = agent.reward_decoder
     steps, batch = 7, 3
     data = {"prev_obs": torch.randn(steps, batch, 20), "actions": torch.rand(steps, batch, 6) * 2 - 1,
             "rewards": torch.randn(steps, batch), "next_obs": torch.randn(steps, batch, 20)}

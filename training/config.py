@@ -57,11 +57,6 @@ class VAEConfig:
     subsample_decodes: int = 50
     avg_elbo_terms: bool = False
     avg_reconstruction_terms: bool = False
-    reward_decoder_layers: tuple[int, ...] = (64, 32)
-    #: "gaussian" (squared error) or "bernoulli" (is the reward the goal reward?).
-    reward_likelihood: str = "gaussian"
-    decoder_input_prev_state: bool = True
-    decoder_input_action: bool = True
     rew_loss_coef: float = 1.0
     encoder_max_grad_norm: float = 1.0
     decoder_max_grad_norm: float = 1.0
@@ -122,7 +117,7 @@ def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
     if algorithm == "oracle":
         from sim_bridge.registry import make_env
 
-        architecture = replace(architecture, oracle_task_dim=len(make_env(env_id).task_names))
+        architecture = replace(architecture, oracle_task_dim=len(make_env(env_id).task_names), reward_decoder=None)
     base = TrainConfig(env_id=env_id, algorithm=algorithm, architecture=architecture)
     if env_id == "Gridworld":
         return replace(
@@ -130,16 +125,14 @@ def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
             ppo=PPOConfig(num_steps=60, epochs=2, num_minibatch=4, clip=0.05, entropy_coef=0.01, gamma=0.95,
                           gae_lambda=0.95, use_proper_time_limits=False),
             vae=VAEConfig(buffer_size=100_000, batch_num_trajs=25, num_updates=3, kl_weight=0.01,
-                          subsample_elbos=0, subsample_decodes=0, reward_decoder_layers=(32, 32),
-                          reward_likelihood="bernoulli", decoder_input_prev_state=False,
-                          decoder_input_action=False, encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0),
+                          subsample_elbos=0, subsample_decodes=0, encoder_max_grad_norm=0.0,
+                          decoder_max_grad_norm=0.0),
         )
     if env_id == "SparsePointRobot":
         return replace(
             base, episodes_per_task=3,
             ppo=PPOConfig(num_steps=200, epochs=2, num_minibatch=8, entropy_coef=0.001, gamma=0.99),
             vae=VAEConfig(batch_num_trajs=15, num_updates=3, kl_weight=1.0, subsample_elbos=0, subsample_decodes=0,
-                          decoder_input_prev_state=False, decoder_input_action=False,
                           encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0),
         )
     return base  # MuJoCo locomotion: the CheetahDir column

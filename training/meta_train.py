@@ -28,7 +28,7 @@ from training import ppo, vae
 from training.evaluate import default_eval_episodes, episode_returns
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
-from training.vae import RewardDecoder, TrajectoryBuffer, elbo_loss
+from training.vae import TrajectoryBuffer, elbo_loss
 from training.vec_env import VecBAMDP
 
 
@@ -43,11 +43,9 @@ class Trainer:
         self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
-        enc = config.architecture.encoder
-        self.decoder = RewardDecoder(config.vae, enc.latent_dim, obs_spec.size, action_spec.network_size,
-                                     enc.state_embedding_size, enc.action_embedding_size or 16)
-        self.vae_optimiser = torch.optim.Adam([*self.agent.encoder.parameters(), *self.decoder.parameters()],
-                                              lr=config.vae.lr)
+        self.decoder = self.agent.reward_decoder
+        self.vae_optimiser = None if self.decoder is None else torch.optim.Adam(
+            [*self.agent.encoder.parameters(), *self.decoder.parameters()], lr=config.vae.lr)
         self.ppo = PPO(self.agent.policy, config.ppo)
         self.return_scaler = ReturnScaler(len(self.envs), config.ppo.gamma)
         self.buffer = TrajectoryBuffer(config.vae.buffer_size, self.envs.bamdp_steps, obs_spec.size,
@@ -126,7 +124,7 @@ class Trainer:
 
     def update_vae(self) -> dict[str, float]:
         c = self.config.vae
-        if self.agent.is_oracle or self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
+        if self.decoder is None or self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
             return {}  # the oracle has no belief to learn
         stats: dict[str, float] = {}
         for _ in range(c.num_updates):

@@ -9,10 +9,9 @@ decoded transitions for long horizons.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
-from torch import nn
 
 from fastadapt_ros.agent import Agent
+from fastadapt_ros.reward_decoder import RewardDecoder
 from training.config import VAEConfig
 
 
@@ -25,43 +24,6 @@ def gaussian_kl(mean_q, logvar_q, mean_p, logvar_p) -> torch.Tensor:
     return 0.5 * torch.sum(
         logvar_p - logvar_q + (torch.exp(logvar_q) + (mean_q - mean_p) ** 2) / torch.exp(logvar_p) - 1.0, dim=-1
     )
-
-
-class RewardDecoder(nn.Module):
-    """p(r | m, s, a, s'): reward from a latent task sample and the transition."""
-
-    def __init__(self, config: VAEConfig, latent_dim: int, obs_size: int, action_size: int,
-                 state_embedding_size: int, action_embedding_size: int):
-        super().__init__()
-        self.config = config
-        self.state_embedding = nn.Linear(obs_size, state_embedding_size)
-        self.action_embedding = nn.Linear(action_size, action_embedding_size) if config.decoder_input_action else None
-        width = latent_dim + state_embedding_size * (2 if config.decoder_input_prev_state else 1)
-        width += action_embedding_size if config.decoder_input_action else 0
-        layers: list[nn.Module] = []
-        for hidden in config.reward_decoder_layers:
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
-            width = hidden
-        self.trunk = nn.Sequential(*layers)
-        self.head = nn.Linear(width, 1)
-
-    def forward(self, latent, prev_obs, action, next_obs) -> torch.Tensor:
-        """Predicted reward (or goal logit, for a Bernoulli likelihood); inputs broadcast."""
-        parts = [latent, F.relu(self.state_embedding(next_obs))]
-        if self.config.decoder_input_prev_state:
-            parts.append(F.relu(self.state_embedding(prev_obs)))
-        if self.action_embedding is not None:
-            parts.append(F.relu(self.action_embedding(action)))
-        shape = torch.broadcast_shapes(*(p.shape[:-1] for p in parts))
-        x = torch.cat([p.expand(*shape, p.shape[-1]) for p in parts], dim=-1)
-        return self.head(self.trunk(x)).squeeze(-1)
-
-    def reconstruction_loss(self, prediction: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
-        """Negative log-likelihood (up to a constant) of each reward; ``reward`` broadcasts."""
-        reward = reward.expand_as(prediction)
-        if self.config.reward_likelihood == "bernoulli":
-            return F.binary_cross_entropy_with_logits(prediction, (reward > 0).to(prediction.dtype), reduction="none")
-        return (prediction - reward) ** 2
 
 
 def _subsample(n: int, k: int, generator: torch.Generator | None) -> torch.Tensor:

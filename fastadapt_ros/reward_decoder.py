@@ -1,0 +1,56 @@
+"""variBAD's reward decoder: predicts a transition's reward from a latent task sample.
+
+Trained with the encoder as the VAE (see ``training.vae``); it travels in the checkpoint so that
+a deployed agent can say what its belief predicts (per-cell goal probabilities in Gridworld,
+the surprise of an observed reward).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fastadapt_ros.architecture import RewardDecoderArchitecture
+
+
+class RewardDecoder(nn.Module):
+    """p(r | m, s, a, s'): reward from a latent task sample and the transition."""
+
+    def __init__(self, arch: RewardDecoderArchitecture, latent_dim: int, obs_size: int, action_size: int):
+        super().__init__()
+        self.arch = arch
+        self.state_embedding = nn.Linear(obs_size, arch.state_embedding_size)
+        self.action_embedding = nn.Linear(action_size, arch.action_embedding_size) if arch.input_action else None
+        width = latent_dim + arch.state_embedding_size * (2 if arch.input_prev_state else 1)
+        width += arch.action_embedding_size if arch.input_action else 0
+        layers: list[nn.Module] = []
+        for hidden in arch.layers:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.trunk = nn.Sequential(*layers)
+        self.head = nn.Linear(width, 1)
+
+    def forward(self, latent, prev_obs, action, next_obs) -> torch.Tensor:
+        """Predicted reward (or its logit of being the goal reward, for a Bernoulli likelihood).
+
+        Inputs broadcast against each other, so one latent can decode many transitions.
+        """
+        parts = [latent, F.relu(self.state_embedding(next_obs))]
+        if self.arch.input_prev_state:
+            parts.append(F.relu(self.state_embedding(prev_obs)))
+        if self.action_embedding is not None:
+            parts.append(F.relu(self.action_embedding(action)))
+        shape = torch.broadcast_shapes(*(p.shape[:-1] for p in parts))
+        x = torch.cat([p.expand(*shape, p.shape[-1]) for p in parts], dim=-1)
+        return self.head(self.trunk(x)).squeeze(-1)
+
+    def expected_reward_signal(self, prediction: torch.Tensor) -> torch.Tensor:
+        """The prediction as a reward (Gaussian) or as a probability of the goal reward (Bernoulli)."""
+        return torch.sigmoid(prediction) if self.arch.likelihood == "bernoulli" else prediction
+
+    def reconstruction_loss(self, prediction: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+        """Negative log-likelihood (up to a constant) of each reward; ``reward`` broadcasts."""
+        reward = reward.expand_as(prediction)
+        if self.arch.likelihood == "bernoulli":
+            return F.binary_cross_entropy_with_logits(prediction, (reward > 0).to(prediction.dtype), reduction="none")
+        return (prediction - reward) ** 2
