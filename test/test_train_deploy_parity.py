@@ -20,7 +20,7 @@ def test_recorded_trajectory_gives_the_same_beliefs_in_the_node_and_the_trainer(
     config = apply_overrides(default_config("HalfCheetahDir"), [
         "ppo.num_processes=2", "ppo.num_steps=400", "num_frames=1600", "ppo.epochs=1", "vae.precollect_len=0",
         "vae.batch_num_trajs=2", "vae.buffer_size=4", "log_interval=1", "eval_interval=1000"])
-    train(config, tmp_path, log=lambda line: None)
+    train(config, tmp_path, log=lambda line: None, plots=False)
     checkpoint = tmp_path / "agent.safetensors"
 
     env = make_env("HalfCheetahDir")

@@ -143,5 +143,10 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert info.algorithm == algorithm and info.frames == trainer.frames
     assert agent.is_oracle == (algorithm == "oracle")
     assert TrainConfig.from_dict(info.training_config) == config
+    plots = {"learning_curve.png", "episode_returns.png"} | (set() if algorithm == "oracle" else {"belief_rollout.png"})
+    if env_id == "Gridworld":
+        plots.add("gridworld_belief.png")
+    assert plots <= {p.name for p in tmp_path.iterdir()}
+    assert any((tmp_path / "tensorboard").iterdir())
     # The checkpoint holds the trained weights.
     assert torch.equal(agent.encoder.gru.weight_hh_l0, trainer.agent.encoder.gru.weight_hh_l0)

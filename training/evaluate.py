@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -21,17 +22,31 @@ from training.vec_env import VecBAMDP
 HELD_OUT_SEED_OFFSET = 1_000_003
 
 
+@dataclass
+class TestRollout:
+    """One BAMDP per held-out task: returns [N, episodes] and, per message, what the agent saw."""
+
+    returns: np.ndarray
+    tasks: np.ndarray
+    #: [messages, N, ...]: observations, belief means and log-variances after each message.
+    obs: np.ndarray
+    means: np.ndarray
+    logvars: np.ndarray
+
+
 @torch.no_grad()
-def episode_returns(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
-                    deterministic: bool) -> np.ndarray:
-    """Returns [num_tasks, episodes]: the agent rolled out through ``Agent.step``, one BAMDP per task."""
+def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
+                 deterministic: bool) -> TestRollout:
+    """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks."""
     envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET)
     n = len(envs)
     yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     obs, new_task = envs.start_tasks()
-    task = envs.tasks() if agent.is_oracle else None  # one task per env throughout
+    tasks = envs.tasks()
+    task = tasks if agent.is_oracle else None  # one task per env throughout
     belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task,
                              deterministic, task)
+    trace = [(obs, belief)]
     returns = np.zeros((n, episodes))
     for episode in range(episodes):
         for _ in range(envs.horizon):
@@ -39,10 +54,20 @@ def episode_returns(agent: Agent, env_id: str, num_tasks: int, episodes: int, se
             obs, reward, _ = envs.step(applied)
             returns[:, episode] += reward.numpy()
             belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic, task)
+            trace.append((obs, belief))
         if episode + 1 < episodes:
             obs, new_task = envs.next_episodes()
             belief, out = agent.step(belief, obs, applied, torch.zeros(n), no, new_task, deterministic, task)
-    return returns
+            trace.append((obs, belief))
+    stack = lambda get: np.stack([get(o, b).numpy() for o, b in trace])  # noqa: E731
+    return TestRollout(returns, tasks.numpy(), stack(lambda o, b: o), stack(lambda o, b: b.mean),
+                       stack(lambda o, b: b.logvar))
+
+
+def episode_returns(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
+                    deterministic: bool) -> np.ndarray:
+    """[num_tasks, episodes] returns on held-out tasks (see ``test_rollout``)."""
+    return test_rollout(agent, env_id, num_tasks, episodes, seed, deterministic).returns
 
 
 def default_eval_episodes(trained_episodes: int) -> int:

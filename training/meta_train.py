@@ -11,7 +11,6 @@ beliefs. The run directory gets ``config.json``, ``progress.csv`` and checkpoint
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import time
 from collections import defaultdict
@@ -26,8 +25,10 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
 from training import ppo, vae
 from training.evaluate import default_eval_episodes, episode_returns
+from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
+from training.run_logger import RunLogger
 from training.vae import TrajectoryBuffer, elbo_loss
 from training.vec_env import VecBAMDP
 
@@ -173,7 +174,7 @@ class Trainer:
         return save_checkpoint(path, self.agent, info)
 
 
-def train(config: TrainConfig, run_dir: Path, log=print) -> Trainer:
+def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True) -> Trainer:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config.to_json())
     trainer = Trainer(config, run_dir)
@@ -183,29 +184,28 @@ def train(config: TrainConfig, run_dir: Path, log=print) -> Trainer:
     columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
                + list(vae.STATS) + list(ppo.STATS))
+    logger = RunLogger(run_dir, columns, iterations * frames_per_iteration, echo=log)
     start = time.monotonic()
-    with open(run_dir / "progress.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns, restval="")
-        writer.writeheader()
+    try:
         while trainer.iteration < iterations:
             stats = trainer.iterate()
             last = trainer.iteration == iterations
             if trainer.iteration % config.log_interval == 0 or last:
                 elapsed = time.monotonic() - start
-                fps = trainer.frames / elapsed
-                row = {"iteration": trainer.iteration, "frames": trainer.frames, "fps": round(fps, 1),
-                       "wall_s": round(elapsed, 1), **trainer.pop_episode_returns(), **stats}
+                row = {"iteration": trainer.iteration, "frames": trainer.frames,
+                       "fps": round(trainer.frames / elapsed, 1), "wall_s": round(elapsed, 1),
+                       **trainer.pop_episode_returns(), **stats}
                 if trainer.iteration % config.eval_interval == 0 or last:
                     returns = episode_returns(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
                                               config.seed, deterministic=True)
                     row.update({f"eval/episode_{i + 1}": float(v) for i, v in enumerate(returns.mean(0))})
-                writer.writerow(row)
-                f.flush()
-                eta = (config.num_frames - trainer.frames) / max(fps, 1e-9)
-                log(f"{trainer.frames:>10d}/{config.num_frames} frames  {fps:7.0f} frames/s  "
-                    f"ETA {eta / 60:6.1f} min  BAMDP return {row.get('return/bamdp', float('nan')):8.2f}")
+                logger.log(row)
             if trainer.iteration % config.save_interval == 0 or last:
                 trainer.save(run_dir / "agent.safetensors")
+    finally:
+        logger.close()
+    if plots:
+        write_run_plots(run_dir, tasks=config.eval_tasks, seed=config.seed)
     return trainer
 
 

@@ -1,0 +1,132 @@
+"""Plots a run writes: learning curve, test return per episode, and the belief over a rollout.
+
+    python -m training.plots RUN_DIR      # (re)draw the plots of a run from its files
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from fastadapt_ros.agent import Agent  # noqa: E402
+from training.evaluate import TestRollout, confidence_interval  # noqa: E402
+
+
+def _column(rows, key):
+    pairs = [(float(r["frames"]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
+    return np.array(pairs).T if pairs else None
+
+
+def plot_learning_curve(run_dir: Path, reference: float | None = None) -> Path:
+    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    episode_keys = sorted(k for k in rows[0] if k.startswith("eval/episode_"))
+    training = _column(rows, "return/bamdp")
+    if training is not None:
+        ax.plot(*training, label="training BAMDP return (sampled actions)", color="grey", alpha=0.6)
+    trained = sum(1 for k in rows[0] if k.startswith("return/episode_"))
+    evals = [_column(rows, k) for k in episode_keys[:trained]]
+    if all(e is not None for e in evals) and evals:
+        ax.plot(evals[0][0], sum(e[1] for e in evals), label=f"test return, episodes 1-{trained}", color="C0")
+        ax.plot(*evals[0], label="test return, episode 1", color="C1")
+    if reference is not None:
+        ax.axhline(reference, color="k", linestyle="--", label="Bayes-optimal")
+    ax.set_xlabel("frames")
+    ax.set_ylabel("return")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, run_dir / "learning_curve.png")
+
+
+def plot_episode_returns(rollout: TestRollout, path: Path, trained_episodes: int) -> Path:
+    stats = np.array([confidence_interval(rollout.returns[:, k]) for k in range(rollout.returns.shape[1])])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    k = np.arange(1, len(stats) + 1)
+    ax.errorbar(k, stats[:, 0], yerr=[stats[:, 0] - stats[:, 1], stats[:, 2] - stats[:, 0]], marker="o", capsize=3)
+    ax.axvline(trained_episodes + 0.5, color="grey", linestyle=":", label="trained for")
+    ax.set_xlabel("episode k of the task")
+    ax.set_ylabel("return (95% CI)")
+    ax.set_xticks(k)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_belief_rollout(rollout: TestRollout, path: Path, task_names) -> Path:
+    """Latent mean and log-variance over the first held-out task's rollout."""
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    top.plot(rollout.means[:, 0])
+    bottom.plot(rollout.logvars[:, 0])
+    task = ", ".join(f"{n}={v:.2f}" for n, v in zip(task_names, rollout.tasks[0]))
+    top.set_title(f"belief over one test rollout ({task})")
+    top.set_ylabel("latent mean")
+    bottom.set_ylabel("latent log-variance")
+    bottom.set_xlabel("message (episode starts included)")
+    return _save(fig, path)
+
+
+@torch.no_grad()
+def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizon: int, panels: int = 8) -> Path:
+    """The decoder's probability of the goal reward in each cell, at moments of a test rollout."""
+    cells = torch.tensor([[x, y] for y in range(5) for x in range(5)], dtype=torch.float32)
+    steps = np.linspace(0, len(rollout.means) - 1, panels).round().astype(int)
+    fig, axes = plt.subplots(1, panels, figsize=(2 * panels, 2.4))
+    for ax, t in zip(axes, steps):
+        latent = torch.as_tensor(rollout.means[t, 0], dtype=torch.float32)
+        logits = agent.reward_decoder(latent[None], cells, None, cells)
+        grid = agent.reward_decoder.expected_reward_signal(logits).numpy().reshape(5, 5)
+        ax.imshow(grid, origin="lower", cmap="Reds", vmin=0, vmax=1)
+        path_so_far = rollout.obs[: t + 1, 0]
+        ax.plot(path_so_far[:, 0], path_so_far[:, 1], color="k", linewidth=1)
+        ax.plot(*rollout.tasks[0], marker="*", color="gold", markersize=12)
+        ax.set_title(f"message {t}")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle("decoder's p(goal) per cell; path so far; goal (star)")
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: float | None = None) -> list[Path]:
+    """Evaluate the run's checkpoint on held-out tasks and draw all plots into the run directory."""
+    from fastadapt_ros.checkpoint import load_checkpoint
+    from sim_bridge.registry import make_env
+    from training.evaluate import default_eval_episodes, test_rollout
+
+    agent, info = load_checkpoint(run_dir / "agent.safetensors")
+    trained = int(info.extra.get("episodes_per_task", 1))
+    rollout = test_rollout(agent, info.env_id, tasks, default_eval_episodes(trained), seed, deterministic=True)
+    env = make_env(info.env_id)
+    paths = [plot_learning_curve(run_dir, reference),
+             plot_episode_returns(rollout, run_dir / "episode_returns.png", trained)]
+    if not agent.is_oracle:
+        paths.append(plot_belief_rollout(rollout, run_dir / "belief_rollout.png", env.task_names))
+        if info.env_id == "Gridworld" and agent.reward_decoder is not None:
+            paths.append(plot_gridworld_belief(agent, rollout, run_dir / "gridworld_belief.png", env.horizon))
+    return paths
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--reference", type=float, help="draw this return as a reference line")
+    args = parser.parse_args(argv)
+    for path in write_run_plots(args.run_dir, reference=args.reference):
+        print(path)
+
+
+if __name__ == "__main__":
+    main()

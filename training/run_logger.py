@@ -1,0 +1,48 @@
+"""A run's log: rows to progress.csv and TensorBoard, and a progress line on the terminal."""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+from torch.utils.tensorboard import SummaryWriter
+
+
+class RunLogger:
+    def __init__(self, run_dir: Path, columns: list[str], total_frames: int, append: bool = False, echo=print):
+        path = Path(run_dir) / "progress.csv"
+        append = append and path.exists()
+        self._file = open(path, "a" if append else "w", newline="")
+        self._csv = csv.DictWriter(self._file, fieldnames=columns, restval="", extrasaction="ignore")
+        if not append:
+            self._csv.writeheader()
+        self._tensorboard = SummaryWriter(str(Path(run_dir) / "tensorboard"))
+        self.total_frames = total_frames
+        self.echo = echo
+
+    def log(self, row: dict) -> None:
+        self._csv.writerow(row)
+        self._file.flush()  # a killed run keeps every row written so far
+        frames = int(row["frames"])
+        for key, value in row.items():
+            if key not in ("iteration", "frames") and isinstance(value, (int, float)) and math.isfinite(value):
+                self._tensorboard.add_scalar(key, value, frames)
+        self._tensorboard.flush()
+        self.echo(self.progress_line(row))
+
+    def progress_line(self, row: dict) -> str:
+        frames, fps = int(row["frames"]), float(row["fps"])
+        done = min(frames / self.total_frames, 1.0)
+        bar = "#" * round(24 * done) + "-" * (24 - round(24 * done))
+        eta_min = (self.total_frames - frames) / max(fps, 1e-9) / 60
+        line = (f"[{bar}] {100 * done:5.1f}%  {frames:,}/{self.total_frames:,} frames  "
+                f"{fps:,.0f} frames/s  ETA {eta_min:.1f} min")
+        if "return/bamdp" in row:
+            line += f"  return {row['return/bamdp']:.2f}"
+        if "eval/episode_1" in row:
+            line += f"  eval ep1 {row['eval/episode_1']:.2f}"
+        return line
+
+    def close(self) -> None:
+        self._file.close()
+        self._tensorboard.close()
