@@ -73,13 +73,18 @@ class CheckpointInfo:
 
 def save_checkpoint(path, agent: Agent, info: CheckpointInfo) -> Path:
     """Write atomically: a crash mid-write leaves the previous file at ``path`` intact."""
+    tensors = {k: v.detach().contiguous().cpu() for k, v in agent.state_dict().items()}
+    return write_safetensors_atomically(path, tensors, {METADATA_KEY: json.dumps(info.to_dict())})
+
+
+def write_safetensors_atomically(path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> Path:
+    """Write a safetensors file so that ``path`` holds either the old or the whole new file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in agent.state_dict().items()}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        save_file(tensors, tmp, metadata={METADATA_KEY: json.dumps(info.to_dict())})
+        save_file(tensors, tmp, metadata=metadata)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared

@@ -58,6 +58,21 @@ class MultiEpisodeEnv:
         self._episode = 0
         self._t = 0
 
+    def rng_state(self) -> dict:
+        """The random state of task sampling and resets, to continue a run exactly."""
+        return {"task_rng": self._task_rng.bit_generator.state,
+                "reset_rng": None if self._reset_seed is not None else self.env.np_random.bit_generator.state,
+                "reset_seed": self._reset_seed, "task_index": self._task_index}
+
+    def set_rng_state(self, state: dict) -> None:
+        self._task_rng.bit_generator.state = state["task_rng"]
+        self._reset_seed = state["reset_seed"]
+        if state["reset_rng"] is not None:
+            rng = np.random.default_rng()
+            rng.bit_generator.state = state["reset_rng"]
+            self.env.np_random = rng
+        self._task_index = state["task_index"]
+
     @property
     def task(self) -> np.ndarray:
         return self.env.get_task()

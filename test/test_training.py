@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
 from training.meta_train import train
 from training.ppo import compute_gae, ppo_loss
@@ -150,3 +150,34 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert any((tmp_path / "tensorboard").iterdir())
     # The checkpoint holds the trained weights.
     assert torch.equal(agent.encoder.gru.weight_hh_l0, trainer.agent.encoder.gru.weight_hh_l0)
+
+
+@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir"])
+def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_id):
+    steps = 60 if env_id == "Gridworld" else 400
+    small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_interval=1",
+             "eval_interval=1000", "vae.precollect_len=0", "ppo.epochs=2", "vae.batch_num_trajs=2",
+             "vae.buffer_size=3", "num_threads=1"]
+    config = lambda iterations: apply_overrides(default_config(env_id), small + [f"num_frames={iterations * 2 * steps}"])  # noqa: E731
+    quiet = dict(log=lambda line: None, plots=False)
+    whole = train(config(3), tmp_path / "whole", **quiet)
+    train(config(2), tmp_path / "killed", **quiet)  # as if killed after its second save
+    resumed = train(config(3), tmp_path / "killed", resume=True, **quiet)
+    assert resumed.frames == whole.frames == 3 * 2 * steps and resumed.iteration == 3
+    for (name, a), b in zip(whole.agent.state_dict().items(), resumed.agent.state_dict().values()):
+        assert torch.equal(a, b), f"{name} differs after the resumed update"
+    rows = list(csv.DictReader(open(tmp_path / "killed" / "progress.csv")))
+    assert [int(r["frames"]) for r in rows] == [2 * steps, 4 * steps, 6 * steps]
+    whole_rows = list(csv.DictReader(open(tmp_path / "whole" / "progress.csv")))
+    assert rows[-1]["ppo/value_loss"] == whole_rows[-1]["ppo/value_loss"]
+    assert rows[-1]["return/bamdp"] == whole_rows[-1]["return/bamdp"]
+
+
+def test_resume_refuses_a_damaged_training_state(tmp_path):
+    config = apply_overrides(default_config("Gridworld"), ["ppo.num_processes=2", "num_frames=120", "log_interval=1",
+                                                           "eval_interval=1000"])
+    train(config, tmp_path, log=lambda line: None, plots=False)
+    state = tmp_path / "training_state.safetensors"
+    state.write_bytes(state.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="not a readable training state"):
+        train(config, tmp_path, log=lambda line: None, plots=False, resume=True)

@@ -11,6 +11,7 @@ beliefs. The run directory gets ``config.json``, ``progress.csv`` and checkpoint
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from collections import defaultdict
@@ -29,8 +30,11 @@ from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
 from training.run_logger import RunLogger
+from training.training_state import load_training_state, save_training_state
 from training.vae import TrajectoryBuffer, elbo_loss
 from training.vec_env import VecBAMDP
+
+TRAINING_STATE = "training_state.safetensors"
 
 
 class Trainer:
@@ -54,11 +58,15 @@ class Trainer:
         self.frames = 0
         self.iteration = 0
         self._episode_returns: dict[int, list[float]] = defaultdict(list)
-        self._reset_rollout_state()
+        # New tasks start lazily, at the first step after a BAMDP ended, so that a run saved
+        # between iterations holds no half-finished BAMDP when the rollout length is a multiple
+        # of the BAMDP's (it is, with the thesis settings) and resumes exactly.
+        self._needs_tasks = True
 
     # -- rollout -------------------------------------------------------------------------------
 
-    def _reset_rollout_state(self) -> None:
+    def _start_tasks(self) -> None:
+        self._needs_tasks = False
         obs, new_task = self.envs.start_tasks()
         n = len(self.envs)
         self.obs = obs
@@ -78,6 +86,8 @@ class Trainer:
         steps, n = self.config.ppo.num_steps, len(self.envs)
         record = defaultdict(list)
         for _ in range(steps):
+            if self._needs_tasks:
+                self._start_tasks()
             action = self.out.action
             record["obs"].append(self.obs)
             record["beliefs"].append(self.agent.policy_condition(self.belief, self.task))
@@ -101,20 +111,22 @@ class Trainer:
                 if bamdp_over:
                     self._finish_trajectories()
                 self._episode = 0 if bamdp_over else self._episode + 1
-                next_obs, new_task = self.envs.next_episodes()
-                self.task = self._oracle_task()
-                # An episode start: no transition, the belief is kept (or reset at a new task).
-                self.belief, self.out = self.agent.step(self.belief, next_obs, applied, torch.zeros(n),
-                                                        torch.zeros(n, dtype=torch.bool), new_task,
-                                                        deterministic=False, task=self.task)
+                self._needs_tasks = bamdp_over
+                if not bamdp_over:
+                    # An episode start within the task: no transition, the belief is kept.
+                    next_obs, new_task = self.envs.next_episodes()
+                    self.belief, self.out = self.agent.step(self.belief, next_obs, applied, torch.zeros(n),
+                                                            torch.zeros(n, dtype=torch.bool), new_task,
+                                                            deterministic=False, task=self.task)
             record["rewards"].append(self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards
                                      else reward)
             record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
             self.obs = next_obs
         self.frames += steps * n
         stacked = {k: torch.stack(v) for k, v in record.items()}
-        # Every BAMDP end is a time limit: no env terminates early.
-        return Rollout(**stacked, bad_masks=stacked["masks"].clone(), last_value=self.out.value)
+        # Every BAMDP end is a time limit: no env terminates early. After one nothing bootstraps.
+        last_value = torch.zeros(n) if self._needs_tasks else self.out.value
+        return Rollout(**stacked, bad_masks=stacked["masks"].clone(), last_value=last_value)
 
     def _finish_trajectories(self) -> None:
         trajectory = {k: torch.stack([step[k] for step in self._trajectory]) for k in self._trajectory[0]}
@@ -167,6 +179,39 @@ class Trainer:
         self._episode_returns.clear()
         return returns
 
+    def training_state(self) -> dict:
+        return {
+            "config": self.config.to_dict(), "frames": self.frames, "iteration": self.iteration,
+            "agent": self.agent.state_dict(), "ppo_optimiser": self.ppo.optimiser.state_dict(),
+            "vae_optimiser": self.vae_optimiser.state_dict() if self.vae_optimiser else None,
+            "return_scaler": self.return_scaler.state(), "buffer": self.buffer.state(),
+            "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state(),
+                    "numpy": np.random.get_state()},
+            "envs": [env.rng_state() for env in self.envs.envs],
+            "episode_returns": [[k, v] for k, v in self._episode_returns.items()],
+            "at_task_boundary": self._needs_tasks,
+        }
+
+    def load_training_state(self, state: dict, log=print) -> None:
+        if TrainConfig.from_dict(state["config"]).architecture != self.config.architecture:
+            raise ValueError("the run's saved architecture differs from the config's")
+        self.frames, self.iteration = state["frames"], state["iteration"]
+        self.agent.load_state_dict(state["agent"])
+        self.ppo.optimiser.load_state_dict(state["ppo_optimiser"])
+        if self.vae_optimiser is not None:
+            self.vae_optimiser.load_state_dict(state["vae_optimiser"])
+        self.return_scaler.load_state(state["return_scaler"])
+        self.buffer.load_state(state["buffer"])
+        torch.set_rng_state(state["rng"]["torch"])
+        self.generator.set_state(state["rng"]["generator"])
+        np.random.set_state(state["rng"]["numpy"])
+        for env, env_state in zip(self.envs.envs, state["envs"]):
+            env.set_rng_state(env_state)
+        self._episode_returns = defaultdict(list, {k: v for k, v in state["episode_returns"]})
+        self._needs_tasks = True
+        if not state["at_task_boundary"]:
+            log("note: the run was saved in the middle of its BAMDPs; they restart with new tasks")
+
     def save(self, path: Path) -> Path:
         info = CheckpointInfo(self.config.env_id, self.config.algorithm, self.config.architecture,
                               self.envs.observation_spec, self.envs.action_spec, self.frames,
@@ -174,18 +219,25 @@ class Trainer:
         return save_checkpoint(path, self.agent, info)
 
 
-def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True) -> Trainer:
+def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, resume: bool = False) -> Trainer:
+    """Train into ``run_dir``; with ``resume``, continue the run saved there."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(config.to_json())
     trainer = Trainer(config, run_dir)
+    previous_wall = 0.0
+    if resume:
+        state = load_training_state(run_dir / TRAINING_STATE)
+        trainer.load_training_state(state, log)
+        previous_wall = state.get("wall_s", 0.0)
+        log(f"resuming {run_dir} at iteration {trainer.iteration}, {trainer.frames:,} frames")
+    (run_dir / "config.json").write_text(config.to_json())
     frames_per_iteration = config.ppo.num_steps * config.ppo.num_processes
     iterations = math.ceil(config.num_frames / frames_per_iteration)
     k, eval_episodes = config.episodes_per_task, default_eval_episodes(config.episodes_per_task)
     columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
                + list(vae.STATS) + list(ppo.STATS))
-    logger = RunLogger(run_dir, columns, iterations * frames_per_iteration, echo=log)
-    start = time.monotonic()
+    logger = RunLogger(run_dir, columns, iterations * frames_per_iteration, append=resume, echo=log)
+    start, start_frames = time.monotonic(), trainer.frames
     try:
         while trainer.iteration < iterations:
             stats = trainer.iterate()
@@ -193,7 +245,8 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True) -> 
             if trainer.iteration % config.log_interval == 0 or last:
                 elapsed = time.monotonic() - start
                 row = {"iteration": trainer.iteration, "frames": trainer.frames,
-                       "fps": round(trainer.frames / elapsed, 1), "wall_s": round(elapsed, 1),
+                       "fps": round((trainer.frames - start_frames) / elapsed, 1),
+                       "wall_s": round(previous_wall + elapsed, 1),
                        **trainer.pop_episode_returns(), **stats}
                 if trainer.iteration % config.eval_interval == 0 or last:
                     returns = episode_returns(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
@@ -201,6 +254,9 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True) -> 
                     row.update({f"eval/episode_{i + 1}": float(v) for i, v in enumerate(returns.mean(0))})
                 logger.log(row)
             if trainer.iteration % config.save_interval == 0 or last:
+                # The training state first: the deployable checkpoint never runs ahead of it.
+                save_training_state(run_dir / TRAINING_STATE,
+                                    {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
                 trainer.save(run_dir / "agent.safetensors")
     finally:
         logger.close()
@@ -211,15 +267,25 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True) -> 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", required=True, help="task distribution, e.g. Gridworld or HalfCheetahDir")
-    parser.add_argument("--algorithm", default="varibad")
+    parser.add_argument("--env", help="task distribution, e.g. Gridworld or HalfCheetahDir")
+    parser.add_argument("--algorithm", default="varibad", help="varibad or oracle")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. ppo.lr=3e-4 (repeatable)")
     parser.add_argument("--out", type=Path, help="run directory (default runs/ENV-ALGORITHM-seedN)")
+    parser.add_argument("--resume", type=Path, metavar="RUN_DIR",
+                        help="continue the run in RUN_DIR from its last save (--set num_frames=N extends it)")
     args = parser.parse_args(argv)
-    config = apply_overrides(default_config(args.env, args.algorithm), args.overrides)
-    run_dir = args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
-    train(config, run_dir)
+    if args.resume:
+        config = TrainConfig.from_dict(json.loads((args.resume / "config.json").read_text()))
+        run_dir = args.resume
+    elif args.env:
+        config = default_config(args.env, args.algorithm)
+        run_dir = None
+    else:
+        parser.error("give --env to start a run or --resume RUN_DIR to continue one")
+    config = apply_overrides(config, args.overrides)
+    run_dir = run_dir or args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
+    train(config, run_dir, resume=bool(args.resume))
     print(f"checkpoint: {run_dir / 'agent.safetensors'}")
 
 

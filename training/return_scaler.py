@@ -20,3 +20,10 @@ class ReturnScaler:
         if episode_over:
             self.returns.zero_()
         return torch.clamp(scaled, -self.clip, self.clip)
+
+    def state(self) -> dict:
+        return {"returns": self.returns, "stats": self.stats.state_dict()}
+
+    def load_state(self, state: dict) -> None:
+        self.returns = state["returns"].clone()
+        self.stats.load_state_dict(state["stats"])

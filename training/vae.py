@@ -90,3 +90,11 @@ class TrajectoryBuffer:
     def sample(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         index = torch.randint(self.size, (n,), generator=generator)
         return {key: value[:, index] for key, value in self.data.items()}
+
+    def state(self) -> dict:
+        return {"data": {k: v[:, : self.size] for k, v in self.data.items()}, "size": self.size, "next": self._next}
+
+    def load_state(self, state: dict) -> None:
+        self.size, self._next = state["size"], state["next"]
+        for key, value in state["data"].items():
+            self.data[key][:, : self.size] = value

@@ -1,0 +1,78 @@
+"""Everything a killed run needs to continue exactly: one safetensors file, no pickles.
+
+A nested state (dicts, lists, numbers, strings, tensors, NumPy arrays) is split into a flat
+name -> tensor mapping and a JSON skeleton that refers to the tensors by name, so that
+optimiser states, RNG states and buffers load without executing anything from the file.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import safe_open
+
+from fastadapt_ros.checkpoint import CheckpointError, write_safetensors_atomically
+
+FORMAT = "fastadapt_ros.training_state"
+FORMAT_VERSION = 1
+_TENSOR, _ARRAY, _TUPLE = "__tensor__", "__ndarray__", "__tuple__"
+
+
+def _flatten(value, name: str, tensors: dict[str, torch.Tensor]):
+    if isinstance(value, torch.Tensor):
+        tensors[name] = value.detach().contiguous().cpu()
+        return {_TENSOR: name}
+    if isinstance(value, np.ndarray):
+        tensors[name] = torch.from_numpy(np.ascontiguousarray(value))
+        return {_ARRAY: name}
+    if isinstance(value, dict):
+        return {"__dict__": [[_flatten(k, f"{name}.k{i}", tensors), _flatten(v, f"{name}.{i}", tensors)]
+                             for i, (k, v) in enumerate(value.items())]}
+    if isinstance(value, tuple):
+        return {_TUPLE: [_flatten(v, f"{name}.{i}", tensors) for i, v in enumerate(value)]}
+    if isinstance(value, list):
+        return [_flatten(v, f"{name}.{i}", tensors) for i, v in enumerate(value)]
+    if isinstance(value, (np.integer, np.floating)):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"cannot store a {type(value).__name__} in a training state ({name})")
+
+
+def _restore(skeleton, tensors: dict[str, torch.Tensor]):
+    if isinstance(skeleton, list):
+        return [_restore(v, tensors) for v in skeleton]
+    if isinstance(skeleton, dict):
+        if _TENSOR in skeleton:
+            return tensors[skeleton[_TENSOR]]
+        if _ARRAY in skeleton:
+            return tensors[skeleton[_ARRAY]].numpy()
+        if _TUPLE in skeleton:
+            return tuple(_restore(v, tensors) for v in skeleton[_TUPLE])
+        return {_restore(k, tensors): _restore(v, tensors) for k, v in skeleton["__dict__"]}
+    return skeleton
+
+
+def save_training_state(path, state: dict[str, Any]) -> Path:
+    tensors: dict[str, torch.Tensor] = {}
+    skeleton = _flatten(state, "s", tensors)
+    header = {"format": FORMAT, "format_version": FORMAT_VERSION, "state": skeleton}
+    return write_safetensors_atomically(path, tensors, {"training_state": json.dumps(header)})
+
+
+def load_training_state(path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no training state to resume from")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            header = json.loads((f.metadata() or {})["training_state"])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # a damaged file: say so rather than resume from garbage
+        raise CheckpointError(f"{path}: not a readable training state: {e}") from e
+    if header.get("format") != FORMAT or header.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: not a version {FORMAT_VERSION} {FORMAT} file")
+    return _restore(header["state"], tensors)
