@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 from dataclasses import replace
 
 import pytest
@@ -11,7 +12,7 @@ from torch.distributions import Normal, kl_divergence
 
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
-from training.meta_train import train
+from training.meta_train import Trainer, train
 from training.ppo import compute_gae, ppo_loss
 from training.vae import elbo_loss, gaussian_kl
 
@@ -124,7 +125,7 @@ def test_ppo_loss_against_hand_computed_values():
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
-                                              ("HalfCheetahDir", "oracle")])
+                                              ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10"]
@@ -137,6 +138,11 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert [int(r["frames"]) for r in rows] == [2 * steps, 4 * steps, 6 * steps]
     assert all(r["return/episode_2"] and r["ppo/value_loss"] for r in rows)
     assert all((float(r["vae/loss"]) > 0) if algorithm == "varibad" else r["vae/loss"] == "" for r in rows)
+    # The policy node runs what every algorithm but the oracle trains.
+    if algorithm != "oracle":
+        from fastadapt_ros.policy_node import LoadedModel
+
+        assert LoadedModel.load(str(tmp_path / "agent.safetensors")).info.algorithm == algorithm
     assert rows[-1]["eval/episode_1"] and rows[-1]["eval/episode_3"]  # more episodes than trained
     assert json.loads((tmp_path / "config.json").read_text())["env_id"] == env_id
     agent, info = load_checkpoint(tmp_path / "agent.safetensors")
@@ -144,7 +150,7 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert agent.is_oracle == (algorithm == "oracle")
     assert TrainConfig.from_dict(info.training_config) == config
     plots = {"learning_curve.png", "episode_returns.png"} | (set() if algorithm == "oracle" else {"belief_rollout.png"})
-    if env_id == "Gridworld":
+    if env_id == "Gridworld" and algorithm == "varibad":  # the decoder's belief per cell
         plots.add("gridworld_belief.png")
     assert plots <= {p.name for p in tmp_path.iterdir()}
     assert any((tmp_path / "tensorboard").iterdir())
@@ -158,7 +164,9 @@ def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_
     small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_interval=1",
              "eval_interval=1000", "vae.precollect_len=0", "ppo.epochs=2", "vae.batch_num_trajs=2",
              "vae.buffer_size=3", "num_threads=1"]
-    config = lambda iterations: apply_overrides(default_config(env_id), small + [f"num_frames={iterations * 2 * steps}"])  # noqa: E731
+    def config(iterations):
+        return apply_overrides(default_config(env_id), small + [f"num_frames={iterations * 2 * steps}"])
+
     quiet = dict(log=lambda line: None, plots=False)
     whole = train(config(3), tmp_path / "whole", **quiet)
     train(config(2), tmp_path / "killed", **quiet)  # as if killed after its second save
@@ -181,3 +189,16 @@ def test_resume_refuses_a_damaged_training_state(tmp_path):
     state.write_bytes(state.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match="not a readable training state"):
         train(config, tmp_path, log=lambda line: None, plots=False, resume=True)
+
+
+def test_rl2_recomputes_the_beliefs_it_acted_on_and_trains_the_encoder_by_rl():
+    config = apply_overrides(default_config("Gridworld", "rl2"), ["ppo.num_processes=4", "ppo.num_steps=120"])
+    trainer = Trainer(config, Path("unused"))
+    rollout = trainer.collect()
+    with torch.no_grad():
+        recomputed = trainer.recompute_beliefs(rollout, torch.arange(4))
+    torch.testing.assert_close(recomputed, rollout.beliefs)  # two whole BAMDPs, prior at each start
+    before = trainer.agent.encoder.gru.weight_hh_l0.clone()
+    trainer.update_policy(rollout)
+    assert not torch.equal(before, trainer.agent.encoder.gru.weight_hh_l0)
+    assert trainer.update_vae() == {}  # no decoder, no KL

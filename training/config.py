@@ -14,9 +14,10 @@ from typing import Any
 
 from fastadapt_ros.architecture import AgentArchitecture, default_architecture
 
-#: varibad: the thesis's method. oracle: the multi-task upper bound, a policy that sees the true
-#: task (same PPO settings, no VAE).
-ALGORITHMS = ("varibad", "oracle")
+#: varibad: the thesis's method. rl2: RL² (the same recurrent encoder trained end to end by the
+#: RL loss, no decoder or KL). oracle: the multi-task upper bound, a policy that sees the true task.
+#: All three share the PPO settings.
+ALGORITHMS = ("varibad", "rl2", "oracle")
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,9 @@ class TrainConfig:
     eval_interval: int = 50
     eval_tasks: int = 32
     save_interval: int = 100
+    #: Let the RL loss train the encoder too (recomputing beliefs through time): RL², or an
+    #: ablation of variBAD (thesis B.2). The rollout length must then be a multiple of the BAMDP's.
+    rl_loss_through_encoder: bool = False
     #: Torch threads for training (the machine has 2 cores).
     num_threads: int = 2
 
@@ -118,7 +122,21 @@ def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
         from sim_bridge.registry import make_env
 
         architecture = replace(architecture, oracle_task_dim=len(make_env(env_id).task_names), reward_decoder=None)
-    base = TrainConfig(env_id=env_id, algorithm=algorithm, architecture=architecture)
+    if algorithm == "rl2":
+        # The policy reads the GRU through a wide head, not a 5-d bottleneck (thesis: RL² with a
+        # 128-dimensional hidden state).
+        architecture = replace(architecture, encoder=replace(architecture.encoder, latent_dim=128),
+                               reward_decoder=None)
+    base = TrainConfig(env_id=env_id, algorithm=algorithm, architecture=architecture,
+                       rl_loss_through_encoder=algorithm == "rl2")
+    config = _thesis_settings(base)
+    if algorithm == "rl2":  # learned end to end, the features need no running normalisation
+        config = replace(config, ppo=replace(config.ppo, normalise_belief=False))
+    return config
+
+
+def _thesis_settings(base: TrainConfig) -> TrainConfig:
+    env_id = base.env_id
     if env_id == "Gridworld":
         return replace(
             base, num_frames=20_000_000, episodes_per_task=4,

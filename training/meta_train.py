@@ -51,7 +51,10 @@ class Trainer:
         self.decoder = self.agent.reward_decoder
         self.vae_optimiser = None if self.decoder is None else torch.optim.Adam(
             [*self.agent.encoder.parameters(), *self.decoder.parameters()], lr=config.vae.lr)
-        self.ppo = PPO(self.agent.policy, config.ppo)
+        if config.rl_loss_through_encoder and config.ppo.num_steps % self.envs.bamdp_steps:
+            raise ValueError(f"rl_loss_through_encoder needs ppo.num_steps to be a multiple of the BAMDP's "
+                             f"{self.envs.bamdp_steps} steps, got {config.ppo.num_steps}")
+        self.ppo = PPO(self.agent.policy, config.ppo, self.agent.encoder if config.rl_loss_through_encoder else None)
         self.return_scaler = ReturnScaler(len(self.envs), config.ppo.gamma)
         self.buffer = TrajectoryBuffer(config.vae.buffer_size, self.envs.bamdp_steps, obs_spec.size,
                                        action_spec.network_size)
@@ -96,8 +99,10 @@ class Trainer:
             record["values"].append(self.out.value)
             applied = self.agent.applied_action(action)
             next_obs, reward, episode_over = self.envs.step(applied)
-            self._trajectory.append({"prev_obs": self.obs, "actions": self.agent.encoder_action(applied),
-                                     "rewards": reward, "next_obs": next_obs})
+            transition = {"prev_obs": self.obs, "actions": self.agent.encoder_action(applied),
+                          "rewards": reward, "next_obs": next_obs}
+            self._trajectory.append(transition)
+            record["transitions"].append(transition)
             self._running_return += reward
             # The transition updates the belief; the policy then acts from next_obs, as the node does.
             self.belief, self.out = self.agent.step(self.belief, next_obs, applied, reward,
@@ -123,10 +128,32 @@ class Trainer:
             record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
             self.obs = next_obs
         self.frames += steps * n
+        transitions = record.pop("transitions")
         stacked = {k: torch.stack(v) for k, v in record.items()}
+        stacked["transitions"] = {k: torch.stack([tr[k] for tr in transitions]) for k in transitions[0]}
         # Every BAMDP end is a time limit: no env terminates early. After one nothing bootstraps.
         last_value = torch.zeros(n) if self._needs_tasks else self.out.value
         return Rollout(**stacked, bad_masks=stacked["masks"].clone(), last_value=last_value)
+
+    def recompute_beliefs(self, rollout: Rollout, envs: torch.Tensor) -> torch.Tensor:
+        """[T, len(envs), F] beliefs the policy acted on, recomputed by the encoder with gradients.
+
+        The rollout holds whole BAMDPs (checked at start-up): each starts from the prior and the
+        belief at step t is the posterior after the BAMDP's transitions before t.
+        """
+        length, tr = self.envs.bamdp_steps, rollout.transitions
+        steps, n = tr["rewards"].shape[0], len(envs)
+        chunks = steps // length
+
+        def by_bamdp(x):  # [T, N, ...] -> [L, chunks * n, ...]
+            x = x[:, envs]
+            return x.reshape(chunks, length, n, *x.shape[2:]).transpose(0, 1).reshape(length, chunks * n, *x.shape[2:])
+
+        prior = self.agent.prior(chunks * n)
+        posteriors = self.agent.encoder.sequence(prior, by_bamdp(tr["actions"]), by_bamdp(tr["rewards"])[..., None],
+                                                 by_bamdp(tr["next_obs"]))
+        features = torch.stack([prior.features] + [p.features for p in posteriors[:-1]])
+        return features.reshape(length, chunks, n, -1).transpose(0, 1).reshape(steps, n, -1)
 
     def _finish_trajectories(self) -> None:
         trajectory = {k: torch.stack([step[k] for step in self._trajectory]) for k in self._trajectory[0]}
@@ -154,10 +181,14 @@ class Trainer:
 
     def update_policy(self, rollout: Rollout) -> dict[str, float]:
         c = self.config.ppo
-        identity = nn.Identity()
-        stats = self.ppo.update(rollout, self.agent.obs_normaliser if c.normalise_state else identity,
-                                self.agent.belief_normaliser if c.normalise_belief else identity, self.generator)
-        # Statistics move after the update, so the update saw the inputs as the rollout did.
+        recompute = None
+        if self.config.rl_loss_through_encoder:
+            recompute = lambda envs: self.recompute_beliefs(rollout, envs)  # noqa: E731
+        # The agent's own normalisers, as in the rollout (frozen where normalisation is off: the
+        # identity with clipping); their statistics move after the update, so the update saw the
+        # inputs as the rollout did.
+        stats = self.ppo.update(rollout, self.agent.obs_normaliser, self.agent.belief_normaliser, self.generator,
+                                recompute)
         if c.normalise_state:
             self.agent.obs_normaliser.update(rollout.obs)
         if c.normalise_belief:

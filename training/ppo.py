@@ -33,6 +33,8 @@ class Rollout:
     #: 0 where it ended by the time limit, which proper time limits bootstrap through.
     bad_masks: torch.Tensor
     last_value: torch.Tensor
+    #: What the encoder saw ([T, N, ...] actions, rewards, next_obs), to recompute beliefs.
+    transitions: dict[str, torch.Tensor] | None = None
 
 
 def compute_gae(rewards, values, last_value, masks, bad_masks, gamma: float, lam: float,
@@ -72,33 +74,51 @@ def ppo_loss(policy: ActorCritic, obs, beliefs, actions, old_log_probs, returns,
 
 
 class PPO:
-    def __init__(self, policy: ActorCritic, config: PPOConfig):
+    def __init__(self, policy: ActorCritic, config: PPOConfig, encoder: nn.Module | None = None):
+        """``encoder``: also trained by the RL loss (RL², or variBAD's RL-through-encoder ablation)."""
         self.policy = policy
         self.config = config
-        self.optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr, eps=config.eps)
+        self.parameters = [*policy.parameters(), *(encoder.parameters() if encoder is not None else ())]
+        self.optimiser = torch.optim.Adam(self.parameters, lr=config.lr, eps=config.eps)
 
-    def update(self, rollout: Rollout, normalise_obs, normalise_belief,
-               generator: torch.Generator | None = None) -> dict[str, float]:
+    def update(self, rollout: Rollout, normalise_obs, normalise_belief, generator: torch.Generator | None = None,
+               recompute_beliefs=None) -> dict[str, float]:
+        """PPO epochs over minibatches of the rollout.
+
+        Without ``recompute_beliefs`` the stored (detached) beliefs are used and minibatches are
+        random steps. With it, minibatches are groups of environments and
+        ``recompute_beliefs(envs)`` gives their [T, n, F] belief features with gradients, so the
+        RL loss trains the encoder through time.
+        """
         c = self.config
         returns = compute_gae(rollout.rewards, rollout.values, rollout.last_value, rollout.masks,
                               rollout.bad_masks, c.gamma, c.gae_lambda, c.use_proper_time_limits)
         advantages = returns - rollout.values
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-5)
+        steps, num_envs = returns.shape
         flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
-        obs, beliefs = normalise_obs(flat(rollout.obs)), normalise_belief(flat(rollout.beliefs))
-        actions, old_log_probs = flat(rollout.actions), flat(rollout.log_probs)
-        returns, advantages = flat(returns), flat(advantages)
-        size = returns.shape[0]
-        batch = size // c.num_minibatch
         stats: dict[str, float] = {}
         for _ in range(c.epochs):
-            order = torch.randperm(size, generator=generator)
-            for start in range(0, batch * c.num_minibatch, batch):
-                idx = order[start:start + batch]
-                loss, stats = ppo_loss(self.policy, obs[idx], beliefs[idx], actions[idx], old_log_probs[idx],
-                                       returns[idx], advantages[idx], c)
+            if recompute_beliefs is None:
+                order, units = torch.randperm(steps * num_envs, generator=generator), steps * num_envs
+            else:
+                order, units = torch.randperm(num_envs, generator=generator), num_envs
+            # Fewer units (environments) than minibatches: one unit each.
+            batches = min(c.num_minibatch, units)
+            size = units // batches
+            for start in range(0, size * batches, size):
+                idx = order[start:start + size]
+                if recompute_beliefs is None:
+                    pick = lambda x: flat(x)[idx]  # noqa: E731
+                    beliefs = pick(rollout.beliefs)
+                else:
+                    pick = lambda x: flat(x[:, idx])  # noqa: E731
+                    beliefs = flat(recompute_beliefs(idx))
+                loss, stats = ppo_loss(self.policy, normalise_obs(pick(rollout.obs)), normalise_belief(beliefs),
+                                       pick(rollout.actions), pick(rollout.log_probs), pick(returns),
+                                       pick(advantages), c)
                 self.optimiser.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.policy.parameters(), c.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.parameters, c.max_grad_norm)
                 self.optimiser.step()
         return stats
