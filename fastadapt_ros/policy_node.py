@@ -28,7 +28,7 @@ from fastadapt_ros.wire_format import (
     WireFormatError, action_label, decode_transition, obs_names_from_label, transition_label,
 )
 
-DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-untrained.safetensors"
+DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-varibad.safetensors"
 
 
 def default_checkpoint() -> str:

@@ -12,4 +12,5 @@ shift || true
 "$python" -m fastadapt_ros.policy_node --ros-args -p belief_log_period:=25 &
 policy=$!
 trap 'kill -INT $policy 2>/dev/null || true; wait $policy 2>/dev/null || true' EXIT
-"$python" -m sim_bridge.sim_node --ros-args -p env:=HalfCheetahDir -p max_episodes:="$episodes" "$@"
+# Seed 2 draws "run forwards", then "run backwards": the agent must tell them apart online.
+"$python" -m sim_bridge.sim_node --ros-args -p env:=HalfCheetahDir -p seed:=2 -p max_episodes:="$episodes" "$@"

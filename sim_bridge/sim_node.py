@@ -50,7 +50,7 @@ class SimNode(Node):
         self.declare_parameter(
             "resend_period_s", 0.25,
             _describe("re-send the pending transition this often while no action comes", False))
-        self.declare_parameter("wait_warning_s", 2.0, _describe("warn when no action came for this long", False))
+        self.declare_parameter("wait_warning_s", 5.0, _describe("warn when no action came for this long", False))
         fixed_task = None if any(math.isnan(v) for v in task) else list(task)
         self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task)
 

@@ -50,7 +50,7 @@ def test_executables_and_ament_index_where_ros2_run_looks(colcon_install):
         assert path.is_file() and os.access(path, os.X_OK), path
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "fastadapt_ros").is_file()
     assert (prefix / "share" / "fastadapt_ros" / "package.xml").is_file()
-    assert (prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-untrained.safetensors").is_file()
+    assert (prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-varibad.safetensors").is_file()
     assert (prefix / "share" / "fastadapt_ros" / "config" / "fastdds_fast_discovery.xml").is_file()
     for package in ("fastadapt_ros", "sim_bridge", "training"):
         assert (site_packages(prefix) / package / "__init__.py").is_file()
@@ -60,7 +60,7 @@ def test_executables_and_ament_index_where_ros2_run_looks(colcon_install):
 def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_install, ros_domain, executable):
     prefix = colcon_install
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    checkpoint = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-untrained.safetensors"
+    checkpoint = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-varibad.safetensors"
     expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir: 2 episode(s) per task"}
     # As `ros2 run fastadapt_ros <executable>` in a shell that sourced the workspace.
     command = f"source {prefix.parent / 'setup.bash'} && exec {prefix / 'lib' / 'fastadapt_ros' / executable}"
