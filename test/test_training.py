@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 from dataclasses import replace
 
 import pytest
@@ -193,7 +192,7 @@ def test_resume_refuses_a_damaged_training_state(tmp_path):
 
 def test_rl2_recomputes_the_beliefs_it_acted_on_and_trains_the_encoder_by_rl():
     config = apply_overrides(default_config("Gridworld", "rl2"), ["ppo.num_processes=4", "ppo.num_steps=120"])
-    trainer = Trainer(config, Path("unused"))
+    trainer = Trainer(config)
     rollout = trainer.collect()
     with torch.no_grad():
         recomputed = trainer.recompute_beliefs(rollout, torch.arange(4))

@@ -38,9 +38,8 @@ TRAINING_STATE = "training_state.safetensors"
 
 
 class Trainer:
-    def __init__(self, config: TrainConfig, run_dir: Path):
+    def __init__(self, config: TrainConfig):
         self.config = config
-        self.run_dir = Path(run_dir)
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
         torch.set_num_threads(config.num_threads)
@@ -253,7 +252,7 @@ class Trainer:
 def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, resume: bool = False) -> Trainer:
     """Train into ``run_dir``; with ``resume``, continue the run saved there."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(config, run_dir)
+    trainer = Trainer(config)
     previous_wall = 0.0
     if resume:
         state = load_training_state(run_dir / TRAINING_STATE)

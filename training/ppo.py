@@ -96,7 +96,6 @@ class PPO:
         advantages = returns - rollout.values
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-5)
         steps, num_envs = returns.shape
-        flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
         stats: dict[str, float] = {}
         for _ in range(c.epochs):
             if recompute_beliefs is None:
@@ -108,17 +107,25 @@ class PPO:
             size = units // batches
             for start in range(0, size * batches, size):
                 idx = order[start:start + size]
-                if recompute_beliefs is None:
-                    pick = lambda x: flat(x)[idx]  # noqa: E731
-                    beliefs = pick(rollout.beliefs)
-                else:
-                    pick = lambda x: flat(x[:, idx])  # noqa: E731
-                    beliefs = flat(recompute_beliefs(idx))
-                loss, stats = ppo_loss(self.policy, normalise_obs(pick(rollout.obs)), normalise_belief(beliefs),
-                                       pick(rollout.actions), pick(rollout.log_probs), pick(returns),
-                                       pick(advantages), c)
+                by_env = recompute_beliefs is not None
+                obs, actions, old_log_probs, targets, advantage = (
+                    _select(x, idx, by_env) for x in (rollout.obs, rollout.actions, rollout.log_probs, returns,
+                                                      advantages))
+                beliefs = _flat(recompute_beliefs(idx)) if by_env else _select(rollout.beliefs, idx, False)
+                loss, stats = ppo_loss(self.policy, normalise_obs(obs), normalise_belief(beliefs), actions,
+                                       old_log_probs, targets, advantage, c)
                 self.optimiser.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.parameters, c.max_grad_norm)
                 self.optimiser.step()
         return stats
+
+
+def _flat(x: torch.Tensor) -> torch.Tensor:
+    """[T, N, ...] -> [T * N, ...]."""
+    return x.reshape(-1, *x.shape[2:])
+
+
+def _select(x: torch.Tensor, idx: torch.Tensor, by_env: bool) -> torch.Tensor:
+    """Steps ``idx`` of the flattened rollout, or every step of environments ``idx``."""
+    return _flat(x[:, idx]) if by_env else _flat(x)[idx]
