@@ -13,7 +13,7 @@ from torch import nn
 from fastadapt_ros.actor_critic import ActorCritic, PolicyOutput
 from fastadapt_ros.architecture import AgentArchitecture
 from fastadapt_ros.belief_encoder import Belief, BeliefEncoder
-from fastadapt_ros.reward_decoder import RewardDecoder
+from fastadapt_ros.reward_decoder import RewardDecoder, StateDecoder
 from fastadapt_ros.running_normaliser import RunningNormaliser
 from fastadapt_ros.spaces import SpaceSpec
 
@@ -35,6 +35,8 @@ class Agent(nn.Module):
         self.policy = ActorCritic(arch.policy, obs_size, condition_size, action_size, action_space.is_discrete)
         self.reward_decoder = None if arch.reward_decoder is None else RewardDecoder(
             arch.reward_decoder, arch.encoder.latent_dim, obs_size, action_size)
+        self.state_decoder = None if arch.state_decoder is None else StateDecoder(
+            arch.state_decoder, arch.encoder.latent_dim, obs_size, action_size)
         if not action_space.is_discrete:
             self._bounds = (torch.tensor(action_space.low, dtype=torch.float32),
                             torch.tensor(action_space.high, dtype=torch.float32))

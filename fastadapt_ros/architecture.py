@@ -51,11 +51,21 @@ class RewardDecoderArchitecture:
 
 
 @dataclass(frozen=True)
+class StateDecoderArchitecture:
+    """variBAD's optional state decoder p(s' | m, s, a) (off in all of the thesis's settings)."""
+
+    layers: tuple[int, ...] = (64, 32)
+    state_embedding_size: int = 32
+    action_embedding_size: int = 16
+
+
+@dataclass(frozen=True)
 class AgentArchitecture:
     encoder: EncoderArchitecture = field(default_factory=EncoderArchitecture)
     policy: PolicyArchitecture = field(default_factory=PolicyArchitecture)
     #: None for agents without a learned belief model (the oracle).
     reward_decoder: RewardDecoderArchitecture | None = field(default_factory=RewardDecoderArchitecture)
+    state_decoder: StateDecoderArchitecture | None = None
     #: 0: the policy conditions on the belief. n > 0: on the true task (n numbers) instead, the
     #: multi-task oracle baseline; it needs the task, so it is for evaluation, not deployment.
     oracle_task_dim: int = 0
@@ -73,9 +83,10 @@ class AgentArchitecture:
         def tuples(d):
             return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
-        decoder = data.get("reward_decoder")
+        reward, state = data.get("reward_decoder"), data.get("state_decoder")
         return cls(EncoderArchitecture(**tuples(data["encoder"])), PolicyArchitecture(**tuples(data["policy"])),
-                   RewardDecoderArchitecture(**tuples(decoder)) if decoder else None, data.get("oracle_task_dim", 0))
+                   RewardDecoderArchitecture(**tuples(reward)) if reward else None,
+                   StateDecoderArchitecture(**tuples(state)) if state else None, data.get("oracle_task_dim", 0))
 
 
 _MUJOCO = AgentArchitecture()

@@ -1,4 +1,4 @@
-"""variBAD's reward decoder: predicts a transition's reward from a latent task sample.
+"""variBAD's decoders: a transition's reward (and, optionally, next state) from a latent task sample.
 
 Trained with the encoder as the VAE (see ``training.vae``); it travels in the checkpoint so that
 a deployed agent can say what its belief predicts (per-cell goal probabilities in Gridworld,
@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fastadapt_ros.architecture import RewardDecoderArchitecture
+from fastadapt_ros.architecture import RewardDecoderArchitecture, StateDecoderArchitecture
 
 
 class RewardDecoder(nn.Module):
@@ -54,3 +54,30 @@ class RewardDecoder(nn.Module):
         if self.arch.likelihood == "bernoulli":
             return F.binary_cross_entropy_with_logits(prediction, (reward > 0).to(prediction.dtype), reduction="none")
         return (prediction - reward) ** 2
+
+
+
+class StateDecoder(nn.Module):
+    """p(s' | m, s, a): the next state from a latent task sample, the state and the action."""
+
+    def __init__(self, arch: StateDecoderArchitecture, latent_dim: int, obs_size: int, action_size: int):
+        super().__init__()
+        self.state_embedding = nn.Linear(obs_size, arch.state_embedding_size)
+        self.action_embedding = nn.Linear(action_size, arch.action_embedding_size)
+        width = latent_dim + arch.state_embedding_size + arch.action_embedding_size
+        layers: list[nn.Module] = []
+        for hidden in arch.layers:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.trunk = nn.Sequential(*layers)
+        self.head = nn.Linear(width, obs_size)
+
+    def forward(self, latent, prev_obs, action) -> torch.Tensor:
+        parts = [latent, F.relu(self.state_embedding(prev_obs)), F.relu(self.action_embedding(action))]
+        shape = torch.broadcast_shapes(*(p.shape[:-1] for p in parts))
+        return self.head(self.trunk(torch.cat([p.expand(*shape, p.shape[-1]) for p in parts], dim=-1)))
+
+    @staticmethod
+    def reconstruction_loss(prediction: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """Squared error summed over the state's elements."""
+        return ((prediction - next_obs) ** 2).sum(-1)

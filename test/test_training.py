@@ -201,3 +201,25 @@ def test_rl2_recomputes_the_beliefs_it_acted_on_and_trains_the_encoder_by_rl():
     trainer.update_policy(rollout)
     assert not torch.equal(before, trainer.agent.encoder.gru.weight_hh_l0)
     assert trainer.update_vae() == {}  # no decoder, no KL
+
+
+def test_optional_state_decoder_and_vae_pretraining():
+    from fastadapt_ros.architecture import StateDecoderArchitecture
+
+    config = apply_overrides(default_config("HalfCheetahDir"), [
+        "ppo.num_processes=2", "ppo.num_steps=400", "vae.precollect_len=0", "vae.pretrain_len=3",
+        "vae.batch_num_trajs=2", "vae.buffer_size=4"])
+    config = replace(config, architecture=replace(config.architecture, state_decoder=StateDecoderArchitecture()))
+    trainer = Trainer(config)
+    trainer.collect()
+    calls = []
+    original = trainer.vae_optimiser.step
+    trainer.vae_optimiser.step = lambda: (calls.append(1), original())
+    stats = trainer.update_vae()
+    assert len(calls) == 3  # the pre-training, once
+    assert stats["vae/state_reconstruction"] > 0
+    assert stats["vae/loss"] == pytest.approx(stats["vae/reward_reconstruction"] + stats["vae/state_reconstruction"]
+                                              + config.vae.kl_weight * stats["vae/kl"], rel=1e-5)
+    trainer.update_vae()
+    assert len(calls) == 4  # then num_updates (1) per iteration
+    assert trainer.agent.state_decoder.head.weight.grad is not None

@@ -59,6 +59,11 @@ class VAEConfig:
     avg_elbo_terms: bool = False
     avg_reconstruction_terms: bool = False
     rew_loss_coef: float = 1.0
+    #: Weight of the state reconstruction, when the architecture has a state decoder.
+    state_loss_coef: float = 1.0
+    #: VAE updates done once, when the buffer first holds precollect_len frames, before RL uses
+    #: the beliefs (0: none, as in all of the thesis's settings).
+    pretrain_len: int = 0
     encoder_max_grad_norm: float = 1.0
     decoder_max_grad_norm: float = 1.0
 

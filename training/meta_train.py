@@ -48,8 +48,11 @@ class Trainer:
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
         self.decoder = self.agent.reward_decoder
+        decoders = [m for m in (self.decoder, self.agent.state_decoder) if m is not None]
         self.vae_optimiser = None if self.decoder is None else torch.optim.Adam(
-            [*self.agent.encoder.parameters(), *self.decoder.parameters()], lr=config.vae.lr)
+            [*self.agent.encoder.parameters(), *(p for m in decoders for p in m.parameters())], lr=config.vae.lr)
+        self._decoder_parameters = [p for m in decoders for p in m.parameters()]
+        self._pretrained = config.vae.pretrain_len == 0
         if config.rl_loss_through_encoder and config.ppo.num_steps % self.envs.bamdp_steps:
             raise ValueError(f"rl_loss_through_encoder needs ppo.num_steps to be a multiple of the BAMDP's "
                              f"{self.envs.bamdp_steps} steps, got {config.ppo.num_steps}")
@@ -166,7 +169,9 @@ class Trainer:
         if self.decoder is None or self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
             return {}  # the oracle has no belief to learn
         stats: dict[str, float] = {}
-        for _ in range(c.num_updates):
+        updates = c.num_updates if self._pretrained else c.pretrain_len
+        self._pretrained = True
+        for _ in range(updates):
             loss, stats = elbo_loss(self.agent, self.decoder, c, self.buffer.sample(c.batch_num_trajs, self.generator),
                                     self.generator)
             self.vae_optimiser.zero_grad()
@@ -174,7 +179,7 @@ class Trainer:
             if c.encoder_max_grad_norm > 0:
                 nn.utils.clip_grad_norm_(self.agent.encoder.parameters(), c.encoder_max_grad_norm)
             if c.decoder_max_grad_norm > 0:
-                nn.utils.clip_grad_norm_(self.decoder.parameters(), c.decoder_max_grad_norm)
+                nn.utils.clip_grad_norm_(self._decoder_parameters, c.decoder_max_grad_norm)
             self.vae_optimiser.step()
         return stats
 
@@ -219,7 +224,7 @@ class Trainer:
                     "numpy": np.random.get_state()},
             "envs": [env.rng_state() for env in self.envs.envs],
             "episode_returns": [[k, v] for k, v in self._episode_returns.items()],
-            "at_task_boundary": self._needs_tasks,
+            "at_task_boundary": self._needs_tasks, "vae_pretrained": self._pretrained,
         }
 
     def load_training_state(self, state: dict, log=print) -> None:
@@ -239,6 +244,7 @@ class Trainer:
             env.set_rng_state(env_state)
         self._episode_returns = defaultdict(list, {k: v for k, v in state["episode_returns"]})
         self._needs_tasks = True
+        self._pretrained = state["vae_pretrained"]
         if not state["at_task_boundary"]:
             log("note: the run was saved in the middle of its BAMDPs; they restart with new tasks")
 

@@ -1,10 +1,10 @@
 """variBAD's VAE objective: decode the whole trajectory from the belief at every timestep.
 
 For a trajectory of T transitions the encoder gives posteriors q_0 (the prior N(0, I)), q_1,
-..., q_T. ELBO_t decodes the rewards of *all* T transitions, past and future, from a sample of
-q_t, and regularises q_t towards the previous posterior q_{t-1} (a filtering KL, gradients
-through both sides). The loss is the sum over t of -ELBO_t, optionally on subsampled t and
-decoded transitions for long horizons.
+..., q_T. ELBO_t decodes the rewards (and next states, with a state decoder) of *all* T
+transitions, past and future, from a sample of q_t, and regularises q_t towards the previous
+posterior q_{t-1} (a filtering KL, gradients through both sides). The loss is the sum over t of
+-ELBO_t, optionally on subsampled t and decoded transitions for long horizons.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from training.config import VAEConfig
 
 
 #: What ``elbo_loss`` reports, in this order.
-STATS = ("vae/reward_reconstruction", "vae/kl", "vae/loss")
+STATS = ("vae/reward_reconstruction", "vae/state_reconstruction", "vae/kl", "vae/loss")
 
 
 def gaussian_kl(mean_q, logvar_q, mean_p, logvar_p) -> torch.Tensor:
@@ -54,15 +54,20 @@ def elbo_loss(agent: Agent, decoder: RewardDecoder, config: VAEConfig, batch: di
                          next_obs[decode_t][None])  # [E, D, B]
     rec = decoder.reconstruction_loss(prediction, rewards[decode_t][None])
     rec = rec.mean(1) if config.avg_reconstruction_terms else rec.sum(1)  # [E, B]
+    state_rec = torch.zeros_like(rec)
+    if agent.state_decoder is not None:
+        predicted = agent.state_decoder(latent[:, None], prev_obs[decode_t][None], actions[decode_t][None])
+        state_rec = agent.state_decoder.reconstruction_loss(predicted, next_obs[decode_t][None])
+        state_rec = state_rec.mean(1) if config.avg_reconstruction_terms else state_rec.sum(1)
 
     # KL(q_t || q_{t-1}) for t >= 1; for t = 0 the posterior is the prior itself (KL = 0).
     kl_all = torch.cat([torch.zeros(1, trajectories),
                         gaussian_kl(means[1:], logvars[1:], means[:-1], logvars[:-1])])
     kl = kl_all[elbo_t]
     reduce = (lambda x: x.mean(0)) if config.avg_elbo_terms else (lambda x: x.sum(0))  # noqa: E731
-    rec_loss, kl_loss = reduce(rec).mean(), reduce(kl).mean()
-    loss = config.rew_loss_coef * rec_loss + config.kl_weight * kl_loss
-    return loss, dict(zip(STATS, (rec_loss.item(), kl_loss.item(), loss.item())))
+    rec_loss, state_loss, kl_loss = reduce(rec).mean(), reduce(state_rec).mean(), reduce(kl).mean()
+    loss = config.rew_loss_coef * rec_loss + config.state_loss_coef * state_loss + config.kl_weight * kl_loss
+    return loss, dict(zip(STATS, (rec_loss.item(), state_loss.item(), kl_loss.item(), loss.item())))
 
 
 class TrajectoryBuffer:
