@@ -76,7 +76,8 @@ def plot_belief_rollout(rollout: TestRollout, path: Path, task_names) -> Path:
 def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizon: int, panels: int = 8) -> Path:
     """The decoder's probability of the goal reward in each cell, at moments of a test rollout."""
     cells = torch.tensor([[x, y] for y in range(5) for x in range(5)], dtype=torch.float32)
-    steps = np.linspace(0, len(rollout.means) - 1, panels).round().astype(int)
+    # Most panels in the first episode, where the belief changes; the last at the rollout's end.
+    steps = np.r_[np.linspace(0, horizon, panels - 1).round(), len(rollout.means) - 1].astype(int)
     fig, axes = plt.subplots(1, panels, figsize=(2 * panels, 2.4))
     for ax, t in zip(axes, steps):
         latent = torch.as_tensor(rollout.means[t, 0], dtype=torch.float32)
