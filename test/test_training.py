@@ -168,7 +168,9 @@ def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_
 
     quiet = dict(log=lambda line: None, plots=False)
     whole = train(config(3), tmp_path / "whole", **quiet)
-    train(config(2), tmp_path / "killed", **quiet)  # as if killed after its second save
+    train(config(2), tmp_path / "killed", **quiet)  # as if killed after its second save ...
+    with open(tmp_path / "killed" / "progress.csv", "a") as f:  # ... with a row logged after it
+        f.write("3,999,1,1" + "," * 20 + "\n")
     resumed = train(config(3), tmp_path / "killed", resume=True, **quiet)
     assert resumed.frames == whole.frames == 3 * 2 * steps and resumed.iteration == 3
     for (name, a), b in zip(whole.agent.state_dict().items(), resumed.agent.state_dict().values()):

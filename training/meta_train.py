@@ -272,7 +272,8 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
                + list(vae.STATS) + list(ppo.STATS))
-    logger = RunLogger(run_dir, columns, iterations * frames_per_iteration, append=resume, echo=log)
+    logger = RunLogger(run_dir, columns, iterations * frames_per_iteration,
+                       resume_after=trainer.iteration if resume else None, echo=log)
     start, start_frames = time.monotonic(), trainer.frames
     try:
         while trainer.iteration < iterations:

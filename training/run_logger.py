@@ -9,13 +9,18 @@ from torch.utils.tensorboard import SummaryWriter
 
 
 class RunLogger:
-    def __init__(self, run_dir: Path, columns: list[str], total_frames: int, append: bool = False, echo=print):
+    def __init__(self, run_dir: Path, columns: list[str], total_frames: int, resume_after: int | None = None,
+                 echo=print):
+        """``resume_after``: continue a run saved at that iteration, dropping the rows logged
+        after it (a resumed run logs those iterations again)."""
         path = Path(run_dir) / "progress.csv"
-        append = append and path.exists()
-        self._file = open(path, "a" if append else "w", newline="")
+        kept = []
+        if resume_after is not None and path.exists():
+            kept = [row for row in csv.DictReader(open(path)) if int(row["iteration"]) <= resume_after]
+        self._file = open(path, "w", newline="")
         self._csv = csv.DictWriter(self._file, fieldnames=columns, restval="", extrasaction="ignore")
-        if not append:
-            self._csv.writeheader()
+        self._csv.writeheader()
+        self._csv.writerows(kept)
         self._tensorboard = SummaryWriter(str(Path(run_dir) / "tensorboard"))
         self.total_frames = total_frames
         self.echo = echo
