@@ -183,7 +183,9 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
         old = node[last]
         if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        if type(old) is not type(value) and not (isinstance(old, (list, tuple)) and isinstance(value, list)):
+        optional = old is None or value is None  # e.g. architecture.state_decoder, set from JSON
+        if not optional and type(old) is not type(value) and not (isinstance(old, (list, tuple))
+                                                                 and isinstance(value, list)):
             raise ValueError(f"{key} must be a {type(old).__name__}, got {value!r}")
         node[last] = value
     return TrainConfig.from_dict(data)
