@@ -42,7 +42,7 @@ def tiny_vae(env_id="HalfCheetahDir", **vae):
 
 def test_elbo_is_the_filtering_kl_chain_plus_whole_trajectory_reconstruction():
     config, agent, decoder, data = tiny_vae()
-    loss, stats = elbo_loss(agent, decoder, config.vae, data, torch.Generator().manual_seed(5))
+    loss, stats = elbo_loss(agent, config.vae, data, torch.Generator().manual_seed(5))
 
     # By hand: posteriors q_0 (prior) .. q_T; every q_t decodes all T rewards.
     steps, batch = data["rewards"].shape
@@ -65,7 +65,7 @@ def test_elbo_is_the_filtering_kl_chain_plus_whole_trajectory_reconstruction():
 
 def test_kl_gradient_reaches_the_encoder_through_both_posteriors():
     config, agent, decoder, data = tiny_vae(rew_loss_coef=0.0)
-    loss, _ = elbo_loss(agent, decoder, config.vae, data)
+    loss, _ = elbo_loss(agent, config.vae, data)
     loss.backward()
     assert agent.encoder.gru.weight_ih_l0.grad.abs().sum() > 0
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in decoder.parameters())

@@ -47,11 +47,10 @@ class Trainer:
         self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
-        self.decoder = self.agent.reward_decoder
-        decoders = [m for m in (self.decoder, self.agent.state_decoder) if m is not None]
-        self.vae_optimiser = None if self.decoder is None else torch.optim.Adam(
-            [*self.agent.encoder.parameters(), *(p for m in decoders for p in m.parameters())], lr=config.vae.lr)
+        decoders = [m for m in (self.agent.reward_decoder, self.agent.state_decoder) if m is not None]
         self._decoder_parameters = [p for m in decoders for p in m.parameters()]
+        self.vae_optimiser = None if self.agent.reward_decoder is None else torch.optim.Adam(
+            [*self.agent.encoder.parameters(), *self._decoder_parameters], lr=config.vae.lr)
         self._pretrained = config.vae.pretrain_len == 0
         if config.rl_loss_through_encoder and config.ppo.num_steps % self.envs.bamdp_steps:
             raise ValueError(f"rl_loss_through_encoder needs ppo.num_steps to be a multiple of the BAMDP's "
@@ -166,13 +165,13 @@ class Trainer:
 
     def update_vae(self) -> dict[str, float]:
         c = self.config.vae
-        if self.decoder is None or self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
+        if self.vae_optimiser is None or self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
             return {}  # the oracle has no belief to learn
         stats: dict[str, float] = {}
         updates = c.num_updates if self._pretrained else c.pretrain_len
         self._pretrained = True
         for _ in range(updates):
-            loss, stats = elbo_loss(self.agent, self.decoder, c, self.buffer.sample(c.batch_num_trajs, self.generator),
+            loss, stats = elbo_loss(self.agent, c, self.buffer.sample(c.batch_num_trajs, self.generator),
                                     self.generator)
             self.vae_optimiser.zero_grad()
             loss.backward()

@@ -11,7 +11,6 @@ from __future__ import annotations
 import torch
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.reward_decoder import RewardDecoder
 from training.config import VAEConfig
 
 
@@ -32,13 +31,14 @@ def _subsample(n: int, k: int, generator: torch.Generator | None) -> torch.Tenso
     return torch.randperm(n, generator=generator)[:k].sort().values
 
 
-def elbo_loss(agent: Agent, decoder: RewardDecoder, config: VAEConfig, batch: dict[str, torch.Tensor],
+def elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, torch.Tensor],
               generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """The negative ELBO summed over timesteps, averaged over the trajectories of ``batch``.
 
     ``batch`` holds [T, B, ...] tensors: prev_obs, actions (as the encoder takes them),
     rewards [T, B], next_obs.
     """
+    decoder = agent.reward_decoder
     prev_obs, actions, rewards, next_obs = (batch[k] for k in ("prev_obs", "actions", "rewards", "next_obs"))
     steps, trajectories = rewards.shape
     prior = agent.prior(trajectories)
