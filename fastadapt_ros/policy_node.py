@@ -1,32 +1,40 @@
 """ROS 2 node that runs a trained (or untrained) agent online.
 
-At every incoming ``transition`` it updates the belief, publishes an ``action`` and the
-``belief``. The ``checkpoint`` parameter can be set at runtime: the new model is loaded and
-checked against the incoming stream before it replaces the old one, atomically, with a fresh
-belief; a file that cannot be used is rejected with the reason and the old model keeps acting.
+At every incoming ``transition`` it updates the belief, publishes an ``action``, the
+``belief`` and the reward decoder's ``surprise``. Transitions it cannot use are rejected,
+logged (throttled) and counted on ``/diagnostics``; when transitions stop it publishes nothing,
+or a configured safe action, until they come back.
+
+The ``checkpoint`` parameter can be set at runtime: the new model is loaded and checked
+against the incoming stream before it replaces the old one, atomically, with a fresh belief;
+a file that cannot be used is rejected with the reason and the old model keeps acting.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import threading
+import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import rclpy
 import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.belief_encoder import Belief
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
+from fastadapt_ros.online_agent import REJECTION_REASONS, OnlineAgent, TransitionRejected
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
-from fastadapt_ros.wire_format import (
-    WireFormatError, action_label, decode_transition, obs_names_from_label, transition_label,
-)
+from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, WireFormatError, action_label, obs_names_from_label
 
 DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-varibad.safetensors"
 
@@ -52,9 +60,9 @@ class LoadedModel:
     """A checkpoint ready to act; replaced as a whole, never modified."""
 
     path: str
+    sha256: str
     agent: Agent
     info: CheckpointInfo
-    label: str  # the transition label a fitting stream carries
 
     @classmethod
     def load(cls, path: str) -> "LoadedModel":
@@ -62,7 +70,7 @@ class LoadedModel:
         if agent.is_oracle:
             raise CheckpointError(f"{path}: a multi-task oracle acts on the true task, which a deployed "
                                   "agent never sees; it is for evaluation only")
-        return cls(path, agent, info, transition_label(info.observation_space.names))
+        return cls(path, hashlib.sha256(Path(path).read_bytes()).hexdigest(), agent, info)
 
     def mismatches(self, obs_names, action_space: SpaceSpec | None) -> list[str]:
         reasons = []
@@ -73,6 +81,12 @@ class LoadedModel:
             reasons += self.info.action_space.mismatches(action_space, "action")
         return reasons
 
+    def description(self) -> dict:
+        """What ``~/model`` publishes, so a recording says which agent acted."""
+        info = self.info
+        return {"checkpoint": self.path, "sha256": self.sha256, "env_id": info.env_id,
+                "algorithm": info.algorithm, "frames": info.frames}
+
 
 class PolicyNode(Node):
     def __init__(self, **node_kwargs):
@@ -81,35 +95,72 @@ class PolicyNode(Node):
             "checkpoint", default_checkpoint(),
             ParameterDescriptor(description="agent checkpoint (.safetensors); set at runtime to swap models"),
         ).value
-        self._deterministic = self.declare_parameter(
+        deterministic = self.declare_parameter(
             "deterministic", True, ParameterDescriptor(description="act with the mean action instead of sampling")
         ).value
         self._log_period = self.declare_parameter(
             "belief_log_period", 0,
             ParameterDescriptor(description="log the belief every this many steps (0: never)"),
         ).value
+        self._publish_surprise = self.declare_parameter(
+            "publish_surprise", True,
+            ParameterDescriptor(description="publish the reward decoder's surprise at every transition"),
+        ).value
+        self._stall_timeout = self.declare_parameter(
+            "stall_timeout_s", 1.0,
+            ParameterDescriptor(description="after this long without a transition the loop counts as stalled"),
+        ).value
+        self._safe_action = list(self.declare_parameter(
+            "safe_action", Parameter.Type.DOUBLE_ARRAY,
+            ParameterDescriptor(description="action published (labelled 'safe') while stalled; unset: none"),
+        ).value or [])
+        diagnostics_period = self.declare_parameter(
+            "diagnostics_period_s", 1.0,
+            ParameterDescriptor(description="publish /diagnostics this often", read_only=True),
+        ).value
         self._model = LoadedModel.load(path)  # a node without a usable model has nothing to do
+        self._check_safe_action(self._safe_action, self._model)
         self._lock = threading.Lock()
-        self._stream_obs_names: tuple[str, ...] | None = None
+        self._online = OnlineAgent(self._model.agent, deterministic)
         self._env_action_space: SpaceSpec | None = None
         self._env_mismatch: str | None = None  # why the model cannot act in the announced env
         self._rejected_label: str | None = None
-        self.transitions_processed = 0
-        self.transitions_rejected = 0
-        self._belief: Belief = self._model.agent.prior(1)
-        self._prev_action: torch.Tensor | None = None  # what was last sent, whichever model sent it
-        self._last_step = -1
-        self._last_action_msg: Float64MultiArray | None = None
+        self._stream_matched = False  # a transition with the model's element names has come
+        self.counts = dict.fromkeys(("processed", "repeated", "env_mismatch", *REJECTION_REASONS,
+                                     "safe_actions", "swaps", "swaps_rejected"), 0)
+        self._reported_counts = dict(self.counts)
+        self._latencies_us: deque[float] = deque(maxlen=10_000)
+        self._last_transition_at: float | None = None  # monotonic time of the last accepted one
+        self._stalled = False
         torch.set_num_threads(1)  # one small batch per message: threads only add latency
 
         self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
         self.belief_pub = self.create_publisher(Float32MultiArray, ri.BELIEF_TOPIC, ri.STREAM_QOS)
+        self.surprise_pub = self.create_publisher(Float64MultiArray, ri.SURPRISE_TOPIC, ri.STREAM_QOS)
+        self.model_pub = self.create_publisher(String, ri.MODEL_TOPIC, ri.LATCHED_QOS)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, ri.DIAGNOSTICS_TOPIC, ri.DIAGNOSTICS_QOS)
         self.create_subscription(Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.STREAM_QOS)
         self.create_subscription(String, ri.ENV_INFO_TOPIC, self._on_env_info, ri.LATCHED_QOS)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_timer(0.1, self._watch_stream)
+        self.create_timer(diagnostics_period, self._publish_diagnostics)
         self._log_model("loaded")
 
+    @property
+    def transitions_processed(self) -> int:
+        return self.counts["processed"]
+
+    @property
+    def transitions_rejected(self) -> int:
+        return sum(self.counts[k] for k in (*REJECTION_REASONS, "env_mismatch"))
+
     # -- parameters ----------------------------------------------------------------------------
+
+    @staticmethod
+    def _check_safe_action(values, model: LoadedModel) -> None:
+        size = model.info.action_space.size
+        if values and (len(values) != size or not all(math.isfinite(v) for v in values)):
+            raise ValueError(f"safe_action must be empty or {size} finite numbers, got {list(values)}")
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         staged = {}
@@ -119,7 +170,8 @@ class PolicyNode(Node):
                     model = LoadedModel.load(p.value)
                 except CheckpointError as e:
                     return self._refuse(str(e))
-                reasons = model.mismatches(self._stream_obs_names, self._env_action_space)
+                names = self._model.info.observation_space.names if self._stream_matched else None
+                reasons = model.mismatches(names, self._env_action_space)
                 if reasons:
                     return self._refuse(f"{p.value} does not fit the running stream: " + "; ".join(reasons))
                 staged["model"] = model
@@ -127,26 +179,41 @@ class PolicyNode(Node):
                 staged["deterministic"] = bool(p.value)
             elif p.name == "belief_log_period":
                 staged["log_period"] = int(p.value)
+            elif p.name == "publish_surprise":
+                staged["publish_surprise"] = bool(p.value)
+            elif p.name == "stall_timeout_s":
+                staged["stall_timeout"] = float(p.value)
+            elif p.name == "safe_action":
+                staged["safe_action"] = list(p.value or [])
+        model = staged.get("model", self._model)
+        try:
+            self._check_safe_action(staged.get("safe_action", self._safe_action), model)
+        except ValueError as e:
+            return self._refuse(str(e)) if "model" in staged else SetParametersResult(successful=False, reason=str(e))
         with self._lock:
             if "model" in staged:
-                new = staged["model"]
-                if new.info.action_space != self._model.info.action_space:
-                    self._prev_action = None  # not an input the new encoder can take
-                self._model = new
-                self._belief = new.agent.prior(1)
+                online = OnlineAgent(model.agent, self._online.deterministic)
+                online.continue_from(self._online)
+                self._model, self._online = model, online
                 self._env_mismatch = None  # a model that does not fit the env was refused above
-            self._deterministic = staged.get("deterministic", self._deterministic)
+                self.counts["swaps"] += 1
+            self._online.deterministic = staged.get("deterministic", self._online.deterministic)
             self._log_period = staged.get("log_period", self._log_period)
+            self._publish_surprise = staged.get("publish_surprise", self._publish_surprise)
+            self._stall_timeout = staged.get("stall_timeout", self._stall_timeout)
+            self._safe_action = staged.get("safe_action", self._safe_action)
         if "model" in staged:
             self._log_model("swapped to")
         return SetParametersResult(successful=True)
 
     def _refuse(self, reason: str) -> SetParametersResult:
+        self.counts["swaps_rejected"] += 1
         self.get_logger().error(f"checkpoint rejected, keeping {self._model.path}: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
     def _log_model(self, verb: str) -> None:
         info = self._model.info
+        self.model_pub.publish(String(data=json.dumps(self._model.description())))
         self.get_logger().info(
             f"{verb} {self._model.path}: {info.algorithm} agent for {info.env_id} "
             f"({info.observation_space.size} observations, {info.action_space.kind} actions "
@@ -159,7 +226,7 @@ class PolicyNode(Node):
         try:
             info = json.loads(msg.data)
             action_space = SpaceSpec.from_dict(info["action_space"])
-        except (ValueError, KeyError, TypeError) as e:
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
             self.get_logger().error(f"ignoring malformed env_info: {e!r}")
             return
         with self._lock:
@@ -169,17 +236,23 @@ class PolicyNode(Node):
         if reasons:
             self.get_logger().error(f"the model cannot act in {self._env_mismatch}")
 
-    def _on_transition(self, msg: Float64MultiArray) -> None:
+    def _on_transition(self, msg: Float64MultiArray, msg_info) -> None:
         with self._lock:
-            result = self._process(msg)
-        if result is None:
-            return
-        action_msg, tr, belief = result
-        self.action_pub.publish(action_msg)
-        if belief is None:
-            return
-        mean, logvar = belief.mean[0].numpy(), belief.logvar[0].numpy()
-        self.belief_pub.publish(ri.belief_msg(mean, logvar))
+            out = self._process(msg)
+            if out is None:
+                return
+            self.action_pub.publish(ri.labelled_array(Float64MultiArray, out.action, action_label(out.transition.step)))
+            received_ns = msg_info.get("received_timestamp", 0) if isinstance(msg_info, dict) else 0
+            if received_ns:
+                self._latencies_us.append((time.time_ns() - received_ns) / 1e3)
+            if out.repeated:
+                return
+            step = out.transition.step
+            mean, logvar = out.belief.mean[0].numpy(), out.belief.logvar[0].numpy()
+            self.belief_pub.publish(ri.belief_msg(step, mean, logvar))
+            if out.surprise is not None and self._publish_surprise:
+                self.surprise_pub.publish(ri.surprise_msg(step, out.surprise.values()))
+        tr = out.transition
         if self._log_period and tr.step % self._log_period == 0:
             self.get_logger().info(
                 f"step {tr.step} (task {tr.task} episode {tr.episode} t {tr.t}): belief mean "
@@ -187,58 +260,37 @@ class PolicyNode(Node):
             )
 
     def _process(self, msg: Float64MultiArray):
-        """Check and apply one transition: (action message, transition, new belief or None)."""
-        model = self._model
+        """Check and apply one transition: the agent's output, or None (rejected and counted)."""
         label = ri.array_label(msg)
-        if label != model.label:
-            self._reject_stream(label, model)
-            return None
-        self._stream_obs_names = model.info.observation_space.names
-        if self._env_mismatch:
-            self.transitions_rejected += 1
-            self.get_logger().error(f"not acting: the model does not fit {self._env_mismatch}",
-                                    throttle_duration_sec=5.0)
-            return None
+        if label == self._online.label:
+            self._stream_matched = True
+            if self._env_mismatch:
+                self.counts["env_mismatch"] += 1
+                self.get_logger().error(f"not acting: the model does not fit {self._env_mismatch}",
+                                        throttle_duration_sec=5.0)
+                return None
+        last_step = self._online.last_step
         try:
-            tr = decode_transition(msg.data, model.info.observation_space.size)
-        except WireFormatError as e:
-            self.transitions_rejected += 1
-            self.get_logger().warn(f"ignoring malformed transition: {e}", throttle_duration_sec=1.0)
+            out = self._online.step(label, msg.data)
+        except TransitionRejected as e:
+            self.counts[e.reason] += 1
+            if e.reason == "wrong_stream":
+                self._say_stream_rejected(label)
+            else:
+                self.get_logger().warn(f"ignoring transition ({e.reason}, {self.counts[e.reason]} so far): {e}",
+                                       throttle_duration_sec=1.0)
             return None
-        if tr.step == self._last_step:
-            # The sim re-sent a step this node answered: the answer may have been lost (sent
-            # before the sim's subscription matched). Repeat it; the sim drops a late repeat.
-            return self._last_action_msg, tr, None
-        if tr.step < self._last_step and not tr.new_task:
-            self.transitions_rejected += 1
-            self.get_logger().warn(
-                f"ignoring transition {tr.step}: not after step {self._last_step}", throttle_duration_sec=1.0
-            )
-            return None
-        if self._last_step < 0 and not tr.new_task:
+        self.counts["repeated" if out.repeated else "processed"] += 1
+        if last_step < 0 and not out.transition.new_task:
             self.get_logger().warn("joined mid-task: the belief starts from the prior")
-        # Without the action that led to it (the node joined mid-episode) a transition cannot
-        # update the belief: act on it as on an episode start.
-        is_transition = not tr.episode_start and self._prev_action is not None
-        prev_action = self._prev_action if self._prev_action is not None else model.agent.null_action(1)
-        with torch.no_grad():
-            belief, out = model.agent.step(
-                self._belief, torch.as_tensor(tr.obs, dtype=torch.float32)[None], prev_action,
-                torch.tensor([tr.reward], dtype=torch.float32), torch.tensor([is_transition]),
-                torch.tensor([tr.new_task]), self._deterministic,
-            )
-        applied = model.agent.applied_action(out.action)
-        self._belief, self._prev_action, self._last_step = belief, applied, tr.step
-        self.transitions_processed += 1
-        values = applied[0].numpy().astype(np.float64).reshape(-1)
-        self._last_action_msg = ri.labelled_array(Float64MultiArray, values, action_label(tr.step))
-        return self._last_action_msg, tr, belief
+        self._last_transition_at = time.monotonic()
+        return out
 
-    def _reject_stream(self, label: str, model: LoadedModel) -> None:
-        self.transitions_rejected += 1
+    def _say_stream_rejected(self, label: str) -> None:
         if label == self._rejected_label:
             return  # said once per distinct stream; counted every time
         self._rejected_label = label
+        model = self._model
         try:
             reasons = model.mismatches(obs_names_from_label(label), None)
         except WireFormatError as e:
@@ -247,6 +299,57 @@ class PolicyNode(Node):
             f"refusing the transition stream: it does not fit {model.path} "
             f"({model.info.env_id}): " + "; ".join(reasons)
         )
+
+    def _watch_stream(self) -> None:
+        """Notice a stalled stream: say so, publish the safe action while it lasts, and its end."""
+        with self._lock:
+            if self._last_transition_at is None:
+                return
+            waited = time.monotonic() - self._last_transition_at
+            stalled = waited > self._stall_timeout
+            if stalled and self._safe_action:
+                self.action_pub.publish(
+                    ri.labelled_array(Float64MultiArray, self._safe_action, SAFE_ACTION_LABEL))
+                self.counts["safe_actions"] += 1
+            was_stalled, self._stalled = self._stalled, stalled
+        if stalled and not was_stalled:
+            what = f"publishing the safe action {self._safe_action}" if self._safe_action else "publishing nothing"
+            self.get_logger().warn(f"no transition for {waited:.1f} s: {what} until the stream is back")
+        elif was_stalled and not stalled:
+            self.get_logger().info("transitions are back: acting again")
+
+    def _publish_diagnostics(self) -> None:
+        with self._lock:
+            counts, previous = dict(self.counts), self._reported_counts
+            self._reported_counts = counts
+            latencies = np.array(self._latencies_us)
+            stalled, env_mismatch, model = self._stalled, self._env_mismatch, self._model
+            last_step, since = self._online.last_step, self._last_transition_at
+        new = {k: counts[k] - previous[k] for k in counts}
+        rejected = {k: new[k] for k in (*REJECTION_REASONS, "env_mismatch") if new[k]}
+        level, message = DiagnosticStatus.OK, "acting"
+        if since is None:
+            message = "waiting for transitions"
+        if stalled:
+            level, message = DiagnosticStatus.WARN, "stalled: no transitions"
+        if rejected:
+            level = DiagnosticStatus.WARN
+            message = "rejected " + ", ".join(f"{n} {k}" for k, n in rejected.items()) + " since the last report"
+        if env_mismatch or (new["wrong_stream"] and not new["processed"]):
+            level = DiagnosticStatus.ERROR
+            message = f"not acting: {env_mismatch or 'the transition stream does not fit the model'}"
+        values = {"checkpoint": model.path, "env_id": model.info.env_id, "last_step": last_step,
+                  "seconds_since_transition": "" if since is None else f"{time.monotonic() - since:.3f}",
+                  **counts}
+        if latencies.size:
+            p50, p99 = np.percentile(latencies, [50, 99])
+            values.update(latency_p50_us=f"{p50:.0f}", latency_p99_us=f"{p99:.0f}", latency_samples=latencies.size)
+        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: agent loop", message=message,
+                                  hardware_id=model.info.env_id,
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_pub.publish(array)
 
 
 def main(args=None) -> None:

@@ -10,6 +10,8 @@ QoS choices (the loop is lockstep: one transition out, one action back):
 - ``/clock``: best effort, depth 1, as ROS 2 clock publishers use.
 - ``joint_states``: reliable, volatile, depth 100 (a reliable depth-10 subscriber, the
   joint_state_broadcaster's default, matches it).
+- ``surprise``: as the stream. ``~/model`` (which checkpoint acts): latched.
+- ``/diagnostics``: reliable, volatile, depth 10, which every diagnostics aggregator matches.
 """
 from __future__ import annotations
 
@@ -27,11 +29,16 @@ BELIEF_TOPIC = "belief"
 ENV_INFO_TOPIC = "env_info"
 TASK_TOPIC = "task"
 JOINT_STATES_TOPIC = "joint_states"
+SURPRISE_TOPIC = "surprise"
+MODEL_TOPIC = "~/model"
+DIAGNOSTICS_TOPIC = "/diagnostics"
 
 STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
@@ -51,20 +58,34 @@ def transition_msg(tr: wire_format.Transition, label: str) -> Float64MultiArray:
     return labelled_array(Float64MultiArray, wire_format.encode_transition(tr), label)
 
 
-def belief_msg(mean: np.ndarray, logvar: np.ndarray) -> Float32MultiArray:
-    latent = len(mean)
-    msg = Float32MultiArray()
-    msg.layout.dim = [
-        MultiArrayDimension(label=wire_format.BELIEF_ROWS_LABEL, size=2, stride=2 * latent),
-        MultiArrayDimension(label=wire_format.BELIEF_COLUMNS_LABEL, size=latent, stride=latent),
-    ]
-    msg.data = np.concatenate((mean, logvar)).astype(np.float32).tolist()
+def stepped_array(msg_type, step: int, rows: np.ndarray, labels: tuple[str, ...]):
+    """A 1 x ... array whose outer dimension says the step it belongs to, inner ones ``labels``."""
+    rows = np.asarray(rows)
+    msg = msg_type()
+    dims, stride = [MultiArrayDimension(label=wire_format.action_label(step), size=1, stride=rows.size)], rows.size
+    for label, size in zip(labels, rows.shape):
+        dims.append(MultiArrayDimension(label=label, size=size, stride=stride))
+        stride //= size
+    msg.layout.dim = dims
+    msg.data = rows.reshape(-1).tolist()
     return msg
 
 
-def belief_from_msg(msg: Float32MultiArray) -> tuple[np.ndarray, np.ndarray]:
+def belief_msg(step: int, mean: np.ndarray, logvar: np.ndarray) -> Float32MultiArray:
+    rows = np.stack((mean, logvar)).astype(np.float32)
+    return stepped_array(Float32MultiArray, step, rows,
+                         (wire_format.BELIEF_ROWS_LABEL, wire_format.BELIEF_COLUMNS_LABEL))
+
+
+def surprise_msg(step: int, values) -> Float64MultiArray:
+    return stepped_array(Float64MultiArray, step, np.asarray(values, dtype=np.float64),
+                         (wire_format.SURPRISE_LABEL,))
+
+
+def belief_from_msg(msg) -> tuple[int | None, np.ndarray, np.ndarray]:
+    """(step, mean, logvar) of a belief message (or of a recorded one decoded from MCAP)."""
     data = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
-    return data[0], data[1]
+    return wire_format.answered_step(array_label(msg)), data[0], data[1]
 
 
 def run_node(make_node, args=None, finished=lambda node: False) -> None:

@@ -17,11 +17,18 @@ step's state, reward and episode flags can never be paired with another step's:
 Action (``std_msgs/Float64MultiArray`` on ``action``, as ros2_control's forward command
 controller takes it; a discrete action is one element, its index): one per transition, its
 single layout dimension labelled ``step=<step>`` with the step it answers. The sim applies an
-action labelled with another step than the one it waits on never (a late repeat); it applies an
-action without such a label (another publisher) to the pending step.
+action labelled with another step than the one it waits on never (a late repeat), nor one
+labelled ``safe`` (the policy node's stand-in while no transitions come, meant for a robot's
+command controller); it applies an action without a label (another publisher) to the pending step.
 
-Belief (``std_msgs/Float32MultiArray`` on ``belief``): a 2 x L array, row 0 the mean and row 1
-the log-variance, with dimensions labelled ``mean,logvar`` and ``latent``.
+Belief (``std_msgs/Float32MultiArray`` on ``belief``): a 1 x 2 x L array whose dimensions are
+labelled ``step=<step>`` (the step whose transition it has seen), ``mean,logvar`` and ``latent``:
+row 0 the mean, row 1 the log-variance.
+
+Surprise (``std_msgs/Float64MultiArray`` on ``surprise``): a 1 x 3 array labelled
+``step=<step>`` and ``predicted_reward,observed_reward,surprise``: the reward decoder's
+prediction for the step's transition from the belief before it, the reward observed, and the
+observed reward's negative log-likelihood under that prediction (up to a constant).
 """
 from __future__ import annotations
 
@@ -34,6 +41,8 @@ HEADER = ("step", "task", "episode", "t", "reward", "terminated", "truncated", "
 ACTION_STEP_PREFIX = "step="
 BELIEF_ROWS_LABEL = "mean,logvar"
 BELIEF_COLUMNS_LABEL = "latent"
+SAFE_ACTION_LABEL = "safe"
+SURPRISE_LABEL = "predicted_reward,observed_reward,surprise"
 
 
 class WireFormatError(ValueError):

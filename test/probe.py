@@ -46,7 +46,7 @@ class Probe(Node):
 
     def _on_belief(self, msg):
         with self.lock:
-            self.beliefs.append(ri.belief_from_msg(msg))
+            self.beliefs.append(ri.belief_from_msg(msg)[1:])
 
     def _on_task(self, msg):
         with self.lock:

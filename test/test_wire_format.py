@@ -28,10 +28,17 @@ def test_malformed_transitions_are_refused(data, why):
         obs_names_from_label("reward,x,y")
 
 
-def test_belief_message_is_a_labelled_two_row_array():
-    msg = ri.belief_msg(np.array([1.0, 2.0, 3.0]), np.array([-1.0, -2.0, -3.0]))
-    rows, cols = msg.layout.dim
+def test_belief_and_surprise_messages_say_their_step_and_name_their_rows():
+    msg = ri.belief_msg(41, np.array([1.0, 2.0, 3.0]), np.array([-1.0, -2.0, -3.0]))
+    step, rows, cols = msg.layout.dim
+    assert (step.label, step.size, step.stride) == ("step=41", 1, 6)
     assert (rows.label, rows.size, rows.stride) == ("mean,logvar", 2, 6)
     assert (cols.label, cols.size, cols.stride) == ("latent", 3, 3)
-    mean, logvar = ri.belief_from_msg(msg)
-    assert mean.tolist() == [1, 2, 3] and logvar.tolist() == [-1, -2, -3]
+    step, mean, logvar = ri.belief_from_msg(msg)
+    assert step == 41 and mean.tolist() == [1, 2, 3] and logvar.tolist() == [-1, -2, -3]
+
+    msg = ri.surprise_msg(7, [0.5, 2.0, 2.25])
+    step, names = msg.layout.dim
+    assert (step.label, step.size, step.stride) == ("step=7", 1, 3)
+    assert (names.label, names.size, names.stride) == ("predicted_reward,observed_reward,surprise", 3, 3)
+    assert list(msg.data) == [0.5, 2.0, 2.25]

@@ -1,0 +1,127 @@
+"""One agent following one live (or recorded) transition stream, without ROS.
+
+``OnlineAgent.step`` takes a transition message's label and data, checks it against the model
+and against the stream so far, and returns the action, the new belief and the surprise, or
+raises ``TransitionRejected`` saying why. ``policy_node`` runs it on live messages and
+``fastadapt_ros.replay`` on recorded ones, so a replay computes exactly what the node did.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.belief_encoder import Belief
+from fastadapt_ros.wire_format import Transition, WireFormatError, decode_transition, transition_label
+
+#: Why a transition can be rejected; each is counted on /diagnostics.
+REJECTION_REASONS = ("wrong_stream", "malformed", "out_of_order", "conflicting_duplicate")
+
+
+class TransitionRejected(ValueError):
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Surprise:
+    predicted_reward: float  # for a Bernoulli decoder: the probability of the goal reward
+    observed_reward: float
+    surprise: float  # -log p(observed | belief before the step), up to a constant
+
+    def values(self) -> tuple[float, float, float]:
+        return self.predicted_reward, self.observed_reward, self.surprise
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    transition: Transition
+    action: np.ndarray  # as applied: clipped to the action space's bounds (float64)
+    belief: Belief | None  # None for a repeated step (the belief did not change)
+    surprise: Surprise | None  # None at episode starts and without a reward decoder
+
+    @property
+    def repeated(self) -> bool:
+        return self.belief is None
+
+
+class OnlineAgent:
+    """The belief, the last action and the stream position of one agent on one stream.
+
+    A re-sent step (same step, same data) is answered with the same action again without
+    touching the belief, so a lost action can be recovered; a different message under an
+    answered step number, or one from before it, is rejected. A new task may restart the
+    step count (a restarted sim).
+    """
+
+    def __init__(self, agent: Agent, deterministic: bool = True, surprise: bool = True):
+        self.agent = agent
+        self.deterministic = deterministic
+        self.surprise_enabled = surprise and agent.reward_decoder is not None
+        self.label = transition_label(agent.observation_space.names)
+        self.belief: Belief = agent.prior(1)
+        self.last: StepOutput | None = None
+        self._last_data: np.ndarray | None = None
+        self._prev_action: torch.Tensor | None = None  # the action applied after ``last``
+        self._prev_obs: torch.Tensor | None = None  # the observation of ``last``
+
+    def continue_from(self, other: "OnlineAgent") -> None:
+        """Take over another agent's stream position (a checkpoint swap); the belief restarts."""
+        self.last, self._last_data, self._prev_obs = other.last, other._last_data, other._prev_obs
+        if other.agent.action_space == self.agent.action_space:
+            self._prev_action = other._prev_action  # else not an input this encoder can take
+
+    @property
+    def last_step(self) -> int:
+        return -1 if self.last is None else self.last.transition.step
+
+    def step(self, label: str, data, prev_action: np.ndarray | None = None) -> StepOutput:
+        """Process one transition message.
+
+        ``prev_action`` overrides the action this agent last sent as the one that led to this
+        transition (a replay feeds the recorded ones).
+        """
+        if label != self.label:
+            raise TransitionRejected("wrong_stream", "the transition's element names are not the model's")
+        try:
+            tr = decode_transition(data, self.agent.observation_space.size)
+        except WireFormatError as e:
+            raise TransitionRejected("malformed", f"malformed transition: {e}") from None
+        values = np.asarray(data, dtype=np.float64)
+        if self.last is not None and tr.step == self.last_step:
+            if np.array_equal(values, self._last_data):
+                return StepOutput(tr, self.last.action, None, None)
+            raise TransitionRejected("conflicting_duplicate",
+                                     f"transition {tr.step} differs from the step {tr.step} already answered")
+        if tr.step < self.last_step and not tr.new_task:
+            raise TransitionRejected("out_of_order", f"transition {tr.step} is not after step {self.last_step}")
+        if prev_action is not None:
+            null = self.agent.null_action(1)
+            self._prev_action = torch.as_tensor(np.asarray(prev_action)).reshape(null.shape).to(null.dtype)
+        # Without the action that led to it (the stream was joined mid-episode) a transition
+        # cannot update the belief: act on it as on an episode start.
+        is_transition = not tr.episode_start and not tr.new_task and self._prev_action is not None
+        obs = torch.as_tensor(tr.obs, dtype=torch.float32)[None]
+        prev = self._prev_action if self._prev_action is not None else self.agent.null_action(1)
+        with torch.no_grad():
+            known = is_transition and self.surprise_enabled and self._prev_obs is not None
+            surprise = self._surprise(prev, tr, obs) if known else None
+            belief, out = self.agent.step(
+                self.belief, obs, prev, torch.tensor([tr.reward], dtype=torch.float32),
+                torch.tensor([is_transition]), torch.tensor([tr.new_task]), self.deterministic,
+            )
+        applied = self.agent.applied_action(out.action)
+        self.belief, self._prev_action, self._prev_obs, self._last_data = belief, applied, obs, values
+        self.last = StepOutput(tr, applied[0].numpy().astype(np.float64).reshape(-1), belief, surprise)
+        return self.last
+
+    def _surprise(self, prev_action: torch.Tensor, tr: Transition, obs: torch.Tensor) -> Surprise:
+        """How well the belief before this transition predicted its reward (at the belief mean)."""
+        decoder = self.agent.reward_decoder
+        prediction = decoder(self.belief.mean, self._prev_obs, self.agent.encoder_action(prev_action), obs)
+        reward = torch.tensor([tr.reward], dtype=torch.float32)
+        return Surprise(float(decoder.expected_reward_signal(prediction)[0]), tr.reward,
+                        float(decoder.reconstruction_loss(prediction, reward)[0]))
