@@ -75,9 +75,9 @@ class AntGoal(_AntTaskEnv):
         radius = GOAL_DISC_RADIUS * np.sqrt(rng.uniform())
         return np.array([radius * np.cos(angle), radius * np.sin(angle)])
 
-    def set_task(self, task) -> None:
+    def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, 2)
-        if np.linalg.norm(task) > GOAL_DISC_RADIUS + 1e-9:
+        if check_support and np.linalg.norm(task) > GOAL_DISC_RADIUS + 1e-9:
             raise ValueError(f"AntGoal goal {task} lies outside the disc of radius {GOAL_DISC_RADIUS}")
         self._goal = task
 

@@ -40,18 +40,21 @@ class StepResult:
 class MultiEpisodeEnv:
     """Runs a task environment as a BAMDP of ``episodes_per_task`` episodes per task.
 
-    With ``fixed_task`` every task is that task; otherwise each task is drawn from the
-    environment's distribution with a generator seeded by ``seed``.
+    With ``fixed_task`` every task is that task (outside the distribution's support only with
+    ``outside_support``); otherwise each task is drawn from the environment's distribution with
+    a generator seeded by ``seed``.
     """
 
-    def __init__(self, env: TaskEnv, episodes_per_task: int, seed: int = 0, fixed_task=None):
+    def __init__(self, env: TaskEnv, episodes_per_task: int, seed: int = 0, fixed_task=None,
+                 outside_support: bool = False):
         if episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be at least 1, got {episodes_per_task}")
         self.env = env
         self.episodes_per_task = episodes_per_task
         self.fixed_task = None if fixed_task is None else np.asarray(fixed_task, dtype=np.float64)
+        self._check_support = not outside_support
         if self.fixed_task is not None:
-            env.set_task(self.fixed_task)  # fail now, not at the first task, if it is invalid
+            env.set_task(self.fixed_task, self._check_support)  # fail now if it is invalid
         self._task_rng = np.random.default_rng(seed)
         self._reset_seed = int(np.random.default_rng(seed + 1).integers(2**31))
         self._task_index = -1
@@ -80,7 +83,7 @@ class MultiEpisodeEnv:
     def start_task(self) -> StepResult:
         """Begin a new task (sampled or fixed) at its first episode."""
         task = self.fixed_task if self.fixed_task is not None else self.env.sample_task(self._task_rng)
-        self.env.set_task(task)
+        self.env.set_task(task, self._check_support)
         self._task_index += 1
         self._episode = 0
         return self._reset(new_task=True)

@@ -46,9 +46,9 @@ class Gridworld(TaskEnv):
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
         return np.array(GOAL_CELLS[rng.integers(len(GOAL_CELLS))], dtype=np.float64)
 
-    def set_task(self, task) -> None:
+    def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, 2)
-        if tuple(int(v) for v in task) not in GOAL_CELLS or not np.all(task == np.round(task)):
+        if check_support and (tuple(int(v) for v in task) not in GOAL_CELLS or not np.all(task == np.round(task))):
             raise ValueError(f"Gridworld goal {task} is not one of the goal cells {GOAL_CELLS}")
         self._goal = task
 

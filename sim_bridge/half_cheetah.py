@@ -71,9 +71,9 @@ class HalfCheetahVel(_HalfCheetahTaskEnv):
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
         return np.array([rng.uniform(0.0, MAX_TARGET_VELOCITY)])
 
-    def set_task(self, task) -> None:
+    def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, 1)
-        if not 0.0 <= task[0] <= MAX_TARGET_VELOCITY:
+        if check_support and not 0.0 <= task[0] <= MAX_TARGET_VELOCITY:
             raise ValueError(f"HalfCheetahVel target must be in [0, {MAX_TARGET_VELOCITY}], got {task[0]}")
         self._target = float(task[0])
 

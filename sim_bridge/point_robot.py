@@ -47,9 +47,9 @@ class SparsePointRobot(TaskEnv):
         angle = rng.uniform(0.0, np.pi)
         return np.array([np.cos(angle), np.sin(angle)])
 
-    def set_task(self, task) -> None:
+    def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, 2)
-        if not np.isclose(np.linalg.norm(task), 1.0, atol=1e-6) or task[1] < -1e-9:
+        if check_support and (not np.isclose(np.linalg.norm(task), 1.0, atol=1e-6) or task[1] < -1e-9):
             raise ValueError(f"SparsePointRobot goal {task} is not on the upper unit semicircle")
         self._goal = task
 

@@ -21,7 +21,7 @@ from std_msgs.msg import Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
-from fastadapt_ros.wire_format import Transition, answered_step, transition_label
+from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, Transition, answered_step, transition_label
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import ENV_IDS, make_env
 
@@ -46,13 +46,17 @@ class SimNode(Node):
             "task", [float("nan")],
             _describe(f"fixed task {list(self.env.task_names)} for every task; [nan] samples each task"),
         ).value
+        outside_support = self.declare_parameter(
+            "allow_task_outside_support", False,
+            _describe("accept a fixed task outside the training distribution (to test generalisation)"),
+        ).value
         self.declare_parameter("max_episodes", 0, _describe("stop after this many episodes (0 runs forever)", False))
         self.declare_parameter(
             "resend_period_s", 0.25,
             _describe("re-send the pending transition this often while no action comes", False))
         self.declare_parameter("wait_warning_s", 5.0, _describe("warn when no action came for this long", False))
         fixed_task = None if any(math.isnan(v) for v in task) else list(task)
-        self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task)
+        self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task, outside_support)
 
         self._obs_label = transition_label(self.env.observation_spec.names)
         self._action_spec = self.env.action_spec
@@ -106,9 +110,10 @@ class SimNode(Node):
     def _on_action(self, msg: Float64MultiArray) -> None:
         if self.finished.is_set():
             return
-        answered = answered_step(ri.array_label(msg))
-        if answered is not None and answered != self.steps_published - 1:
-            self.stale_actions += 1  # a repeat for a step already applied
+        label = ri.array_label(msg)
+        answered = answered_step(label)
+        if label == SAFE_ACTION_LABEL or (answered is not None and answered != self.steps_published - 1):
+            self.stale_actions += 1  # a repeat for a step already applied, or a stall's stand-in
             return
         action = self._parse_action(msg.data)
         if action is None:

@@ -30,8 +30,12 @@ class TaskEnv(gym.Env, abc.ABC):
         """Draw a task from the distribution, using only ``rng``."""
 
     @abc.abstractmethod
-    def set_task(self, task) -> None:
-        """Fix the task for the following episodes (raises ValueError outside the support)."""
+    def set_task(self, task, check_support: bool = True) -> None:
+        """Fix the task for the following episodes.
+
+        Raises ValueError outside the distribution's support unless ``check_support`` is off
+        (a task outside the training distribution, to test how an agent generalises).
+        """
 
     @abc.abstractmethod
     def get_task(self) -> np.ndarray:
@@ -72,9 +76,9 @@ class DirectionTaskMixin:
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
         return np.array([rng.choice([-1.0, 1.0])])
 
-    def set_task(self, task) -> None:
+    def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, 1)
-        if task[0] not in (-1.0, 1.0):
+        if check_support and task[0] not in (-1.0, 1.0):
             raise ValueError(f"{self.env_id} direction must be -1 or +1, got {task[0]}")
         self._direction = float(task[0])
 

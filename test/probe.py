@@ -6,17 +6,20 @@ import threading
 
 import numpy as np
 from rclpy.node import Node
+from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
-from fastadapt_ros.wire_format import Transition, answered_step, decode_transition, obs_names_from_label
+from fastadapt_ros.wire_format import (
+    SAFE_ACTION_LABEL, Transition, answered_step, decode_transition, obs_names_from_label,
+)
 
 
 class Probe(Node):
-    """Records transitions and actions by step, beliefs in arrival order.
+    """Records transitions, actions, beliefs and surprises by step, and the diagnostics.
 
     A step's action can arrive twice (the policy node repeats it when the sim re-sends the step);
-    ``actions`` keeps one per step.
+    ``actions`` keeps one per step and ``action_count`` counts them. ``beliefs`` keeps arrival order.
     """
 
     def __init__(self, **kwargs):
@@ -24,7 +27,12 @@ class Probe(Node):
         self.lock = threading.Lock()
         self.transitions: dict[int, Transition] = {}
         self.actions: dict[int, np.ndarray] = {}
+        self.action_count: dict[int, int] = {}
+        self.safe_actions: list[np.ndarray] = []
         self.beliefs: list[tuple[np.ndarray, np.ndarray]] = []
+        self.belief_by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.surprise_by_step: dict[int, np.ndarray] = {}
+        self.diagnostics: list[dict] = []  # the policy node's status: level, message and values
         self.task_msgs: list[np.ndarray] = []
         self.transition_sub = self.create_subscription(
             Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.STREAM_QOS)
@@ -33,6 +41,8 @@ class Probe(Node):
         self.belief_sub = self.create_subscription(
             Float32MultiArray, ri.BELIEF_TOPIC, self._on_belief, ri.STREAM_QOS)
         self.create_subscription(Float64MultiArray, ri.TASK_TOPIC, self._on_task, ri.LATCHED_QOS)
+        self.create_subscription(Float64MultiArray, ri.SURPRISE_TOPIC, self._on_surprise, ri.STREAM_QOS)
+        self.create_subscription(DiagnosticArray, ri.DIAGNOSTICS_TOPIC, self._on_diagnostics, ri.DIAGNOSTICS_QOS)
 
     def _on_transition(self, msg):
         names = obs_names_from_label(ri.array_label(msg))
@@ -41,12 +51,30 @@ class Probe(Node):
             self.transitions[tr.step] = tr
 
     def _on_action(self, msg):
+        label = ri.array_label(msg)
         with self.lock:
-            self.actions[answered_step(ri.array_label(msg))] = np.asarray(msg.data)
+            if label == SAFE_ACTION_LABEL:
+                self.safe_actions.append(np.asarray(msg.data))
+                return
+            step = answered_step(label)
+            self.actions[step] = np.asarray(msg.data)
+            self.action_count[step] = self.action_count.get(step, 0) + 1
 
     def _on_belief(self, msg):
+        step, mean, logvar = ri.belief_from_msg(msg)
         with self.lock:
-            self.beliefs.append(ri.belief_from_msg(msg)[1:])
+            self.beliefs.append((mean, logvar))
+            self.belief_by_step[step] = (mean, logvar)
+
+    def _on_surprise(self, msg):
+        with self.lock:
+            self.surprise_by_step[answered_step(ri.array_label(msg))] = np.asarray(msg.data)
+
+    def _on_diagnostics(self, msg):
+        with self.lock:
+            self.diagnostics += [{"level": int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else s.level,
+                                  "message": s.message, **{kv.key: kv.value for kv in s.values}}
+                                 for s in msg.status]
 
     def _on_task(self, msg):
         with self.lock:

@@ -8,7 +8,7 @@ from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.policy_node import PolicyNode
-from fastadapt_ros.wire_format import action_label
+from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, action_label
 from probe import Probe
 from ros_harness import wait_for
 from sim_bridge.sim_node import SimNode
@@ -20,8 +20,8 @@ class FakePolicy(Probe):
         self.destroy_subscription(self.action_sub)  # so action_pub's matched count is the sim alone
         self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
 
-    def act(self, values, step=None):
-        label = action_label(step) if step is not None else "action"
+    def act(self, values, step=None, label=None):
+        label = label or (action_label(step) if step is not None else "action")
         self.action_pub.publish(ri.labelled_array(Float64MultiArray, values, label))
 
 
@@ -50,7 +50,8 @@ def test_steps_only_on_valid_actions_for_the_pending_step(ros):
     for bad in ([7.0], [1.5], [1.0, 2.0], [float("nan")]):
         fake.act(bad, step=1)
     fake.act([1.0], step=0)  # a late repeat for step 0: must not move the robot
-    wait_for(lambda: sim.actions_rejected == 4 and sim.stale_actions == 1, 10, "bad actions refused")
+    fake.act([1.0], label=SAFE_ACTION_LABEL)  # a stalled policy node's stand-in: for robots only
+    wait_for(lambda: sim.actions_rejected == 4 and sim.stale_actions == 2, 10, "bad actions refused")
     assert sim.steps_published == 2 and sim.actions_applied == 1
     fake.act([1.0])  # unlabelled (another publisher): applied to the pending step
     wait_for(lambda: 2 in fake.transitions, 10, "step 2")

@@ -41,8 +41,15 @@ def test_sampling_is_seeded_and_valid(envs, env_id):
     ("AntDir", [0.0]), ("AntGoal", [3.0, 0.5]), ("AntGoal", [1.0]), ("HalfCheetahDir", [float("nan")]),
 ])
 def test_tasks_outside_the_support_are_refused(envs, env_id, bad):
+    env = envs[env_id]
     with pytest.raises(ValueError):
-        envs[env_id].set_task(bad)
+        env.set_task(bad)
+    if len(bad) != len(env.task_names) or not np.all(np.isfinite(bad)):
+        with pytest.raises(ValueError):  # not a task at all
+            env.set_task(bad, check_support=False)
+    else:  # outside the training distribution, on request
+        env.set_task(bad, check_support=False)
+        assert env.get_task().tolist() == list(bad)
 
 
 def test_gridworld_goal_support_is_the_21_cells_away_from_the_start(envs):
