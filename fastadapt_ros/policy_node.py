@@ -81,11 +81,11 @@ class LoadedModel:
             reasons += self.info.action_space.mismatches(action_space, "action")
         return reasons
 
-    def description(self) -> dict:
-        """What ``~/model`` publishes, so a recording says which agent acted."""
+    def description(self, deterministic: bool) -> dict:
+        """What ``~/model`` publishes, so a recording says which agent acted, and how."""
         info = self.info
         return {"checkpoint": self.path, "sha256": self.sha256, "env_id": info.env_id,
-                "algorithm": info.algorithm, "frames": info.frames}
+                "algorithm": info.algorithm, "frames": info.frames, "deterministic": deterministic}
 
 
 class PolicyNode(Node):
@@ -204,6 +204,8 @@ class PolicyNode(Node):
             self._safe_action = staged.get("safe_action", self._safe_action)
         if "model" in staged:
             self._log_model("swapped to")
+        elif "deterministic" in staged:
+            self._announce_model()
         return SetParametersResult(successful=True)
 
     def _refuse(self, reason: str) -> SetParametersResult:
@@ -211,9 +213,12 @@ class PolicyNode(Node):
         self.get_logger().error(f"checkpoint rejected, keeping {self._model.path}: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
+    def _announce_model(self) -> None:
+        self.model_pub.publish(String(data=json.dumps(self._model.description(self._online.deterministic))))
+
     def _log_model(self, verb: str) -> None:
         info = self._model.info
-        self.model_pub.publish(String(data=json.dumps(self._model.description())))
+        self._announce_model()
         self.get_logger().info(
             f"{verb} {self._model.path}: {info.algorithm} agent for {info.env_id} "
             f"({info.observation_space.size} observations, {info.action_space.kind} actions "

@@ -1,0 +1,125 @@
+"""A recorded run read back from MCAP: transitions, actions, beliefs, surprise, env and model.
+
+Messages are decoded with the schemas stored in the file (``mcap_ros2``), so reading needs
+no ROS installation. A file whose recorder was killed (no summary) is read as far as it goes.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from fastadapt_ros.wire_format import Transition, answered_step, decode_transition, obs_names_from_label
+
+
+class RecordingError(ValueError):
+    pass
+
+
+@dataclass
+class Episode:
+    task: int
+    episode: int
+    steps: int
+    ret: float
+    complete: bool  # it ended (terminated or truncated) within the recording
+
+
+@dataclass
+class Recording:
+    path: Path
+    label: str = ""  # the transition stream's element names
+    transitions: list[tuple[np.ndarray, Transition]] = field(default_factory=list)  # in order, no re-sends
+    actions: dict[int, np.ndarray] = field(default_factory=dict)
+    beliefs: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    surprises: dict[int, np.ndarray] = field(default_factory=dict)
+    env_info: dict | None = None
+    models: list[dict] = field(default_factory=list)  # every ~/model announcement, in order
+    message_counts: dict[str, int] = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Recording":
+        rec = cls(Path(path))
+        for topic, msg in _decoded_messages(rec.path):
+            rec.message_counts[topic] = rec.message_counts.get(topic, 0) + 1
+            name = topic.rsplit("/", 1)[-1]
+            if name == "transition":
+                rec._add_transition(msg)
+            elif name == "action":
+                step = answered_step(_label(msg))
+                if step is not None:
+                    rec.actions.setdefault(step, np.asarray(msg.data, dtype=np.float64))
+            elif name == "belief":
+                rows = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
+                rec.beliefs[answered_step(_label(msg))] = (rows[0], rows[1])
+            elif name == "surprise":
+                rec.surprises[answered_step(_label(msg))] = np.asarray(msg.data, dtype=np.float64)
+            elif name == "env_info":
+                rec.env_info = json.loads(msg.data)
+            elif name == "model":
+                rec.models.append(json.loads(msg.data))
+        if not rec.transitions:
+            raise RecordingError(f"{rec.path}: no transitions recorded")
+        return rec
+
+    def _add_transition(self, msg) -> None:
+        label = _label(msg)
+        if self.label and label != self.label:
+            raise RecordingError(f"{self.path}: transitions of two different streams")
+        self.label = label
+        data = np.asarray(msg.data, dtype=np.float64)
+        tr = decode_transition(data, len(obs_names_from_label(label)))
+        if self.transitions:
+            last_data, last = self.transitions[-1]
+            if tr.step == last.step and np.array_equal(data, last_data):
+                return  # the sim re-sent it while waiting
+            if tr.step <= last.step:
+                raise RecordingError(f"{self.path}: step {tr.step} after step {last.step}: the recording "
+                                     "holds more than one run of the sim; record one run per file")
+        self.transitions.append((data, tr))
+
+    @property
+    def obs_names(self) -> tuple[str, ...]:
+        return obs_names_from_label(self.label)
+
+    def episodes(self) -> list[Episode]:
+        """Per-episode returns of the recorded run, in order."""
+        episodes: list[Episode] = []
+        for _, tr in self.transitions:
+            if not episodes or (episodes[-1].task, episodes[-1].episode) != (tr.task, tr.episode):
+                episodes.append(Episode(tr.task, tr.episode, 0, 0.0, False))
+            ep = episodes[-1]
+            if not tr.episode_start:
+                ep.steps += 1
+                ep.ret += tr.reward
+            ep.complete = ep.complete or tr.done
+        return episodes
+
+
+def _label(msg) -> str:
+    return msg.layout.dim[0].label if msg.layout.dim else ""
+
+
+def _decoded_messages(path: Path):
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such recording")
+    with open(path, "rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except (McapError, EOFError, ValueError):
+            summary = None  # the recorder was killed before it wrote the summary
+        f.seek(0)
+        if summary is not None:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            yield from ((c.topic, m) for _, c, _, m in reader.iter_decoded_messages(log_time_order=True))
+            return
+        reader = NonSeekingReader(f, decoder_factories=[DecoderFactory()])
+        try:
+            yield from ((c.topic, m) for _, c, _, m in reader.iter_decoded_messages())
+        except (McapError, EOFError, ValueError):
+            return  # the recording ends where the killed recorder stopped writing

@@ -1,0 +1,100 @@
+"""What a recorded run shows: per-episode returns and the belief over time, as a table and a plot.
+
+    python -m fastadapt_ros.recording_report RUN.mcap [--plot RUN.png]
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fastadapt_ros.recording import Recording, RecordingError
+
+
+@dataclass
+class BeliefTrace:
+    """A belief (and surprise) per step of a recording, as recorded or as replayed."""
+
+    steps: np.ndarray
+    means: np.ndarray  # [N, L]
+    logvars: np.ndarray  # [N, L]
+    surprise_steps: np.ndarray
+    surprises: np.ndarray
+
+    @classmethod
+    def recorded(cls, rec: Recording) -> "BeliefTrace":
+        steps = np.array(sorted(rec.beliefs), dtype=int)
+        width = len(next(iter(rec.beliefs.values()))[0]) if rec.beliefs else 0
+        means = np.array([rec.beliefs[s][0] for s in steps]).reshape(-1, width)
+        logvars = np.array([rec.beliefs[s][1] for s in steps]).reshape(-1, width)
+        surprise_steps = np.array(sorted(rec.surprises), dtype=int)
+        surprises = np.array([rec.surprises[s][2] for s in surprise_steps])
+        return cls(steps, means, logvars, surprise_steps, surprises)
+
+
+def episode_table(rec: Recording) -> str:
+    lines = [f"{'task':>5} {'episode':>7} {'steps':>6} {'return':>10}"]
+    for ep in rec.episodes():
+        note = "" if ep.complete else "  (cut off by the recording)"
+        lines.append(f"{ep.task:>5} {ep.episode + 1:>7} {ep.steps:>6} {ep.ret:>10.2f}{note}")
+    return "\n".join(lines)
+
+
+def plot_recording(rec: Recording, trace: BeliefTrace, path: Path, title: str) -> Path:
+    """Reward, latent mean (with one standard deviation) and surprise over the recorded steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    steps = np.array([tr.step for _, tr in rec.transitions])
+    rewards = np.array([np.nan if tr.episode_start else tr.reward for _, tr in rec.transitions])
+    fig, (ax_r, ax_b, ax_s) = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    ax_r.plot(steps, rewards, color="k", linewidth=0.8)
+    ax_r.set_ylabel("reward")
+    std = np.exp(0.5 * trace.logvars)
+    for i in range(trace.means.shape[1]):
+        ax_b.plot(trace.steps, trace.means[:, i], linewidth=0.9, label=f"latent {i}")
+        ax_b.fill_between(trace.steps, trace.means[:, i] - std[:, i], trace.means[:, i] + std[:, i], alpha=0.2)
+    ax_b.set_ylabel("belief mean ± std")
+    if trace.means.shape[1] <= 8:
+        ax_b.legend(loc="upper right", fontsize=7, ncol=4)
+    ax_s.plot(trace.surprise_steps, trace.surprises, color="C3", linewidth=0.8)
+    ax_s.set_ylabel("surprise (reward NLL)")
+    ax_s.set_xlabel("step")
+    if trace.surprises.size and np.nanmax(trace.surprises) > 0:
+        ax_s.set_yscale("symlog", linthresh=1e-2)
+    for _, tr in rec.transitions:
+        if tr.episode_start:
+            for ax in (ax_r, ax_b, ax_s):
+                ax.axvline(tr.step, color="k" if tr.new_task else "grey", linewidth=1.2 if tr.new_task else 0.5,
+                           linestyle="-" if tr.new_task else ":")
+    ax_r.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("recording", type=Path)
+    parser.add_argument("--plot", type=Path, help="write the plot here (default: next to the recording, .png)")
+    args = parser.parse_args(argv)
+    try:
+        rec = Recording.load(args.recording)
+    except RecordingError as e:
+        raise SystemExit(f"error: {e}") from None
+    env = (rec.env_info or {}).get("env_id", "unknown env")
+    agents = ", ".join(f"{m['algorithm']} {Path(m['checkpoint']).name}" for m in rec.models) or "not recorded"
+    print(f"{args.recording}: {env}, {len(rec.transitions)} steps, agent(s): {agents}")
+    print(episode_table(rec))
+    plot = plot_recording(rec, BeliefTrace.recorded(rec), args.plot or args.recording.with_suffix(".png"),
+                          f"{args.recording.name}: {env}, recorded belief")
+    print(f"plot: {plot}")
+
+
+if __name__ == "__main__":
+    main()

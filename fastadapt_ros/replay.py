@@ -1,0 +1,139 @@
+"""Feed a recorded run into an agent offline (no DDS) and compare with what was recorded.
+
+    python -m fastadapt_ros.replay RUN.mcap                      # the recorded agent: reproduce it
+    python -m fastadapt_ros.replay RUN.mcap --checkpoint A.safetensors [--plot A.png]
+
+The transitions are replayed from the first task start in the recording (where the belief is
+the prior), each with the action the sim applied before it, through the same ``OnlineAgent``
+the policy node runs. With the checkpoint that made the recording the beliefs and (for a
+deterministic policy) the actions must come out as recorded; with another checkpoint A it shows
+how A's belief behaves on B's behaviour (thesis §9.3): its surprise and what A would have done.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
+from fastadapt_ros.online_agent import OnlineAgent, TransitionRejected
+from fastadapt_ros.recording import Recording, RecordingError
+from fastadapt_ros.recording_report import BeliefTrace, plot_recording
+
+TOLERANCE = 1e-5
+
+
+@dataclass
+class ReplayResult:
+    steps: list[int] = field(default_factory=list)
+    means: list[np.ndarray] = field(default_factory=list)
+    logvars: list[np.ndarray] = field(default_factory=list)
+    actions: dict[int, np.ndarray] = field(default_factory=dict)
+    surprises: dict[int, float] = field(default_factory=dict)
+    belief_error: float = 0.0  # largest |replayed - recorded| over the compared beliefs
+    action_error: float = 0.0
+    compared_beliefs: int = 0
+    compared_actions: int = 0
+    missing_actions: int = 0  # steps whose previous action the recording lacks
+
+    def trace(self) -> BeliefTrace:
+        steps = sorted(self.surprises)
+        return BeliefTrace(np.array(self.steps), np.array(self.means), np.array(self.logvars),
+                           np.array(steps, dtype=int), np.array([self.surprises[s] for s in steps]))
+
+
+def replay(rec: Recording, online: OnlineAgent) -> ReplayResult:
+    starts = [i for i, (_, tr) in enumerate(rec.transitions) if tr.new_task]
+    if not starts:
+        raise RecordingError(f"{rec.path}: no task starts in the recording, so the belief at its first step "
+                             "is unknown; record from before a task starts")
+    result = ReplayResult()
+    for data, tr in rec.transitions[starts[0]:]:
+        prev = None
+        if not tr.episode_start:
+            prev = rec.actions.get(tr.step - 1)
+            result.missing_actions += prev is None
+        try:
+            out = online.step(rec.label, data, prev_action=prev)
+        except TransitionRejected as e:
+            raise RecordingError(f"{rec.path}: step {tr.step}: {e}") from None
+        mean, logvar = out.belief.mean[0].numpy(), out.belief.logvar[0].numpy()
+        result.steps.append(tr.step)
+        result.means.append(mean)
+        result.logvars.append(logvar)
+        result.actions[tr.step] = out.action
+        if out.surprise is not None:
+            result.surprises[tr.step] = out.surprise.surprise
+        if tr.step in rec.beliefs:
+            rec_mean, rec_logvar = rec.beliefs[tr.step]
+            error = max(np.abs(mean - rec_mean).max(), np.abs(logvar - rec_logvar).max())
+            result.belief_error = max(result.belief_error, float(error))
+            result.compared_beliefs += 1
+        if tr.step in rec.actions:
+            result.action_error = max(result.action_error, float(np.abs(out.action - rec.actions[tr.step]).max()))
+            result.compared_actions += 1
+    return result
+
+
+def recorded_checkpoint(rec: Recording) -> dict:
+    if not rec.models:
+        raise RecordingError(f"{rec.path}: the recording does not say which checkpoint acted (no "
+                             "/policy_node/model); pass --checkpoint")
+    if len({m["sha256"] for m in rec.models}) > 1:
+        raise RecordingError(f"{rec.path}: the checkpoint was swapped during the recording; pass --checkpoint")
+    return rec.models[0]
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("recording", type=Path)
+    parser.add_argument("--checkpoint", help="agent to replay (default: the one that made the recording)")
+    parser.add_argument("--plot", type=Path, help="plot the replayed belief and surprise to this file")
+    args = parser.parse_args(argv)
+    try:
+        rec = Recording.load(args.recording)
+        recorded = recorded_checkpoint(rec) if not args.checkpoint else (rec.models[0] if rec.models else None)
+        path = args.checkpoint or recorded["checkpoint"]
+        agent, info = load_checkpoint(path)
+        if agent.is_oracle:
+            raise CheckpointError(f"{path}: a multi-task oracle needs the true task; it cannot be replayed")
+        if info.observation_space.names != rec.obs_names:
+            raise CheckpointError(f"{path} is for {info.env_id}; the recording's observations differ")
+        deterministic = bool((recorded or {}).get("deterministic", True))
+        result = replay(rec, OnlineAgent(agent, deterministic))
+    except (RecordingError, CheckpointError) as e:
+        raise SystemExit(f"error: {e}") from None
+
+    same = recorded is not None and hashlib.sha256(Path(path).read_bytes()).hexdigest() == recorded["sha256"]
+    made_by = f"{recorded['algorithm']} {recorded['checkpoint']}" if recorded else "an unrecorded agent"
+    print(f"{args.recording}: {len(result.steps)} steps from step {result.steps[0]}, made by {made_by}")
+    print(f"replayed with {path} ({info.algorithm}, {info.frames} frames)"
+          f"{' - the recorded checkpoint' if same else ''}")
+    if result.missing_actions:
+        print(f"warning: {result.missing_actions} steps lack the recorded action before them; "
+              "the replayed agent's own action stood in")
+    surprises = np.array(list(result.surprises.values()))
+    action_gap = np.mean([np.abs(result.actions[s] - rec.actions[s]).mean() for s in result.actions
+                          if s in rec.actions])
+    print(f"belief: {result.compared_beliefs} compared, max |replayed - recorded| {result.belief_error:.2e}")
+    print(f"action: {result.compared_actions} compared, max |replayed - recorded| {result.action_error:.2e}, "
+          f"mean {action_gap:.3g}")
+    if surprises.size:
+        print(f"surprise: mean {surprises.mean():.4g}, median {np.median(surprises):.4g}, max {surprises.max():.4g}")
+    if same:
+        reproduced = result.belief_error <= TOLERANCE and (not deterministic or result.action_error <= TOLERANCE)
+        print("reproduced: the recorded beliefs and actions" if reproduced else
+              f"NOT reproduced (tolerance {TOLERANCE})")
+        if not reproduced:
+            raise SystemExit(1)
+    if args.plot:
+        env = info.env_id
+        plot_recording(rec, result.trace(), args.plot, f"{args.recording.name}: {env}, belief of {Path(path).name}")
+        print(f"plot: {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
