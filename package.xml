@@ -14,10 +14,13 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <!-- PyTorch, MuJoCo, gymnasium and safetensors come from PyPI: see requirements.txt. -->
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- PyTorch, MuJoCo, gymnasium, safetensors and mcap come from PyPI: see requirements.txt. -->
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-yaml</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -25,6 +25,9 @@ setup(
             "policy_node = fastadapt_ros.policy_node:main",
             "sim_node = sim_bridge.sim_node:main",
             "make_checkpoint = fastadapt_ros.make_checkpoint:main",
+            "recorder_node = fastadapt_ros.recorder_node:main",
+            "replay = fastadapt_ros.replay:main",
+            "recording_report = fastadapt_ros.recording_report:main",
         ],
     },
 )

@@ -93,11 +93,15 @@ class RecorderNode(Node):
         ).value
         self._wanted = [self.resolve_topic_name(t) for t in topics]
         self.writer = RosMcapWriter(output)
-        self._recorded = {}
-        self._types: dict[str, str] = {}
-        self.create_timer(0.2, self._subscribe_to_new_topics)
-        self._subscribe_to_new_topics()
-        self.get_logger().info(f"recording {', '.join(self._wanted)} to {Path(output).resolve()}")
+        try:  # a Ctrl-C while starting up still closes the file
+            self._recorded = {}
+            self._types: dict[str, str] = {}
+            self.create_timer(0.2, self._subscribe_to_new_topics)
+            self._subscribe_to_new_topics()
+            self.get_logger().info(f"recording {', '.join(self._wanted)} to {Path(output).resolve()}")
+        except BaseException:
+            self.writer.close()
+            raise
 
     @property
     def subscribed(self) -> list[str]:

@@ -120,6 +120,6 @@ def _decoded_messages(path: Path):
             return
         reader = NonSeekingReader(f, decoder_factories=[DecoderFactory()])
         try:
-            yield from ((c.topic, m) for _, c, _, m in reader.iter_decoded_messages())
+            yield from ((c.topic, m) for _, c, _, m in reader.iter_decoded_messages(log_time_order=False))
         except (McapError, EOFError, ValueError):
             return  # the recording ends where the killed recorder stopped writing

@@ -10,6 +10,7 @@ import sysconfig
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ["setup.py", "setup.cfg", "package.xml", "resource", "fastadapt_ros", "sim_bridge",
@@ -45,7 +46,7 @@ def site_packages(prefix: Path) -> Path:
 
 def test_executables_and_ament_index_where_ros2_run_looks(colcon_install):
     prefix = colcon_install
-    for exe in ("policy_node", "sim_node", "make_checkpoint"):
+    for exe in ("policy_node", "sim_node", "recorder_node", "make_checkpoint", "replay", "recording_report"):
         path = prefix / "lib" / "fastadapt_ros" / exe
         assert path.is_file() and os.access(path, os.X_OK), path
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "fastadapt_ros").is_file()
@@ -56,15 +57,17 @@ def test_executables_and_ament_index_where_ros2_run_looks(colcon_install):
         assert (site_packages(prefix) / package / "__init__.py").is_file()
 
 
-@pytest.mark.parametrize("executable", ["policy_node", "sim_node"])
-def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_install, ros_domain, executable):
+@pytest.mark.parametrize("executable", ["policy_node", "sim_node", "recorder_node"])
+def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_install, ros_domain, executable,
+                                                                     tmp_path):
     prefix = colcon_install
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     checkpoint = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-varibad.safetensors"
-    expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir: 2 episode(s) per task"}
+    expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir: 2 episode(s) per task",
+                "recorder_node": f"to {tmp_path}/fastadapt_"}
     # As `ros2 run fastadapt_ros <executable>` in a shell that sourced the workspace.
     command = f"source {prefix.parent / 'setup.bash'} && exec {prefix / 'lib' / 'fastadapt_ros' / executable}"
-    proc = subprocess.Popen(["bash", "-c", command], env=env, cwd="/",
+    proc = subprocess.Popen(["bash", "-c", command], env=env, cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         seen = []
@@ -75,6 +78,10 @@ def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_ins
         assert expected[executable] in seen[-1], "".join(seen)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=20) == 0, proc.stdout.read()
+        if executable == "recorder_node":  # Ctrl-C closed the recording with its summary
+            (recording,) = tmp_path.glob("fastadapt_*.mcap")
+            with open(recording, "rb") as f:
+                assert make_reader(f).get_summary() is not None
     finally:
         proc.kill()
         proc.wait()

@@ -1,0 +1,143 @@
+"""Recording a live run to MCAP, reading it back, replaying it offline and reporting on it."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.parameter import Parameter
+from std_msgs.msg import String
+
+from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+from fastadapt_ros.online_agent import OnlineAgent
+from fastadapt_ros.policy_node import PolicyNode, default_checkpoint
+from fastadapt_ros.recorder_node import KNOWN_TOPICS, RecorderNode
+from fastadapt_ros import recording_report, replay
+from fastadapt_ros.recording import Recording
+import conftest
+from probe import Probe
+from ros_harness import RosHarness, wait_for
+from sim_bridge.sim_node import SimNode
+
+ENV = "HalfCheetahDir"
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory):
+    """One recorded run of the shipped agent (two episodes), shared by the tests below."""
+    ros = RosHarness(1 + next(conftest._domains) % 100)
+    path = tmp_path_factory.mktemp("recording") / "run.mcap"
+    try:
+        recorder = ros.start(RecorderNode, parameter_overrides=[
+            Parameter("output", value=str(path)), Parameter("topics", value=[*KNOWN_TOPICS, "operator_note"])])
+        probe = ros.start(Probe)
+        note_pub = probe.create_publisher(String, "operator_note", 10)
+        policy = ros.start(PolicyNode)
+        wait_for(lambda: policy.action_pub.get_subscription_count() >= 2, 20, "the recorder on the policy's topics")
+        sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value=ENV),
+                                                      Parameter("max_episodes", value=2)])
+        wait_for(sim.finished.is_set, 60, "two episodes")
+        wait_for(lambda: "/operator_note" in recorder.subscribed, 10, "the recorder to find a new topic")
+        note_pub.publish(String(data="cheetah looked fine"))
+        wait_for(lambda: recorder.writer.message_counts.get("/operator_note", 0) >= 1
+                 and recorder.writer.message_counts.get("/belief", 0) == sim.steps_published, 20,
+                 "the recorder to catch up")
+        steps, returns = sim.steps_published, list(sim.episode_returns)
+        ros.stop(recorder)  # closes the file with its summary
+    finally:
+        ros.shutdown()
+    return path, steps, returns
+
+
+def test_the_file_is_a_ros2_mcap_whose_every_message_decodes(recorded_run):
+    path, steps, _ = recorded_run
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        schemas, channels = summary.schemas, summary.channels
+        assert {s.encoding for s in schemas.values()} == {"ros2msg"}
+        assert {c.message_encoding for c in channels.values()} == {"cdr"}
+        by_name = {s.name: s.data.decode() for s in schemas.values()}
+        assert "MSG: std_msgs/msg/MultiArrayLayout" in by_name["std_msgs/msg/Float64MultiArray"]
+        assert "MSG: builtin_interfaces/msg/Time" in by_name["sensor_msgs/msg/JointState"]
+        for channel in channels.values():
+            (profile, *_) = yaml.safe_load(channel.metadata["offered_qos_profiles"])
+            assert profile["reliability"] in ("reliable", "best_effort") and "durability" in profile
+        latched = yaml.safe_load(next(c for c in channels.values() if c.topic == "/env_info")
+                                 .metadata["offered_qos_profiles"])
+        assert latched[0]["durability"] == "transient_local"
+        counts: dict[int, int] = {}
+        for _, channel, message, decoded in reader.iter_decoded_messages():
+            counts[channel.id] = counts.get(channel.id, 0) + 1
+            assert decoded is not None
+        assert summary.statistics.message_count == sum(counts.values())
+        assert dict(summary.statistics.channel_message_counts) == counts
+    topics = {c.topic for c in channels.values()}
+    assert topics == {*KNOWN_TOPICS, "/operator_note"}
+
+    rec = Recording.load(path)
+    assert [tr.step for _, tr in rec.transitions] == list(range(steps))
+    assert sorted(rec.actions) == sorted(rec.beliefs) == list(range(steps))
+    assert rec.models[0]["checkpoint"] == default_checkpoint() and rec.env_info["env_id"] == ENV
+
+
+def test_replay_reproduces_the_recorded_beliefs_and_actions_and_returns(recorded_run, capsys):
+    path, steps, returns = recorded_run
+    rec = Recording.load(path)
+    assert [round(e.ret, 6) for e in rec.episodes()] == [round(r, 6) for r in returns]
+    agent, _ = load_checkpoint(default_checkpoint())
+    result = replay.replay(rec, OnlineAgent(agent))
+    assert result.steps == list(range(steps)) and result.compared_beliefs == steps and result.missing_actions == 0
+    assert result.belief_error <= 1e-6 and result.action_error <= 1e-6
+    replay.main([str(path)])
+    assert "reproduced: the recorded beliefs and actions" in capsys.readouterr().out
+
+
+def test_another_checkpoint_on_the_recording_and_the_report(recorded_run, tmp_path, capsys):
+    path, steps, returns = recorded_run
+    other = make_untrained_checkpoint(ENV, tmp_path / "untrained.safetensors", 5)
+    replay.main([str(path), "--checkpoint", str(other), "--plot", str(tmp_path / "other.png")])
+    out = capsys.readouterr().out
+    assert "the recorded checkpoint" not in out and "reproduced" not in out
+    belief_error = float(out.split("belief: ")[1].split("recorded| ")[1].split()[0])
+    assert belief_error > 0.1  # another encoder, another belief on the same behaviour
+    assert (tmp_path / "other.png").stat().st_size > 10_000
+
+    recording_report.main([str(path), "--plot", str(tmp_path / "report.png")])
+    out = capsys.readouterr().out
+    assert f"{returns[0]:.2f}" in out and f"{returns[1]:.2f}" in out
+    assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_a_killed_recorder_leaves_what_it_wrote_readable(tmp_path):
+    """The recorder process dies without closing the file: every finished chunk still reads back."""
+    path = tmp_path / "killed.mcap"
+    script = textwrap.dedent(f"""
+        import os
+        from rclpy.serialization import serialize_message
+        from fastadapt_ros import ros_interface as ri
+        from fastadapt_ros.mcap_writer import RosMcapWriter
+        from fastadapt_ros.wire_format import Transition, transition_label
+        import numpy as np
+        writer = RosMcapWriter({str(path)!r})
+        writer.add_channel("/transition", "std_msgs/msg/Float64MultiArray", {{"offered_qos_profiles": ""}})
+        label = transition_label([f"o{{i}}" for i in range(20)])
+        rng = np.random.default_rng(0)
+        for step in range(5000):
+            tr = Transition(step, 0, 0, step, 0.1, False, False, step == 0, step == 0, rng.normal(size=20))
+            writer.write("/transition", serialize_message(ri.transition_msg(tr, label)), step, step)
+        os._exit(0)  # as if killed: no close, no summary
+    """)
+    subprocess.run([sys.executable, "-c", script], check=True, env={**os.environ, "PYTHONPATH": str(conftest.ROOT)})
+    rec = Recording.load(path)
+    steps = [tr.step for _, tr in rec.transitions]
+    assert steps == list(range(len(steps))) and 1000 < len(steps) < 5000
+    assert np.isfinite(rec.transitions[-1][1].obs).all()
