@@ -71,7 +71,9 @@ class ActorCritic(nn.Module):
         x = self.trunk(x)
         value = self.value_head(x).squeeze(-1)
         logits = self.action_head(x)
+        # The network's outputs are valid parameters by construction: checking them every call
+        # costs a fifth of a deployed agent's step.
         if self.discrete:
-            return Categorical(logits=logits), value
+            return Categorical(logits=logits, validate_args=False), value
         mean = torch.tanh(logits) if self.arch.squash_action_mean else logits
-        return DiagonalGaussian(mean, self.log_std.exp().expand_as(mean)), value
+        return DiagonalGaussian(mean, self.log_std.exp().expand_as(mean), validate_args=False), value

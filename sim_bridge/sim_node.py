@@ -50,6 +50,11 @@ class SimNode(Node):
             "allow_task_outside_support", False,
             _describe("accept a fixed task outside the training distribution (to test generalisation)"),
         ).value
+        self._min_subscribers = self.declare_parameter(
+            "min_subscribers", 0,
+            _describe("hold the first transition until this many subscribers (the policy node, a recorder) "
+                      "match 'transition', so that none misses the start"),
+        ).value
         self.declare_parameter("max_episodes", 0, _describe("stop after this many episodes (0 runs forever)", False))
         self.declare_parameter(
             "resend_period_s", 0.25,
@@ -77,22 +82,37 @@ class SimNode(Node):
         self.actions_applied = 0
         self.actions_rejected = 0
         self.stale_actions = 0
+        self.resends = 0
+        self._first_action_at: float | None = None
         self._restart_request: str | None = None
         self._episode_return = 0.0
         self._sim_steps = 0
         self._pending: StepResult | None = None
         self._pending_msg: Float64MultiArray | None = None
         self._published_at = self._sent_at = time.monotonic()
-        self._publish(self.bamdp.start_task())
+        self._first_result = self.bamdp.start_task()
+        if not self._min_subscribers:
+            self._publish(self._first_result)
         self.get_logger().info(
             f"{env_id}: {episodes} episode(s) per task of {self.env.horizon} steps, "
             f"task {'fixed at ' + str(fixed_task) if fixed_task else 'sampled'}; waiting for actions on "
             f"'{self.resolve_topic_name(ri.ACTION_TOPIC)}'"
+            + (f" once {self._min_subscribers} subscriber(s) listen" if self._min_subscribers else "")
         )
 
     def destroy_node(self):
+        if not self.finished.is_set():
+            self.get_logger().info(f"stopping: {self.loop_summary()}")
         self.env.close()
         return super().destroy_node()
+
+    def loop_summary(self) -> str:
+        """How the loop went: its rate, and every re-send, late repeat or refused action."""
+        seconds = time.monotonic() - (self._first_action_at or time.monotonic())
+        rate = self.actions_applied / seconds if seconds > 0 else 0.0
+        return (f"{self.actions_applied} actions applied in {seconds:.2f} s ({rate:.0f} steps/s); "
+                f"{self.steps_published} transitions, {self.resends} re-sent, {self.stale_actions} stale "
+                f"and {self.actions_rejected} refused actions")
 
     def env_info(self) -> dict:
         return {
@@ -112,13 +132,16 @@ class SimNode(Node):
             return
         label = ri.array_label(msg)
         answered = answered_step(label)
-        if label == SAFE_ACTION_LABEL or (answered is not None and answered != self.steps_published - 1):
-            self.stale_actions += 1  # a repeat for a step already applied, or a stall's stand-in
+        late = answered is not None and answered != self.steps_published - 1  # for a step already applied
+        if self._pending is None or label == SAFE_ACTION_LABEL or late:
+            self.stale_actions += 1  # nothing to answer yet, a late repeat, or a stall's stand-in
             return
         action = self._parse_action(msg.data)
         if action is None:
             return
         self.actions_applied += 1
+        if self._first_action_at is None:
+            self._first_action_at = time.monotonic()
         pending = self._pending
         if self._restart_request is not None:
             request, self._restart_request = self._restart_request, None
@@ -128,8 +151,8 @@ class SimNode(Node):
             self._log_episode_end(pending)
             max_episodes = self.get_parameter("max_episodes").value
             if max_episodes and len(self.episode_returns) >= max_episodes:
-                self.get_logger().info(f"finished {max_episodes} episodes")
                 self.finished.set()
+                self.get_logger().info(f"finished {max_episodes} episodes: {self.loop_summary()}")
                 return
             result = self.bamdp.next_episode()
         else:
@@ -195,12 +218,17 @@ class SimNode(Node):
     def _while_waiting(self) -> None:
         if self.finished.is_set():
             return
+        if self._pending is None:
+            if self._transition_pub.get_subscription_count() >= self._min_subscribers:
+                self._publish(self._first_result)
+            return
         now = time.monotonic()
         # A policy node that starts (or restarts) after a transition was sent never saw it:
         # send the same step again. One that did see it ignores the repeat.
         if now - self._sent_at > self.get_parameter("resend_period_s").value:
             self._transition_pub.publish(self._pending_msg)
             self._sent_at = now
+            self.resends += 1
         waited = now - self._published_at
         if waited > self.get_parameter("wait_warning_s").value:
             self.get_logger().warn(

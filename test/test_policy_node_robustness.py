@@ -41,6 +41,14 @@ def start_pair(ros, checkpoint, **params):
     return driver, policy, transition_label(env.observation_spec.names)
 
 
+def start_watched_sim(probe, policy, ros, **params):
+    """A sim whose every message, and every reply to it, reaches ``probe``."""
+    wait_for(lambda: all(p.get_subscription_count() >= 1 for p in (policy.action_pub, policy.belief_pub,
+                                                                    policy.surprise_pub)), 20, "probe matched")
+    overrides = {"env": ENV, "min_subscribers": 2, **params}
+    return ros.start(SimNode, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+
+
 def transition(step, t, obs, reward=0.0, start=False):
     return Transition(step, 0, 0, t, reward, False, False, start, start and step == 0, obs)
 
@@ -146,7 +154,7 @@ def test_checkpoint_swaps_at_full_rate_never_mix_models_or_miss_a_step(ros, tmp_
 
     probe = ros.start(Probe)
     policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(paths[0]))])
-    sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value=ENV), Parameter("max_episodes", value=4)])
+    sim = start_watched_sim(probe, policy, ros, max_episodes=4)
     done = threading.Event()
     outcomes = []
 
@@ -202,9 +210,8 @@ def test_surprise_rises_when_the_task_leaves_the_training_distribution(ros):
     for direction in (1.0, 3.0):
         probe = ros.start(Probe)
         policy = ros.start(PolicyNode)
-        sim = ros.start(SimNode, parameter_overrides=[
-            Parameter("env", value=ENV), Parameter("task", value=[direction]), Parameter("max_episodes", value=1),
-            Parameter("allow_task_outside_support", value=True)])
+        sim = start_watched_sim(probe, policy, ros, task=[direction], max_episodes=1,
+                                allow_task_outside_support=True)
         wait_for(sim.finished.is_set, 60, f"an episode in direction {direction}")
         wait_for(lambda: len(probe.surprise_by_step) >= 199, 10, "a surprise per transition")
         late = [v[2] for s, v in probe.surprise_by_step.items() if s >= 50]

@@ -40,9 +40,10 @@ def recorded_run(tmp_path_factory):
         probe = ros.start(Probe)
         note_pub = probe.create_publisher(String, "operator_note", 10)
         policy = ros.start(PolicyNode)
-        wait_for(lambda: policy.action_pub.get_subscription_count() >= 2, 20, "the recorder on the policy's topics")
-        sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value=ENV),
-                                                      Parameter("max_episodes", value=2)])
+        wait_for(lambda: all(p.get_subscription_count() == 2 for p in (
+            policy.action_pub, policy.belief_pub, policy.surprise_pub)), 20, "the recorder on the policy's topics")
+        sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value=ENV), Parameter("max_episodes", value=2),
+                                                      Parameter("min_subscribers", value=3)])
         wait_for(sim.finished.is_set, 60, "two episodes")
         wait_for(lambda: "/operator_note" in recorder.subscribed, 10, "the recorder to find a new topic")
         note_pub.publish(String(data="cheetah looked fine"))
