@@ -221,3 +221,17 @@ def test_surprise_rises_when_the_task_leaves_the_training_distribution(ros):
         for node in (sim, policy, probe):
             ros.stop(node)
     assert mean_surprise[3.0] > 10 * mean_surprise[1.0], mean_surprise
+
+
+def test_a_restarted_sim_is_picked_up_after_a_stall(ros):
+    probe = ros.start(Probe)
+    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("stall_timeout_s", value=0.3),
+                                                        Parameter("diagnostics_period_s", value=0.2)])
+    sim = start_watched_sim(probe, policy, ros, max_episodes=1)
+    wait_for(sim.finished.is_set, 60, "the first sim's episode")
+    steps = sim.steps_published
+    ros.stop(sim)
+    wait_for(lambda: any(d["message"].startswith("stalled") for d in probe.diagnostics), 10, "the stall")
+    sim = start_watched_sim(probe, policy, ros, max_episodes=1, seed=5)  # its steps count from 0 again
+    wait_for(sim.finished.is_set, 60, "the restarted sim's episode")
+    assert policy.transitions_processed == steps + sim.steps_published and policy.transitions_rejected == 0
