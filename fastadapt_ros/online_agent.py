@@ -1,8 +1,9 @@
 """One agent following one live (or recorded) transition stream, without ROS.
 
 ``OnlineAgent.step`` takes a transition message's label and data, checks it against the model
-and against the stream so far, and returns the action, the new belief and the surprise, or
-raises ``TransitionRejected`` saying why. ``policy_node`` runs it on live messages and
+and against the stream so far, and returns the action and the new belief, or raises
+``TransitionRejected`` saying why; ``last_surprise`` then says how surprised the belief was
+(computed on demand, so that a node can send the action first). ``policy_node`` runs it on live messages and
 ``fastadapt_ros.replay`` on recorded ones, so a replay computes exactly what the node did.
 """
 from __future__ import annotations
@@ -41,7 +42,6 @@ class StepOutput:
     transition: Transition
     action: np.ndarray  # as applied: clipped to the action space's bounds (float64)
     belief: Belief | None  # None for a repeated step (the belief did not change)
-    surprise: Surprise | None  # None at episode starts and without a reward decoder
 
     @property
     def repeated(self) -> bool:
@@ -67,6 +67,8 @@ class OnlineAgent:
         self._last_data: np.ndarray | None = None
         self._prev_action: torch.Tensor | None = None  # the action applied after ``last``
         self._prev_obs: torch.Tensor | None = None  # the observation of ``last``
+        self._surprise_inputs: tuple | None = None  # what ``last_surprise`` decodes
+        self._surprise: Surprise | None = None
 
     def continue_from(self, other: "OnlineAgent") -> None:
         """Take over another agent's stream position (a checkpoint swap); the belief restarts."""
@@ -93,7 +95,7 @@ class OnlineAgent:
         values = np.asarray(data, dtype=np.float64)
         if self.last is not None and tr.step == self.last_step:
             if np.array_equal(values, self._last_data):
-                return StepOutput(tr, self.last.action, None, None)
+                return StepOutput(tr, self.last.action, None)
             raise TransitionRejected("conflicting_duplicate",
                                      f"transition {tr.step} differs from the step {tr.step} already answered")
         if tr.step < self.last_step and not tr.new_task:
@@ -108,20 +110,28 @@ class OnlineAgent:
         prev = self._prev_action if self._prev_action is not None else self.agent.null_action(1)
         with torch.no_grad():
             known = is_transition and self.surprise_enabled and self._prev_obs is not None
-            surprise = self._surprise(prev, tr, obs) if known else None
+            self._surprise_inputs = (self.belief.mean, self._prev_obs, prev, obs, tr.reward) if known else None
+            self._surprise = None
             belief, out = self.agent.step(
                 self.belief, obs, prev, torch.tensor([tr.reward], dtype=torch.float32),
                 torch.tensor([is_transition]), torch.tensor([tr.new_task]), self.deterministic,
             )
         applied = self.agent.applied_action(out.action)
         self.belief, self._prev_action, self._prev_obs, self._last_data = belief, applied, obs, values
-        self.last = StepOutput(tr, applied[0].numpy().astype(np.float64).reshape(-1), belief, surprise)
+        self.last = StepOutput(tr, applied[0].numpy().astype(np.float64).reshape(-1), belief)
         return self.last
 
-    def _surprise(self, prev_action: torch.Tensor, tr: Transition, obs: torch.Tensor) -> Surprise:
-        """How well the belief before this transition predicted its reward (at the belief mean)."""
-        decoder = self.agent.reward_decoder
-        prediction = decoder(self.belief.mean, self._prev_obs, self.agent.encoder_action(prev_action), obs)
-        reward = torch.tensor([tr.reward], dtype=torch.float32)
-        return Surprise(float(decoder.expected_reward_signal(prediction)[0]), tr.reward,
-                        float(decoder.reconstruction_loss(prediction, reward)[0]))
+    def last_surprise(self) -> Surprise | None:
+        """How well the belief before the last transition predicted its reward (at the belief mean).
+
+        None at episode starts, for repeated steps and without a reward decoder.
+        """
+        if self._surprise is None and self._surprise_inputs is not None:
+            latent, prev_obs, prev_action, obs, reward = self._surprise_inputs
+            decoder = self.agent.reward_decoder
+            with torch.no_grad():
+                prediction = decoder(latent, prev_obs, self.agent.encoder_action(prev_action), obs)
+                loss = decoder.reconstruction_loss(prediction, torch.tensor([reward], dtype=torch.float32))
+                self._surprise = Surprise(float(decoder.expected_reward_signal(prediction)[0]), reward,
+                                          float(loss[0]))
+        return self._surprise

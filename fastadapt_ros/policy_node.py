@@ -255,8 +255,9 @@ class PolicyNode(Node):
             step = out.transition.step
             mean, logvar = out.belief.mean[0].numpy(), out.belief.logvar[0].numpy()
             self.belief_pub.publish(ri.belief_msg(step, mean, logvar))
-            if out.surprise is not None and self._publish_surprise:
-                self.surprise_pub.publish(ri.surprise_msg(step, out.surprise.values()))
+            surprise = self._online.last_surprise() if self._publish_surprise else None
+            if surprise is not None:
+                self.surprise_pub.publish(ri.surprise_msg(step, surprise.values()))
         tr = out.transition
         if self._log_period and tr.step % self._log_period == 0:
             self.get_logger().info(

@@ -65,8 +65,9 @@ def replay(rec: Recording, online: OnlineAgent) -> ReplayResult:
         result.means.append(mean)
         result.logvars.append(logvar)
         result.actions[tr.step] = out.action
-        if out.surprise is not None:
-            result.surprises[tr.step] = out.surprise.surprise
+        surprise = online.last_surprise()
+        if surprise is not None:
+            result.surprises[tr.step] = surprise.surprise
         if tr.step in rec.beliefs:
             rec_mean, rec_logvar = rec.beliefs[tr.step]
             error = max(np.abs(mean - rec_mean).max(), np.abs(logvar - rec_logvar).max())
