@@ -5,6 +5,8 @@ Both use gymnasium's Ant model with control cost 0.5 * |a|^2 and contact cost
 - AntDir: run forwards or backwards along x, reward = direction * x velocity + 1 - costs.
 - AntGoal: reach a goal uniform in the disc of radius 3 (radius 3 * sqrt(u), so more goals lie
   far from the centre), reward = -|xy - goal|_1 - costs; the torso's x, y are observed.
+- SparseAntGoal (HyperX, appendix D.3): the same goals, reward 1 - |xy - goal|_2 within
+  distance 1 of the goal and -1 elsewhere, minus the costs.
 """
 from __future__ import annotations
 
@@ -19,6 +21,8 @@ from sim_bridge.task_env import DirectionTaskMixin, TaskEnv
 
 GOAL_DISC_RADIUS = 3.0
 SURVIVE_REWARD = 1.0
+#: Sparse AntGoal (HyperX, appendix D.3): goal-related reward only this close to the goal.
+SPARSE_GOAL_RADIUS = 1.0
 
 
 class _AntTaskEnv(MujocoRobotMixin, TaskEnv, AntEnv):
@@ -86,3 +90,11 @@ class AntGoal(_AntTaskEnv):
 
     def task_reward(self, xy_before, xy_after) -> float:
         return -float(np.abs(xy_after - self._goal).sum())
+
+
+class SparseAntGoal(AntGoal):
+    env_id = "SparseAntGoal"
+
+    def task_reward(self, xy_before, xy_after) -> float:
+        distance = float(np.linalg.norm(xy_after - self._goal))
+        return 1.0 - distance if distance <= SPARSE_GOAL_RADIUS else -SPARSE_GOAL_RADIUS

@@ -3,6 +3,7 @@
 Observation (20): joint positions without the root x, all joint velocities, and the torso's
 centre of mass (x, y, z), as in the benchmark implementation the thesis uses (HyperX's sparse
 variant explores on that x). Control cost 0.05 * |a|^2. No termination; H = 200.
+SparseHalfCheetahDir is HyperX's sparse HalfCheetahDir (appendix D.3).
 """
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ from sim_bridge.task_env import DirectionTaskMixin, TaskEnv
 
 CTRL_COST_WEIGHT = 0.05
 MAX_TARGET_VELOCITY = 2.0
+#: Sparse HalfCheetahDir (HyperX, appendix D.3): no task reward while |x| stays within this.
+SPARSE_HALF_WIDTH = 5.0
 
 
 class _HalfCheetahTaskEnv(MujocoRobotMixin, TaskEnv, HalfCheetahEnv):
@@ -36,15 +39,15 @@ class _HalfCheetahTaskEnv(MujocoRobotMixin, TaskEnv, HalfCheetahEnv):
         return np.concatenate((self.data.qpos[1:], self.data.qvel, torso))
 
     @abc.abstractmethod
-    def task_reward(self, forward_velocity: float) -> float:
-        """The task-dependent part of the reward."""
+    def task_reward(self, forward_velocity: float, x: float) -> float:
+        """The task-dependent part of the reward, given the velocity and the x reached."""
 
     def step(self, action):
         x_before = self.data.qpos[0]
         self.do_simulation(action, self.frame_skip)
         forward_velocity = (self.data.qpos[0] - x_before) / self.dt
         ctrl_cost = self.control_cost(action)
-        reward = self.task_reward(forward_velocity) - ctrl_cost
+        reward = self.task_reward(forward_velocity, float(self.data.qpos[0])) - ctrl_cost
         info = {"x_position": float(self.data.qpos[0]), "x_velocity": forward_velocity,
                 "reward_ctrl": -ctrl_cost}
         return self._get_obs(), reward, False, False, info
@@ -54,8 +57,21 @@ class HalfCheetahDir(DirectionTaskMixin, _HalfCheetahTaskEnv):
     """Run forwards (direction +1) or backwards (-1): reward = direction * velocity - ctrl."""
 
     env_id = "HalfCheetahDir"
-    def task_reward(self, forward_velocity: float) -> float:
+    def task_reward(self, forward_velocity: float, x: float) -> float:
         return self._direction * forward_velocity
+
+
+class SparseHalfCheetahDir(HalfCheetahDir):
+    """HyperX's sparse variant: only the control cost while |x| <= 5, the dense reward beyond.
+
+    One episode per task: the agent must find out which way pays within it.
+    """
+
+    env_id = "SparseHalfCheetahDir"
+    default_episodes_per_task = 1
+
+    def task_reward(self, forward_velocity: float, x: float) -> float:
+        return super().task_reward(forward_velocity, x) if abs(x) > SPARSE_HALF_WIDTH else 0.0
 
 
 class HalfCheetahVel(_HalfCheetahTaskEnv):
@@ -80,5 +96,5 @@ class HalfCheetahVel(_HalfCheetahTaskEnv):
     def get_task(self) -> np.ndarray:
         return np.array([self._target])
 
-    def task_reward(self, forward_velocity: float) -> float:
+    def task_reward(self, forward_velocity: float, x: float) -> float:
         return -abs(forward_velocity - self._target)

@@ -39,6 +39,8 @@ def test_sampling_is_seeded_and_valid(envs, env_id):
     ("SparsePointRobot", [0, -1]), ("SparsePointRobot", [0.5, 0.5]),
     ("HalfCheetahDir", [0.5]), ("HalfCheetahVel", [2.5]), ("HalfCheetahVel", [-0.1]),
     ("AntDir", [0.0]), ("AntGoal", [3.0, 0.5]), ("AntGoal", [1.0]), ("HalfCheetahDir", [float("nan")]),
+    ("TreasureMountain", [0.0, 0.5]), ("MultiStageGridworld", [8, 0, 0, 2, 6, 0]),
+    ("MultiStageGridworld", [6, 0, 0, 2, 6, 0]), ("SparseAntGoal", [0.0, 3.5]), ("SparseHalfCheetahDir", [2.0]),
 ])
 def test_tasks_outside_the_support_are_refused(envs, env_id, bad):
     env = envs[env_id]
