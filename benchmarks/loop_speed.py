@@ -101,8 +101,10 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def start(module: str, domain: int, *params: str) -> subprocess.Popen:
+def start(module: str, domain: int, *params: str, cpu: int | None = None) -> subprocess.Popen:
     args = [sys.executable, "-m", module, "--ros-args", *sum((["-p", p] for p in params), [])]
+    if cpu is not None:
+        args = ["taskset", "-c", str(cpu), *args]
     return subprocess.Popen(args, env={**os.environ, "ROS_DOMAIN_ID": str(domain), "PYTHONUNBUFFERED": "1"},
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -124,10 +126,10 @@ def loop_summary(sim_output: str) -> tuple[int, float, dict[str, int]]:
                                           "stale": int(stale), "refused": int(refused)}
 
 
-def run_loop(domain: int, episodes: int, soak_s: float) -> dict:
+def run_loop(domain: int, episodes: int, soak_s: float, pin: bool) -> dict:
     monitor = Monitor(domain)
-    policy = start("fastadapt_ros.policy_node", domain, "diagnostics_period_s:=0.5")
-    sim = start("sim_bridge.sim_node", domain, f"max_episodes:={episodes}")
+    policy = start("fastadapt_ros.policy_node", domain, "diagnostics_period_s:=0.5", cpu=1 if pin else None)
+    sim = start("sim_bridge.sim_node", domain, f"max_episodes:={episodes}", cpu=0 if pin else None)
     memory = []  # (seconds, policy MB, sim MB)
     started = time.monotonic()
     try:
@@ -154,6 +156,7 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=50, help="closed-loop episodes of 201 messages")
     parser.add_argument("--soak", type=float, default=0.0, help="run the loop this many seconds instead")
     parser.add_argument("--domain", type=int, default=87, help="ROS domain of the benchmark's nodes")
+    parser.add_argument("--pin", action="store_true", help="pin the sim to CPU 0 and the policy node to CPU 1")
     args = parser.parse_args(argv)
 
     alone = agent_step_alone(10_000)
@@ -161,7 +164,7 @@ def main(argv=None) -> None:
     print(f"agent step alone: mean {alone.mean() * 1e3:.3f} ms, p50 {np.percentile(alone, 50) * 1e3:.3f} ms, "
           f"p99 {np.percentile(alone, 99) * 1e3:.3f} ms ({alone_rate:.0f} steps/s), 10,000 steps")
 
-    loop = run_loop(args.domain, 0 if args.soak else args.episodes, args.soak)
+    loop = run_loop(args.domain, 0 if args.soak else args.episodes, args.soak, args.pin)
     rate = loop["applied"] / loop["seconds"]
     d = loop["policy"]
     print(f"closed loop sim_node <-> policy_node over DDS: {loop['applied']} steps in {loop['seconds']:.2f} s "

@@ -15,6 +15,7 @@ import torch
 
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.belief_encoder import Belief
+from fastadapt_ros.traced_step import TracedStep, traced
 from fastadapt_ros.wire_format import Transition, WireFormatError, decode_transition, transition_label
 
 #: Why a transition can be rejected; each is counted on /diagnostics.
@@ -60,7 +61,12 @@ class OnlineAgent:
     def __init__(self, agent: Agent, deterministic: bool = True, surprise: bool = True):
         self.agent = agent
         self.deterministic = deterministic
+        self._traced = TracedStep(agent)  # the deterministic step, three times faster
         self.surprise_enabled = surprise and agent.reward_decoder is not None
+        if self.surprise_enabled:
+            obs = torch.zeros(1, agent.observation_space.size)
+            example = (agent.prior(1).mean, obs, agent.encoder_action(agent.null_action(1)), obs)
+            self._predict_reward = traced(agent.reward_decoder, example)
         self.label = transition_label(agent.observation_space.names)
         self.belief: Belief = agent.prior(1)
         self.last: StepOutput | None = None
@@ -112,11 +118,13 @@ class OnlineAgent:
             known = is_transition and self.surprise_enabled and self._prev_obs is not None
             self._surprise_inputs = (self.belief.mean, self._prev_obs, prev, obs, tr.reward) if known else None
             self._surprise = None
-            belief, out = self.agent.step(
-                self.belief, obs, prev, torch.tensor([tr.reward], dtype=torch.float32),
-                torch.tensor([is_transition]), torch.tensor([tr.new_task]), self.deterministic,
-            )
-        applied = self.agent.applied_action(out.action)
+            inputs = (self.belief, obs, prev, torch.tensor([tr.reward], dtype=torch.float32),
+                      torch.tensor([is_transition]), torch.tensor([tr.new_task]))
+            if self.deterministic:
+                belief, applied = self._traced(*inputs)
+            else:
+                belief, out = self.agent.step(*inputs, deterministic=False)
+                applied = self.agent.applied_action(out.action)
         self.belief, self._prev_action, self._prev_obs, self._last_data = belief, applied, obs, values
         self.last = StepOutput(tr, applied[0].numpy().astype(np.float64).reshape(-1), belief)
         return self.last
@@ -130,7 +138,7 @@ class OnlineAgent:
             latent, prev_obs, prev_action, obs, reward = self._surprise_inputs
             decoder = self.agent.reward_decoder
             with torch.no_grad():
-                prediction = decoder(latent, prev_obs, self.agent.encoder_action(prev_action), obs)
+                prediction = self._predict_reward(latent, prev_obs, self.agent.encoder_action(prev_action), obs)
                 loss = decoder.reconstruction_loss(prediction, torch.tensor([reward], dtype=torch.float32))
                 self._surprise = Surprise(float(decoder.expected_reward_signal(prediction)[0]), reward,
                                           float(loss[0]))

@@ -190,9 +190,11 @@ class PolicyNode(Node):
             self._check_safe_action(staged.get("safe_action", self._safe_action), model)
         except ValueError as e:
             return self._refuse(str(e)) if "model" in staged else SetParametersResult(successful=False, reason=str(e))
+        # Built (and traced) outside the lock: the loop keeps acting meanwhile.
+        online = OnlineAgent(model.agent, self._online.deterministic) if "model" in staged else None
         with self._lock:
-            if "model" in staged:
-                online = OnlineAgent(model.agent, self._online.deterministic)
+            if online is not None:
+                online.deterministic = self._online.deterministic
                 online.continue_from(self._online)
                 self._model, self._online = model, online
                 self._env_mismatch = None  # a model that does not fit the env was refused above

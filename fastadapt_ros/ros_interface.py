@@ -15,6 +15,8 @@ QoS choices (the loop is lockstep: one transition out, one action back):
 """
 from __future__ import annotations
 
+import array
+
 import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -42,10 +44,15 @@ DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliabil
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
+def _typed(msg_type, values) -> array.array:
+    # An array of the field's own type is taken as it is; a list is checked element by element.
+    return array.array("d" if msg_type is Float64MultiArray else "f", np.asarray(values, dtype=np.float64).ravel())
+
+
 def labelled_array(msg_type, values, label: str):
     """A one-dimensional Float32/Float64MultiArray whose dimension carries ``label``."""
     msg = msg_type()
-    msg.data = [float(v) for v in values]
+    msg.data = _typed(msg_type, values)
     msg.layout.dim = [MultiArrayDimension(label=label, size=len(msg.data), stride=len(msg.data))]
     return msg
 
@@ -67,7 +74,7 @@ def stepped_array(msg_type, step: int, rows: np.ndarray, labels: tuple[str, ...]
         dims.append(MultiArrayDimension(label=label, size=size, stride=stride))
         stride //= size
     msg.layout.dim = dims
-    msg.data = rows.reshape(-1).tolist()
+    msg.data = _typed(msg_type, rows)
     return msg
 
 

@@ -9,6 +9,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.architecture import default_architecture
 from fastadapt_ros.running_normaliser import RunningNormaliser
 from fastadapt_ros.spaces import SpaceSpec
+from fastadapt_ros.traced_step import TracedStep
 from sim_bridge.registry import make_env
 
 
@@ -105,3 +106,23 @@ def test_space_spec_round_trip_and_mismatch_reasons():
     assert SpaceSpec.discrete(["x", "y"]).mismatches(spec, "action") == ["action space is box, expected discrete"]
     with pytest.raises(ValueError):
         SpaceSpec.box(["a", "a"], 0, 1)
+
+
+@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir", "SparsePointRobot"])
+def test_the_traced_deployment_step_equals_the_eager_one(env_id):
+    agent, _ = make_agent(env_id, seed=4)
+    with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
+        agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)
+        agent.belief_normaliser.update(torch.randn(50, agent.arch.policy_condition_size) * 2)
+    traced = TracedStep(agent)
+    obs, actions, rewards = random_transitions(agent, 1, 12, seed=3)
+    eager_belief = traced_belief = agent.prior(1)
+    for t in range(12):
+        flags = (torch.tensor([t % 4 != 0]), torch.tensor([t == 8]))  # updates, keeps, a new task
+        with torch.no_grad():
+            eager_belief, out = agent.step(eager_belief, obs[t], actions[t], rewards[t], *flags, True)
+        traced_belief, action = traced(traced_belief, obs[t], actions[t], rewards[t], *flags)
+        assert torch.equal(action, agent.applied_action(out.action))
+        for a, b in ((eager_belief.hidden, traced_belief.hidden), (eager_belief.mean, traced_belief.mean),
+                     (eager_belief.logvar, traced_belief.logvar)):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
