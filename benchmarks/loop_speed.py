@@ -16,6 +16,7 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -102,18 +103,24 @@ def rss_mb(pid: int) -> float:
 
 
 def start(module: str, domain: int, *params: str, cpu: int | None = None) -> subprocess.Popen:
+    """A node as its own process; its output goes to a file (a pipe nobody reads would fill and block it)."""
     args = [sys.executable, "-m", module, "--ros-args", *sum((["-p", p] for p in params), [])]
     if cpu is not None:
         args = ["taskset", "-c", str(cpu), *args]
-    return subprocess.Popen(args, env={**os.environ, "ROS_DOMAIN_ID": str(domain), "PYTHONUNBUFFERED": "1"},
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = tempfile.TemporaryFile(mode="w+")
+    proc = subprocess.Popen(args, env={**os.environ, "ROS_DOMAIN_ID": str(domain), "PYTHONUNBUFFERED": "1"},
+                            stdout=log, stderr=subprocess.STDOUT, text=True)
+    proc.log = log
+    return proc
 
 
 def stop(proc: subprocess.Popen) -> str:
+    """Ctrl-C the node, wait for it, and return what it printed."""
     if proc.poll() is None:
-        proc.send_signal(2)  # SIGINT, as Ctrl-C
-    out, _ = proc.communicate(timeout=30)
-    return out
+        proc.send_signal(2)
+    proc.wait(timeout=30)
+    proc.log.seek(0)
+    return proc.log.read()
 
 
 def loop_summary(sim_output: str) -> tuple[int, float, dict[str, int]]:
