@@ -16,6 +16,8 @@ QoS choices (the loop is lockstep: one transition out, one action back):
 from __future__ import annotations
 
 import array
+import signal
+import threading
 
 import numpy as np
 import rclpy
@@ -98,20 +100,29 @@ def belief_from_msg(msg) -> tuple[int | None, np.ndarray, np.ndarray]:
 def run_node(make_node, args=None, finished=lambda node: False) -> None:
     """A node's ``main``: spin until Ctrl-C, an external shutdown or ``finished(node)``.
 
-    The node is destroyed and the context shut down however the loop ends.
+    Ctrl-C only sets a flag (rclpy's own handler, which runs first, shuts the context down): an
+    exception raised at an arbitrary point could leave a lock held and hang the shutdown. The
+    node is destroyed and the context shut down however the loop ends.
     """
-    rclpy.init(args=args)
-    executor = SingleThreadedExecutor()
-    node = None
+    interrupted = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
+    executor, node = None, None
     try:
+        rclpy.init(args=args)
+        executor = SingleThreadedExecutor()
         node = make_node()
         executor.add_node(node)
-        while rclpy.ok() and not finished(node):
+        while rclpy.ok() and not interrupted.is_set() and not finished(node):
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if not interrupted.is_set():
+            raise  # a Ctrl-C during start-up makes the next ROS call fail: not an error then
     finally:
-        executor.shutdown()  # before the node goes, so nothing waits on its entities
+        if executor is not None:
+            executor.shutdown()  # before the node goes, so nothing waits on its entities
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        signal.signal(signal.SIGINT, previous)
