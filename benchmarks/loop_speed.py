@@ -180,8 +180,9 @@ def main(argv=None) -> None:
         print(f"policy_node latency, transition received -> action published, last {d['latency_samples']} "
               f"steps: p50 {int(d['latency_p50_us']) / 1e3:.3f} ms, p99 {int(d['latency_p99_us']) / 1e3:.3f} ms")
     processed, repeated = int(d.get("processed", -1)), int(d.get("repeated", -1))
-    rejected = sum(int(d.get(k, 0)) for k in ("malformed", "out_of_order", "conflicting_duplicate",
-                                              "wrong_stream", "env_mismatch"))
+    from fastadapt_ros.policy_node import REJECTED
+
+    rejected = sum(int(d.get(k, 0)) for k in REJECTED)
     s = loop["sim"]
     # Transitions the policy node never acted on (a soak stops with one in flight).
     missed = max(0, s["transitions"] - processed - (1 if args.soak else 0))

@@ -113,6 +113,15 @@ def load_checkpoint(path) -> tuple[Agent, CheckpointInfo]:
     return agent.eval(), info
 
 
+def load_deployable(path) -> tuple[Agent, CheckpointInfo]:
+    """``load_checkpoint`` for an agent that acts on its own observations: not an oracle."""
+    agent, info = load_checkpoint(path)
+    if agent.is_oracle:
+        raise CheckpointError(f"{path}: a multi-task oracle acts on the true task, which a deployed "
+                              "agent never sees; it is for evaluation only")
+    return agent, info
+
+
 def _open(path, with_tensors: bool = False):
     path = Path(path)
     if not path.is_file():

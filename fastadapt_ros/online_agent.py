@@ -3,8 +3,8 @@
 ``OnlineAgent.step`` takes a transition message's label and data, checks it against the model
 and against the stream so far, and returns the action and the new belief, or raises
 ``TransitionRejected`` saying why; ``last_surprise`` then says how surprised the belief was
-(computed on demand, so that a node can send the action first). ``policy_node`` runs it on live messages and
-``fastadapt_ros.replay`` on recorded ones, so a replay computes exactly what the node did.
+(computed on demand, so that a node can send the action first). ``policy_node`` runs it on live
+messages and ``fastadapt_ros.replay`` on recorded ones, so a replay computes what the node did.
 """
 from __future__ import annotations
 
@@ -94,11 +94,11 @@ class OnlineAgent:
         """
         if label != self.label:
             raise TransitionRejected("wrong_stream", "the transition's element names are not the model's")
+        values = np.asarray(data, dtype=np.float64)
         try:
-            tr = decode_transition(data, self.agent.observation_space.size)
+            tr = decode_transition(values, self.agent.observation_space.size)
         except WireFormatError as e:
             raise TransitionRejected("malformed", f"malformed transition: {e}") from None
-        values = np.asarray(data, dtype=np.float64)
         if self.last is not None and tr.step == self.last_step:
             if np.array_equal(values, self._last_data):
                 return StepOutput(tr, self.last.action, None)

@@ -31,12 +31,16 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
+from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_deployable
 from fastadapt_ros.online_agent import REJECTION_REASONS, OnlineAgent, TransitionRejected
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
-from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, WireFormatError, action_label, obs_names_from_label
+from fastadapt_ros.wire_format import (
+    SAFE_ACTION_LABEL, WireFormatError, array_label, obs_names_from_label, step_label,
+)
 
 DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-varibad.safetensors"
+#: Every reason a transition is refused, as counted on /diagnostics.
+REJECTED = (*REJECTION_REASONS, "env_mismatch")
 
 
 def default_checkpoint() -> str:
@@ -66,10 +70,7 @@ class LoadedModel:
 
     @classmethod
     def load(cls, path: str) -> "LoadedModel":
-        agent, info = load_checkpoint(path)
-        if agent.is_oracle:
-            raise CheckpointError(f"{path}: a multi-task oracle acts on the true task, which a deployed "
-                                  "agent never sees; it is for evaluation only")
+        agent, info = load_deployable(path)
         return cls(path, hashlib.sha256(Path(path).read_bytes()).hexdigest(), agent, info)
 
     def mismatches(self, obs_names, action_space: SpaceSpec | None) -> list[str]:
@@ -126,8 +127,7 @@ class PolicyNode(Node):
         self._env_mismatch: str | None = None  # why the model cannot act in the announced env
         self._rejected_label: str | None = None
         self._stream_matched = False  # a transition with the model's element names has come
-        self.counts = dict.fromkeys(("processed", "repeated", "env_mismatch", *REJECTION_REASONS,
-                                     "safe_actions", "swaps", "swaps_rejected"), 0)
+        self.counts = dict.fromkeys(("processed", "repeated", *REJECTED, "safe_actions", "swaps", "swaps_rejected"), 0)
         self._reported_counts = dict(self.counts)
         self._latencies_us: deque[float] = deque(maxlen=10_000)
         self._last_transition_at: float | None = None  # monotonic time of the last accepted one
@@ -152,7 +152,7 @@ class PolicyNode(Node):
 
     @property
     def transitions_rejected(self) -> int:
-        return sum(self.counts[k] for k in (*REJECTION_REASONS, "env_mismatch"))
+        return sum(self.counts[k] for k in REJECTED)
 
     # -- parameters ----------------------------------------------------------------------------
 
@@ -191,15 +191,15 @@ class PolicyNode(Node):
         except ValueError as e:
             return self._refuse(str(e)) if "model" in staged else SetParametersResult(successful=False, reason=str(e))
         # Built (and traced) outside the lock: the loop keeps acting meanwhile.
-        online = OnlineAgent(model.agent, self._online.deterministic) if "model" in staged else None
+        online = OnlineAgent(model.agent) if "model" in staged else None
         with self._lock:
+            deterministic = staged.get("deterministic", self._online.deterministic)
             if online is not None:
-                online.deterministic = self._online.deterministic
                 online.continue_from(self._online)
                 self._model, self._online = model, online
                 self._env_mismatch = None  # a model that does not fit the env was refused above
                 self.counts["swaps"] += 1
-            self._online.deterministic = staged.get("deterministic", self._online.deterministic)
+            self._online.deterministic = deterministic
             self._log_period = staged.get("log_period", self._log_period)
             self._publish_surprise = staged.get("publish_surprise", self._publish_surprise)
             self._stall_timeout = staged.get("stall_timeout", self._stall_timeout)
@@ -248,8 +248,8 @@ class PolicyNode(Node):
             out = self._process(msg)
             if out is None:
                 return
-            self.action_pub.publish(ri.labelled_array(Float64MultiArray, out.action, action_label(out.transition.step)))
-            received_ns = msg_info.get("received_timestamp", 0) if isinstance(msg_info, dict) else 0
+            self.action_pub.publish(ri.labelled_array(Float64MultiArray, out.action, step_label(out.transition.step)))
+            received_ns = msg_info.get("received_timestamp", 0)
             if received_ns:
                 self._latencies_us.append((time.time_ns() - received_ns) / 1e3)
             if out.repeated:
@@ -269,7 +269,7 @@ class PolicyNode(Node):
 
     def _process(self, msg: Float64MultiArray):
         """Check and apply one transition: the agent's output, or None (rejected and counted)."""
-        label = ri.array_label(msg)
+        label = array_label(msg)
         if label == self._online.label:
             self._stream_matched = True
             if self._env_mismatch:
@@ -334,7 +334,7 @@ class PolicyNode(Node):
             stalled, env_mismatch, model = self._stalled, self._env_mismatch, self._model
             last_step, since = self._online.last_step, self._last_transition_at
         new = {k: counts[k] - previous[k] for k in counts}
-        rejected = {k: new[k] for k in (*REJECTION_REASONS, "env_mismatch") if new[k]}
+        rejected = {k: new[k] for k in REJECTED if new[k]}
         level, message = DiagnosticStatus.OK, "acting"
         if since is None:
             message = "waiting for transitions"

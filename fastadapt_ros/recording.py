@@ -14,7 +14,9 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from fastadapt_ros.wire_format import Transition, answered_step, decode_transition, obs_names_from_label
+from fastadapt_ros.wire_format import (
+    Transition, answered_step, array_label, decode_transition, obs_names_from_label,
+)
 
 
 class RecordingError(ValueError):
@@ -51,14 +53,14 @@ class Recording:
             if name == "transition":
                 rec._add_transition(msg)
             elif name == "action":
-                step = answered_step(_label(msg))
+                step = answered_step(array_label(msg))
                 if step is not None:
                     rec.actions.setdefault(step, np.asarray(msg.data, dtype=np.float64))
             elif name == "belief":
                 rows = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
-                rec.beliefs[answered_step(_label(msg))] = (rows[0], rows[1])
+                rec.beliefs[answered_step(array_label(msg))] = (rows[0], rows[1])
             elif name == "surprise":
-                rec.surprises[answered_step(_label(msg))] = np.asarray(msg.data, dtype=np.float64)
+                rec.surprises[answered_step(array_label(msg))] = np.asarray(msg.data, dtype=np.float64)
             elif name == "env_info":
                 rec.env_info = json.loads(msg.data)
             elif name == "model":
@@ -68,7 +70,7 @@ class Recording:
         return rec
 
     def _add_transition(self, msg) -> None:
-        label = _label(msg)
+        label = array_label(msg)
         if self.label and label != self.label:
             raise RecordingError(f"{self.path}: transitions of two different streams")
         self.label = label
@@ -99,10 +101,6 @@ class Recording:
                 ep.ret += tr.reward
             ep.complete = ep.complete or tr.done
         return episodes
-
-
-def _label(msg) -> str:
-    return msg.layout.dim[0].label if msg.layout.dim else ""
 
 
 def _decoded_messages(path: Path):

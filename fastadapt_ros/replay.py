@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
+from fastadapt_ros.checkpoint import CheckpointError, load_deployable
 from fastadapt_ros.online_agent import OnlineAgent, TransitionRejected
 from fastadapt_ros.recording import Recording, RecordingError
 from fastadapt_ros.recording_report import BeliefTrace, plot_recording
@@ -98,9 +98,7 @@ def main(argv=None) -> None:
         rec = Recording.load(args.recording)
         recorded = recorded_checkpoint(rec) if not args.checkpoint else (rec.models[0] if rec.models else None)
         path = args.checkpoint or recorded["checkpoint"]
-        agent, info = load_checkpoint(path)
-        if agent.is_oracle:
-            raise CheckpointError(f"{path}: a multi-task oracle needs the true task; it cannot be replayed")
+        agent, info = load_deployable(path)
         if info.observation_space.names != rec.obs_names:
             raise CheckpointError(f"{path} is for {info.env_id}; the recording's observations differ")
         deterministic = bool((recorded or {}).get("deterministic", True))

@@ -59,10 +59,6 @@ def labelled_array(msg_type, values, label: str):
     return msg
 
 
-def array_label(msg) -> str:
-    return msg.layout.dim[0].label if msg.layout.dim else ""
-
-
 def transition_msg(tr: wire_format.Transition, label: str) -> Float64MultiArray:
     return labelled_array(Float64MultiArray, wire_format.encode_transition(tr), label)
 
@@ -71,7 +67,7 @@ def stepped_array(msg_type, step: int, rows: np.ndarray, labels: tuple[str, ...]
     """A 1 x ... array whose outer dimension says the step it belongs to, inner ones ``labels``."""
     rows = np.asarray(rows)
     msg = msg_type()
-    dims, stride = [MultiArrayDimension(label=wire_format.action_label(step), size=1, stride=rows.size)], rows.size
+    dims, stride = [MultiArrayDimension(label=wire_format.step_label(step), size=1, stride=rows.size)], rows.size
     for label, size in zip(labels, rows.shape):
         dims.append(MultiArrayDimension(label=label, size=size, stride=stride))
         stride //= size
@@ -94,7 +90,7 @@ def surprise_msg(step: int, values) -> Float64MultiArray:
 def belief_from_msg(msg) -> tuple[int | None, np.ndarray, np.ndarray]:
     """(step, mean, logvar) of a belief message (or of a recorded one decoded from MCAP)."""
     data = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
-    return wire_format.answered_step(array_label(msg)), data[0], data[1]
+    return wire_format.answered_step(wire_format.array_label(msg)), data[0], data[1]
 
 
 def run_node(make_node, args=None, finished=lambda node: False) -> None:

@@ -67,7 +67,16 @@ class Transition:
         return self.terminated or self.truncated
 
 
-def action_label(step: int) -> str:
+def array_label(msg) -> str:
+    """The label of a (Float32/Float64) MultiArray's outer dimension; "" without one.
+
+    Works on live messages and on ones decoded from a recording alike.
+    """
+    return msg.layout.dim[0].label if msg.layout.dim else ""
+
+
+def step_label(step: int) -> str:
+    """``step=<step>``: what actions, beliefs and surprises say they belong to."""
     return f"{ACTION_STEP_PREFIX}{step}"
 
 

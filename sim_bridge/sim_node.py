@@ -21,7 +21,7 @@ from std_msgs.msg import Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
-from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, Transition, answered_step, transition_label
+from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, Transition, answered_step, array_label, transition_label
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import ENV_IDS, make_env
 
@@ -108,7 +108,8 @@ class SimNode(Node):
 
     def loop_summary(self) -> str:
         """How the loop went: its rate, and every re-send, late repeat or refused action."""
-        seconds = time.monotonic() - (self._first_action_at or time.monotonic())
+        now = time.monotonic()
+        seconds = now - (self._first_action_at or now)
         rate = self.actions_applied / seconds if seconds > 0 else 0.0
         return (f"{self.actions_applied} actions applied in {seconds:.2f} s ({rate:.0f} steps/s); "
                 f"{self.steps_published} transitions, {self.resends} re-sent, {self.stale_actions} stale "
@@ -130,7 +131,7 @@ class SimNode(Node):
     def _on_action(self, msg: Float64MultiArray) -> None:
         if self.finished.is_set():
             return
-        label = ri.array_label(msg)
+        label = array_label(msg)
         answered = answered_step(label)
         late = answered is not None and answered != self.steps_published - 1  # for a step already applied
         if self._pending is None or label == SAFE_ACTION_LABEL or late:

@@ -11,7 +11,7 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
-    SAFE_ACTION_LABEL, Transition, answered_step, decode_transition, obs_names_from_label,
+    SAFE_ACTION_LABEL, Transition, answered_step, array_label, decode_transition, obs_names_from_label,
 )
 
 
@@ -45,13 +45,13 @@ class Probe(Node):
         self.create_subscription(DiagnosticArray, ri.DIAGNOSTICS_TOPIC, self._on_diagnostics, ri.DIAGNOSTICS_QOS)
 
     def _on_transition(self, msg):
-        names = obs_names_from_label(ri.array_label(msg))
+        names = obs_names_from_label(array_label(msg))
         tr = decode_transition(msg.data, len(names))
         with self.lock:
             self.transitions[tr.step] = tr
 
     def _on_action(self, msg):
-        label = ri.array_label(msg)
+        label = array_label(msg)
         with self.lock:
             if label == SAFE_ACTION_LABEL:
                 self.safe_actions.append(np.asarray(msg.data))
@@ -68,7 +68,7 @@ class Probe(Node):
 
     def _on_surprise(self, msg):
         with self.lock:
-            self.surprise_by_step[answered_step(ri.array_label(msg))] = np.asarray(msg.data)
+            self.surprise_by_step[answered_step(array_label(msg))] = np.asarray(msg.data)
 
     def _on_diagnostics(self, msg):
         with self.lock:

@@ -8,7 +8,7 @@ from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.policy_node import PolicyNode
-from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, action_label
+from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, step_label
 from probe import Probe
 from ros_harness import wait_for
 from sim_bridge.sim_node import SimNode
@@ -21,7 +21,7 @@ class FakePolicy(Probe):
         self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
 
     def act(self, values, step=None, label=None):
-        label = label or (action_label(step) if step is not None else "action")
+        label = label or (step_label(step) if step is not None else "action")
         self.action_pub.publish(ri.labelled_array(Float64MultiArray, values, label))
 
 

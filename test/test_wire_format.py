@@ -6,7 +6,7 @@ import pytest
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
-    HEADER, Transition, WireFormatError, decode_transition, obs_names_from_label, transition_label,
+    HEADER, Transition, WireFormatError, array_label, decode_transition, obs_names_from_label, transition_label,
 )
 
 
@@ -14,7 +14,7 @@ def test_transition_round_trip_and_self_describing_label():
     tr = Transition(12, 3, 1, 7, -0.25, False, True, False, False, np.array([0.5, -1.0, 2.0]))
     msg = ri.transition_msg(tr, transition_label(["x", "y", "z"]))
     assert msg.layout.dim[0].size == len(HEADER) + 3 == len(msg.data)
-    assert obs_names_from_label(ri.array_label(msg)) == ("x", "y", "z")
+    assert obs_names_from_label(array_label(msg)) == ("x", "y", "z")
     back = decode_transition(msg.data, 3)
     assert back == Transition(12, 3, 1, 7, -0.25, False, True, False, False, back.obs)
     assert back.obs.tolist() == [0.5, -1.0, 2.0] and back.done
