@@ -73,7 +73,7 @@ class Monitor:
         from fastadapt_ros import ros_interface as ri
 
         self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain)
+        rclpy.init(args=[], context=self.context, domain_id=domain)  # not this script's arguments
         self.node = rclpy.create_node("loop_speed_monitor", context=self.context)
         self.values: dict[str, str] = {}
         self.node.create_subscription(DiagnosticArray, ri.DIAGNOSTICS_TOPIC, self._on_diagnostics,
@@ -133,9 +133,10 @@ def loop_summary(sim_output: str) -> tuple[int, float, dict[str, int]]:
                                           "stale": int(stale), "refused": int(refused)}
 
 
-def run_loop(domain: int, episodes: int, soak_s: float, pin: bool) -> dict:
+def run_loop(domain: int, episodes: int, soak_s: float, pin: bool, policy_params: list[str]) -> dict:
     monitor = Monitor(domain)
-    policy = start("fastadapt_ros.policy_node", domain, "diagnostics_period_s:=0.5", cpu=1 if pin else None)
+    policy = start("fastadapt_ros.policy_node", domain, "diagnostics_period_s:=0.5", *policy_params,
+                   cpu=1 if pin else None)
     sim = start("sim_bridge.sim_node", domain, f"max_episodes:={episodes}", cpu=0 if pin else None)
     memory = []  # (seconds, policy MB, sim MB)
     started = time.monotonic()
@@ -164,6 +165,8 @@ def main(argv=None) -> None:
     parser.add_argument("--soak", type=float, default=0.0, help="run the loop this many seconds instead")
     parser.add_argument("--domain", type=int, default=87, help="ROS domain of the benchmark's nodes")
     parser.add_argument("--pin", action="store_true", help="pin the sim to CPU 0 and the policy node to CPU 1")
+    parser.add_argument("--policy-param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="a policy_node parameter, e.g. publish_surprise:=false (repeatable)")
     args = parser.parse_args(argv)
 
     alone = agent_step_alone(10_000)
@@ -171,7 +174,7 @@ def main(argv=None) -> None:
     print(f"agent step alone: mean {alone.mean() * 1e3:.3f} ms, p50 {np.percentile(alone, 50) * 1e3:.3f} ms, "
           f"p99 {np.percentile(alone, 99) * 1e3:.3f} ms ({alone_rate:.0f} steps/s), 10,000 steps")
 
-    loop = run_loop(args.domain, 0 if args.soak else args.episodes, args.soak, args.pin)
+    loop = run_loop(args.domain, 0 if args.soak else args.episodes, args.soak, args.pin, args.policy_param)
     rate = loop["applied"] / loop["seconds"]
     d = loop["policy"]
     print(f"closed loop sim_node <-> policy_node over DDS: {loop['applied']} steps in {loop['seconds']:.2f} s "

@@ -15,7 +15,7 @@ import torch
 
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.belief_encoder import Belief
-from fastadapt_ros.traced_step import TracedStep, traced
+from fastadapt_ros.numpy_step import NumpyRewardPrediction, NumpyStep
 from fastadapt_ros.wire_format import Transition, WireFormatError, decode_transition, transition_label
 
 #: Why a transition can be rejected; each is counted on /diagnostics.
@@ -61,20 +61,22 @@ class OnlineAgent:
     def __init__(self, agent: Agent, deterministic: bool = True, surprise: bool = True):
         self.agent = agent
         self.deterministic = deterministic
-        self._traced = TracedStep(agent)  # the deterministic step, three times faster
+        self._numpy_step = NumpyStep(agent)  # the deterministic step, five times faster than PyTorch's
         self.surprise_enabled = surprise and agent.reward_decoder is not None
         if self.surprise_enabled:
-            obs = torch.zeros(1, agent.observation_space.size)
-            example = (agent.prior(1).mean, obs, agent.encoder_action(agent.null_action(1)), obs)
-            self._predict_reward = traced(agent.reward_decoder, example)
+            self._predict_reward = NumpyRewardPrediction(agent, self._numpy_step)
         self.label = transition_label(agent.observation_space.names)
-        self.belief: Belief = agent.prior(1)
+        self._belief = self._numpy_step.prior  # (hidden, mean, logvar), float32
         self.last: StepOutput | None = None
         self._last_data: np.ndarray | None = None
-        self._prev_action: torch.Tensor | None = None  # the action applied after ``last``
-        self._prev_obs: torch.Tensor | None = None  # the observation of ``last``
+        self._prev_action: np.ndarray | None = None  # the action applied after ``last``
+        self._prev_obs: np.ndarray | None = None  # the observation of ``last``
         self._surprise_inputs: tuple | None = None  # what ``last_surprise`` decodes
         self._surprise: Surprise | None = None
+
+    @property
+    def belief(self) -> Belief:
+        return Belief(*(torch.from_numpy(part)[None] for part in self._belief))
 
     def continue_from(self, other: "OnlineAgent") -> None:
         """Take over another agent's stream position (a checkpoint swap); the belief restarts."""
@@ -107,27 +109,36 @@ class OnlineAgent:
         if tr.step < self.last_step and not tr.new_task:
             raise TransitionRejected("out_of_order", f"transition {tr.step} is not after step {self.last_step}")
         if prev_action is not None:
-            null = self.agent.null_action(1)
-            self._prev_action = torch.as_tensor(np.asarray(prev_action)).reshape(null.shape).to(null.dtype)
+            self._prev_action = np.asarray(prev_action).reshape(-1).astype(self._action_dtype)
         # Without the action that led to it (the stream was joined mid-episode) a transition
         # cannot update the belief: act on it as on an episode start.
         is_transition = not tr.episode_start and not tr.new_task and self._prev_action is not None
-        obs = torch.as_tensor(tr.obs, dtype=torch.float32)[None]
-        prev = self._prev_action if self._prev_action is not None else self.agent.null_action(1)
-        with torch.no_grad():
-            known = is_transition and self.surprise_enabled and self._prev_obs is not None
-            self._surprise_inputs = (self.belief.mean, self._prev_obs, prev, obs, tr.reward) if known else None
-            self._surprise = None
-            inputs = (self.belief, obs, prev, torch.tensor([tr.reward], dtype=torch.float32),
-                      torch.tensor([is_transition]), torch.tensor([tr.new_task]))
-            if self.deterministic:
-                belief, applied = self._traced(*inputs)
-            else:
-                belief, out = self.agent.step(*inputs, deterministic=False)
-                applied = self.agent.applied_action(out.action)
-        self.belief, self._prev_action, self._prev_obs, self._last_data = belief, applied, obs, values
-        self.last = StepOutput(tr, applied[0].numpy().astype(np.float64).reshape(-1), belief)
+        obs = tr.obs.astype(np.float32)
+        known = is_transition and self.surprise_enabled and self._prev_obs is not None
+        self._surprise_inputs = (self._belief[1], self._prev_obs, self._prev_action, obs, tr.reward) if known else None
+        self._surprise = None
+        step = self._numpy_step if self.deterministic else self._sampled_step
+        *belief, applied = step(self._belief, obs, self._prev_action, tr.reward, is_transition, tr.new_task)
+        self._belief, self._prev_action, self._prev_obs, self._last_data = tuple(belief), applied, obs, values
+        self.last = StepOutput(tr, applied.astype(np.float64), self.belief)
         return self.last
+
+    @property
+    def _action_dtype(self):
+        return np.int64 if self.agent.action_space.is_discrete else np.float32
+
+    def _sampled_step(self, belief, obs, prev_action, reward, is_transition, new_task):
+        """``NumpyStep``'s signature over the PyTorch ``Agent.step``, sampling the action."""
+        agent = self.agent
+        prev = agent.null_action(1) if prev_action is None else torch.from_numpy(prev_action).reshape(
+            agent.null_action(1).shape)
+        with torch.no_grad():
+            new_belief, out = agent.step(Belief(*(torch.from_numpy(b)[None] for b in belief)),
+                                         torch.from_numpy(obs)[None], prev, torch.tensor([reward], dtype=torch.float32),
+                                         torch.tensor([is_transition]), torch.tensor([new_task]), deterministic=False)
+            applied = agent.applied_action(out.action)
+        return (*(b[0].numpy() for b in (new_belief.hidden, new_belief.mean, new_belief.logvar)),
+                applied.numpy().reshape(-1))
 
     def last_surprise(self) -> Surprise | None:
         """How well the belief before the last transition predicted its reward (at the belief mean).
@@ -137,9 +148,7 @@ class OnlineAgent:
         if self._surprise is None and self._surprise_inputs is not None:
             latent, prev_obs, prev_action, obs, reward = self._surprise_inputs
             decoder = self.agent.reward_decoder
-            with torch.no_grad():
-                prediction = self._predict_reward(latent, prev_obs, self.agent.encoder_action(prev_action), obs)
-                loss = decoder.reconstruction_loss(prediction, torch.tensor([reward], dtype=torch.float32))
-                self._surprise = Surprise(float(decoder.expected_reward_signal(prediction)[0]), reward,
-                                          float(loss[0]))
+            prediction = torch.tensor([self._predict_reward(latent, prev_obs, prev_action, obs)])
+            loss = decoder.reconstruction_loss(prediction, torch.tensor([reward], dtype=torch.float32))
+            self._surprise = Surprise(float(decoder.expected_reward_signal(prediction)[0]), reward, float(loss[0]))
         return self._surprise

@@ -190,7 +190,7 @@ class PolicyNode(Node):
             self._check_safe_action(staged.get("safe_action", self._safe_action), model)
         except ValueError as e:
             return self._refuse(str(e)) if "model" in staged else SetParametersResult(successful=False, reason=str(e))
-        # Built (and traced) outside the lock: the loop keeps acting meanwhile.
+        # Built outside the lock: the loop keeps acting meanwhile.
         online = OnlineAgent(model.agent) if "model" in staged else None
         with self._lock:
             deterministic = staged.get("deterministic", self._online.deterministic)

@@ -1,6 +1,8 @@
 """The agent runtime without ROS: belief filtering, policy heads, the step function."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.architecture import default_architecture
 from fastadapt_ros.running_normaliser import RunningNormaliser
 from fastadapt_ros.spaces import SpaceSpec
-from fastadapt_ros.traced_step import TracedStep
+from fastadapt_ros.numpy_step import NumpyRewardPrediction, NumpyStep
 from sim_bridge.registry import make_env
 
 
@@ -108,21 +110,42 @@ def test_space_spec_round_trip_and_mismatch_reasons():
         SpaceSpec.box(["a", "a"], 0, 1)
 
 
-@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir", "SparsePointRobot"])
-def test_the_traced_deployment_step_equals_the_eager_one(env_id):
+@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir", "SparsePointRobot", "MultiStageGridworld"])
+def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id):
     agent, _ = make_agent(env_id, seed=4)
     with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
         agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)
         agent.belief_normaliser.update(torch.randn(50, agent.arch.policy_condition_size) * 2)
-    traced = TracedStep(agent)
+    step = NumpyStep(agent)
+    predict_reward = NumpyRewardPrediction(agent, step)
     obs, actions, rewards = random_transitions(agent, 1, 12, seed=3)
-    eager_belief = traced_belief = agent.prior(1)
+    belief, numpy_belief = agent.prior(1), step.prior
     for t in range(12):
-        flags = (torch.tensor([t % 4 != 0]), torch.tensor([t == 8]))  # updates, keeps, a new task
+        is_transition, new_task = t % 4 != 0, t == 8  # updates, keeps, a new task
+        previous_mean = belief.mean
         with torch.no_grad():
-            eager_belief, out = agent.step(eager_belief, obs[t], actions[t], rewards[t], *flags, True)
-        traced_belief, action = traced(traced_belief, obs[t], actions[t], rewards[t], *flags)
-        assert torch.equal(action, agent.applied_action(out.action))
-        for a, b in ((eager_belief.hidden, traced_belief.hidden), (eager_belief.mean, traced_belief.mean),
-                     (eager_belief.logvar, traced_belief.logvar)):
-            torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+            belief, out = agent.step(belief, obs[t], actions[t], rewards[t], torch.tensor([is_transition]),
+                                     torch.tensor([new_task]), True)
+            reward = agent.reward_decoder(previous_mean, obs[t - 1], agent.encoder_action(actions[t]), obs[t])
+        *numpy_belief, action = step(tuple(numpy_belief), obs[t, 0].numpy(), actions[t].numpy().reshape(-1),
+                                     float(rewards[t, 0]), is_transition, new_task)
+        expected = agent.applied_action(out.action).numpy().reshape(-1)
+        assert action.dtype == expected.dtype
+        np.testing.assert_allclose(action, expected, rtol=0, atol=1e-5)
+        for torch_part, numpy_part in zip((belief.hidden, belief.mean, belief.logvar), numpy_belief):
+            assert numpy_part.dtype == np.float32
+            np.testing.assert_allclose(numpy_part, torch_part[0].numpy(), rtol=0, atol=1e-5)
+        numpy_reward = predict_reward(previous_mean[0].numpy(), obs[t - 1, 0].numpy(),
+                                      actions[t].numpy().reshape(-1), obs[t, 0].numpy())
+        assert numpy_reward == pytest.approx(float(reward[0]), abs=1e-5)
+
+
+def test_the_numpy_step_refuses_what_it_cannot_run():
+    agent, env = make_agent("HalfCheetahDir")
+    oracle = Agent(replace(default_architecture("HalfCheetahDir"), oracle_task_dim=1), env.observation_spec,
+                   env.action_spec)
+    with pytest.raises(ValueError, match="oracle"):
+        NumpyStep(oracle)
+    agent.policy.trunk[1] = torch.nn.ELU()
+    with pytest.raises(TypeError, match="ELU"):
+        NumpyStep(agent)

@@ -1,0 +1,173 @@
+"""The deployed agent's deterministic step, and its reward prediction, in NumPy for one message.
+
+For a batch of one, PyTorch's per-operation dispatch costs more than the arithmetic of these
+small networks (a TorchScript trace of ``Agent.step`` still took ~0.15 ms, twice that inside
+a busy node). The same weights run here as plain float32 NumPy in about a fifth of that.
+
+``NumpyStep`` mirrors ``Agent.step(..., deterministic=True)`` and ``NumpyRewardPrediction``
+mirrors ``RewardDecoder.forward`` layer for layer; the tests hold them to the PyTorch modules
+for every architecture. Sums are ordered differently, so results agree to float32 rounding,
+not bit for bit. Sampling (``deterministic=False``) stays in PyTorch.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.running_normaliser import RunningNormaliser
+
+
+def _f32(tensor: torch.Tensor) -> np.ndarray:
+    return tensor.detach().to(torch.float32).numpy().copy()
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0)
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+class _Linear:
+    def __init__(self, linear: nn.Linear):
+        self.weight, self.bias = _f32(linear.weight), _f32(linear.bias)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.weight @ x + self.bias
+
+
+class _Chain:
+    """An ``nn.Sequential`` of Linear, ReLU, Tanh and Identity layers (all the agent uses)."""
+
+    _ACTIVATIONS = {nn.ReLU: _relu, nn.Tanh: np.tanh}
+
+    def __init__(self, module: nn.Module):
+        modules = list(module) if isinstance(module, nn.Sequential) else [module]
+        self.layers = []
+        for m in modules:
+            if isinstance(m, nn.Linear):
+                self.layers.append(_Linear(m))
+            elif type(m) in self._ACTIVATIONS:
+                self.layers.append(self._ACTIVATIONS[type(m)])
+            elif not isinstance(m, nn.Identity):
+                raise TypeError(f"no NumPy version of {type(m).__name__}")
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        for layer in self.layers:
+            x = layer(x)
+        return x
+
+
+class _Normaliser:
+    def __init__(self, normaliser: RunningNormaliser):
+        # As RunningNormaliser.forward: statistics cast to float32 after the float64 square root.
+        self.mean = _f32(normaliser.mean)
+        self.std = _f32(torch.sqrt(normaliser.var + normaliser.epsilon))
+        self.clip = np.float32(normaliser.clip)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return np.clip((x - self.mean) / self.std, -self.clip, self.clip)
+
+
+class _GRUCell:
+    """One step of a one-layer ``nn.GRU`` (PyTorch's gate order and equations: r, z, n)."""
+
+    def __init__(self, gru: nn.GRU):
+        if gru.num_layers != 1 or gru.bidirectional:
+            raise TypeError("only a one-layer, one-directional GRU has a NumPy version")
+        self.w_ih, self.b_ih = _f32(gru.weight_ih_l0), _f32(gru.bias_ih_l0)
+        self.w_hh, self.b_hh = _f32(gru.weight_hh_l0), _f32(gru.bias_hh_l0)
+        self.size = gru.hidden_size
+
+    def __call__(self, x: np.ndarray, h: np.ndarray) -> np.ndarray:
+        gx, gh, n = self.w_ih @ x + self.b_ih, self.w_hh @ h + self.b_hh, self.size
+        reset, update = _sigmoid(gx[:n] + gh[:n]), _sigmoid(gx[n:2 * n] + gh[n:2 * n])
+        candidate = np.tanh(gx[2 * n:] + reset * gh[2 * n:])
+        return (1.0 - update) * candidate + update * h
+
+
+class NumpyStep:
+    """``Agent.step`` for one message: (hidden, mean, logvar, applied action) as 1-D arrays.
+
+    Raises ``ValueError`` for a multi-task oracle (it needs the true task) and ``TypeError`` for
+    a layer without a NumPy version.
+    """
+
+    def __init__(self, agent: Agent):
+        if agent.is_oracle:
+            raise ValueError("a multi-task oracle acts on the true task: it has no deployable step")
+        encoder, policy = agent.encoder, agent.policy
+        self.discrete = agent.action_space.is_discrete
+        self.action_n = agent.action_space.n if self.discrete else 0
+        self.state_embedding = _Linear(encoder.state_embedding)
+        self.action_embedding = None if encoder.action_embedding is None else _Linear(encoder.action_embedding)
+        self.reward_embedding = _Linear(encoder.reward_embedding)
+        self.before_gru, self.gru, self.after_gru = _Chain(encoder.before_gru), _GRUCell(encoder.gru), \
+            _Chain(encoder.after_gru)
+        self.mean_head, self.logvar_head = _Linear(encoder.mean_head), _Linear(encoder.logvar_head)
+        self.obs_normaliser, self.belief_normaliser = _Normaliser(agent.obs_normaliser), \
+            _Normaliser(agent.belief_normaliser)
+        self.policy_state, self.policy_belief = _Chain(policy.state_embedding), _Chain(policy.belief_embedding)
+        self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
+        self.squash = not self.discrete and policy.arch.squash_action_mean
+        if not self.discrete:
+            self.low, self.high = (np.asarray(b, dtype=np.float32) for b in (agent.action_space.low,
+                                                                              agent.action_space.high))
+        self.prior = tuple(np.zeros(n, dtype=np.float32) for n in (self.gru.size, encoder.arch.latent_dim,
+                                                                   encoder.arch.latent_dim))
+
+    def encoder_action(self, action: np.ndarray) -> np.ndarray:
+        if not self.discrete:
+            return action
+        one_hot = np.zeros(self.action_n, dtype=np.float32)
+        one_hot[int(action[0])] = 1.0
+        return one_hot
+
+    def _update(self, hidden, prev_action, reward, obs):
+        parts = [_relu(self.state_embedding(obs))]
+        if self.action_embedding is not None:
+            parts.append(_relu(self.action_embedding(self.encoder_action(prev_action))))
+        parts.append(_relu(self.reward_embedding(np.array([reward], dtype=np.float32))))
+        hidden = self.gru(self.before_gru(np.concatenate(parts)), hidden)
+        features = self.after_gru(hidden)
+        return hidden, self.mean_head(features), self.logvar_head(features)
+
+    def _act(self, obs, mean, logvar) -> np.ndarray:
+        condition = self.belief_normaliser(np.concatenate((mean, logvar)))
+        x = np.concatenate((self.policy_state(self.obs_normaliser(obs)), self.policy_belief(condition)))
+        logits = self.action_head(self.trunk(x))
+        if self.discrete:
+            return np.array([np.argmax(logits)], dtype=np.int64)
+        mean_action = np.tanh(logits) if self.squash else logits
+        return np.minimum(np.maximum(mean_action, self.low), self.high)
+
+    def __call__(self, belief: tuple, obs: np.ndarray, prev_action: np.ndarray | None, reward: float,
+                 is_transition: bool, new_task: bool) -> tuple[np.ndarray, ...]:
+        """The step from ``belief`` (hidden, mean, logvar); obs float32; prev_action as applied."""
+        hidden, mean, logvar = self.prior if new_task else belief
+        if is_transition:
+            hidden, mean, logvar = self._update(hidden, prev_action, reward, obs)
+        return hidden, mean, logvar, self._act(obs, mean, logvar)
+
+
+class NumpyRewardPrediction:
+    """``RewardDecoder.forward`` for one transition: the decoder's raw output (a float)."""
+
+    def __init__(self, agent: Agent, step: NumpyStep):
+        decoder = agent.reward_decoder
+        self.encoder_action = step.encoder_action
+        self.state_embedding = _Linear(decoder.state_embedding)
+        self.action_embedding = None if decoder.action_embedding is None else _Linear(decoder.action_embedding)
+        self.prev_state = decoder.arch.input_prev_state
+        self.trunk, self.head = _Chain(decoder.trunk), _Linear(decoder.head)
+
+    def __call__(self, latent, prev_obs, action, next_obs) -> float:
+        parts = [latent, _relu(self.state_embedding(next_obs))]
+        if self.prev_state:
+            parts.append(_relu(self.state_embedding(prev_obs)))
+        if self.action_embedding is not None:
+            parts.append(_relu(self.action_embedding(self.encoder_action(action))))
+        return float(self.head(self.trunk(np.concatenate(parts)))[0])
