@@ -124,7 +124,8 @@ def test_ppo_loss_against_hand_computed_values():
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
-                                              ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2")])
+                                              ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2"),
+                                              ("TreasureMountain", "hyperx")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10"]
@@ -135,14 +136,21 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert trainer.frames == 3 * 2 * steps and trainer.iteration == 3
     rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
     assert [int(r["frames"]) for r in rows] == [2 * steps, 4 * steps, 6 * steps]
-    assert all(r["return/episode_2"] and r["ppo/value_loss"] for r in rows)
-    assert all((float(r["vae/loss"]) > 0) if algorithm == "varibad" else r["vae/loss"] == "" for r in rows)
+    k = config.episodes_per_task
+    assert all(r[f"return/episode_{k}"] and r["ppo/value_loss"] for r in rows)
+    learns_beliefs = algorithm in ("varibad", "hyperx")
+    assert all((float(r["vae/loss"]) > 0) if learns_beliefs else r["vae/loss"] == "" for r in rows)
+    # HyperX logs its bonuses, their annealed weights and the novelty predictor's loss.
+    assert all((float(r["bonus/hyperstate"]) > 0 and float(r["bonus/rnd_loss"]) > 0) if algorithm == "hyperx"
+               else "bonus/hyperstate" not in r for r in rows)
+    if algorithm == "hyperx":
+        assert [float(r["bonus/hyperstate_weight"]) for r in rows] == pytest.approx([2 / 3, 1 / 3, 0.0])
     # The policy node runs what every algorithm but the oracle trains.
     if algorithm != "oracle":
         from fastadapt_ros.policy_node import LoadedModel
 
         assert LoadedModel.load(str(tmp_path / "agent.safetensors")).info.algorithm == algorithm
-    assert rows[-1]["eval/episode_1"] and rows[-1]["eval/episode_3"]  # more episodes than trained
+    assert rows[-1]["eval/episode_1"] and rows[-1][f"eval/episode_{k + 1}"]  # more episodes than trained
     assert json.loads((tmp_path / "config.json").read_text())["env_id"] == env_id
     agent, info = load_checkpoint(tmp_path / "agent.safetensors")
     assert info.algorithm == algorithm and info.frames == trainer.frames
@@ -157,20 +165,31 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert torch.equal(agent.encoder.gru.weight_hh_l0, trainer.agent.encoder.gru.weight_hh_l0)
 
 
-@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir"])
-def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_id):
+@pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
+                                              ("TreasureMountain", "hyperx")])
+def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_id, algorithm):
     steps = 60 if env_id == "Gridworld" else 400
     small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_interval=1",
              "eval_interval=1000", "vae.precollect_len=0", "ppo.epochs=2", "vae.batch_num_trajs=2",
              "vae.buffer_size=3", "num_threads=1"]
     def config(iterations):
-        return apply_overrides(default_config(env_id), small + [f"num_frames={iterations * 2 * steps}"])
+        # The same total for both runs: HyperX anneals its weights over it.
+        return apply_overrides(default_config(env_id, algorithm), small + [f"num_frames={iterations * 2 * steps}"])
 
     quiet = dict(log=lambda line: None, plots=False)
     whole = train(config(3), tmp_path / "whole", **quiet)
-    train(config(2), tmp_path / "killed", **quiet)  # as if killed after its second save ...
-    with open(tmp_path / "killed" / "progress.csv", "a") as f:  # ... with a row logged after it
-        f.write("3,999,1,1" + "," * 20 + "\n")
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_the_third_row(line):
+        if f" {6 * steps:,}/{6 * steps:,} frames" in line:
+            raise Killed
+
+    # Killed after its second save, with the third iteration's row already logged.
+    with pytest.raises(Killed):
+        train(config(3), tmp_path / "killed", log=kill_at_the_third_row, plots=False)
+    assert len(list(csv.DictReader(open(tmp_path / "killed" / "progress.csv")))) == 3
     resumed = train(config(3), tmp_path / "killed", resume=True, **quiet)
     assert resumed.frames == whole.frames == 3 * 2 * steps and resumed.iteration == 3
     for (name, a), b in zip(whole.agent.state_dict().items(), resumed.agent.state_dict().values()):

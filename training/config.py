@@ -12,12 +12,16 @@ import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from fastadapt_ros.architecture import AgentArchitecture, default_architecture
+from fastadapt_ros.architecture import (
+    AgentArchitecture, EncoderArchitecture, PolicyArchitecture, RewardDecoderArchitecture, StateDecoderArchitecture,
+    default_architecture,
+)
 
-#: varibad: the thesis's method. rl2: RL² (the same recurrent encoder trained end to end by the
-#: RL loss, no decoder or KL). oracle: the multi-task upper bound, a policy that sees the true task.
-#: All three share the PPO settings.
-ALGORITHMS = ("varibad", "rl2", "oracle")
+#: varibad: the thesis's method. hyperx: variBAD with HyperX's exploration bonuses for
+#: meta-training (thesis chapter 8). rl2: RL² (the same recurrent encoder trained end to end by
+#: the RL loss, no decoder or KL). oracle: the multi-task upper bound, a policy that sees the true
+#: task. All share the PPO settings.
+ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle")
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,36 @@ class VAEConfig:
 
 
 @dataclass(frozen=True)
+class ExplorationConfig:
+    """HyperX's meta-training bonuses (see ``training.exploration``); both weights 0: none."""
+
+    #: Initial weight of the hyper-state novelty bonus r_hyper (rpf_weight_hyperstate).
+    hyperstate_weight: float = 0.0
+    #: Initial weight of the VAE reconstruction-error bonus r_error (intrinsic_weight_vae_loss).
+    vae_error_weight: float = 0.0
+    #: "hyperstate": novelty of (state, belief); "state": of the state alone (variBAD + r(s)).
+    novelty_input: str = "hyperstate"
+    #: Observation elements the novelty bonus sees, by name (state_expl_idx); empty: all.
+    novelty_state_elements: tuple[str, ...] = ()
+    #: Weights fall linearly to 0 at num_frames (intrinsic_rew_anneal_weight).
+    anneal: bool = True
+    #: Divide each bonus by a running std of its own discounted return (intrinsic_rew_normalise_rewards).
+    normalise: bool = True
+    #: Clip each normalised bonus to [-clip, clip] (intrinsic_rew_clip_rewards); 0: no clipping.
+    clip: float = 0.0
+    rnd_lr: float = 1e-4
+    rnd_batch_size: int = 128
+    #: Train the predictor every this many iterations.
+    rnd_update_frequency: int = 1
+    rnd_buffer_size: int = 10_000
+    rnd_output_dim: int = 128
+    rnd_prior_layers: tuple[int, ...] = (256, 256)
+    rnd_predictor_layers: tuple[int, ...] = (256, 256)
+    #: Factor on the prior network's initial weights (rpf_init_weight_scale, "wsi").
+    rnd_weight_scale: float = 10.0
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     env_id: str = "HalfCheetahDir"
     algorithm: str = "varibad"
@@ -78,6 +112,7 @@ class TrainConfig:
     architecture: AgentArchitecture = field(default_factory=AgentArchitecture)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     #: Iterations between log rows, evaluations (on held-out tasks) and checkpoints.
     log_interval: int = 10
     eval_interval: int = 50
@@ -119,29 +154,47 @@ def _from_dict(cls, data):
 
 
 def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
-    """The thesis's variBAD hyperparameters for ``env_id`` (table B.4), also used by the oracle."""
+    """The thesis's hyperparameters for ``env_id``: table B.4 (variBAD), the HyperX tables of
+    appendix D.3 for the sparse task distributions of chapter 8 (all algorithms there)."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
-    architecture = default_architecture(env_id)
+    base = _thesis_settings(TrainConfig(env_id=env_id, algorithm=algorithm,
+                                        architecture=default_architecture(env_id)))
+    architecture = base.architecture
     if algorithm == "oracle":
         from sim_bridge.registry import make_env
 
-        architecture = replace(architecture, oracle_task_dim=len(make_env(env_id).task_names), reward_decoder=None)
+        architecture = replace(architecture, oracle_task_dim=len(make_env(env_id).task_names), reward_decoder=None,
+                               state_decoder=None)
     if algorithm == "rl2":
         # The policy reads the GRU through a wide head, not a 5-d bottleneck (thesis: RL² with a
         # 128-dimensional hidden state).
         architecture = replace(architecture, encoder=replace(architecture.encoder, latent_dim=128),
-                               reward_decoder=None)
-    base = TrainConfig(env_id=env_id, algorithm=algorithm, architecture=architecture,
-                       rl_loss_through_encoder=algorithm == "rl2")
-    config = _thesis_settings(base)
+                               reward_decoder=None, state_decoder=None)
+    config = replace(base, architecture=architecture, rl_loss_through_encoder=algorithm == "rl2")
+    if algorithm == "hyperx":
+        config = replace(config, exploration=_HYPERX_BONUSES.get(
+            env_id, ExplorationConfig(hyperstate_weight=1.0, vae_error_weight=1.0)))
     if algorithm == "rl2":  # learned end to end, the features need no running normalisation
         config = replace(config, ppo=replace(config.ppo, normalise_belief=False))
     return config
 
 
+#: HyperX's bonus settings per environment (appendix D.3); elsewhere both weights 1, on the whole state.
+_HYPERX_BONUSES = {
+    "TreasureMountain": ExplorationConfig(hyperstate_weight=1.0, vae_error_weight=1.0),
+    "MultiStageGridworld": ExplorationConfig(hyperstate_weight=10.0, vae_error_weight=1.0, clip=10.0,
+                                             rnd_buffer_size=10_000_000),
+    "SparseHalfCheetahDir": ExplorationConfig(hyperstate_weight=1.0, vae_error_weight=1.0,
+                                              novelty_state_elements=("torso/x",)),
+    "SparseAntGoal": ExplorationConfig(hyperstate_weight=5.0, vae_error_weight=1.0, clip=10.0, rnd_update_frequency=3,
+                                       rnd_buffer_size=1_000_000,
+                                       novelty_state_elements=("qpos/root/x", "qpos/root/y")),
+}
+
+
 def _thesis_settings(base: TrainConfig) -> TrainConfig:
-    env_id = base.env_id
+    env_id, arch = base.env_id, base.architecture
     if env_id == "Gridworld":
         return replace(
             base, num_frames=20_000_000, episodes_per_task=4,
@@ -158,7 +211,56 @@ def _thesis_settings(base: TrainConfig) -> TrainConfig:
             vae=VAEConfig(batch_num_trajs=15, num_updates=3, kl_weight=1.0, subsample_elbos=0, subsample_decodes=0,
                           encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0),
         )
-    return base  # MuJoCo locomotion: the CheetahDir column
+    # The sparse task distributions of chapter 8, from the HyperX tables. Where the table reads
+    # 150 rollout steps for Treasure Mountain's H = 100, 200 keeps whole BAMDPs per rollout.
+    if env_id == "TreasureMountain":
+        return replace(
+            base, num_frames=80_000_000, episodes_per_task=1,
+            architecture=replace(
+                arch, encoder=replace(arch.encoder, latent_dim=25),
+                policy=PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
+                                          squash_action_mean=False),
+                state_decoder=StateDecoderArchitecture()),
+            ppo=PPOConfig(num_steps=200, epochs=2, num_minibatch=8, clip=0.05, entropy_coef=0.001,
+                          normalise_state=False, normalise_belief=False),
+            vae=VAEConfig(batch_num_trajs=15, precollect_len=100, kl_weight=1.0, subsample_elbos=0,
+                          subsample_decodes=0, avg_elbo_terms=True),
+        )
+    if env_id == "MultiStageGridworld":
+        return replace(
+            base, num_frames=100_000_000, episodes_per_task=1,
+            architecture=replace(
+                arch, encoder=EncoderArchitecture(latent_dim=10, action_embedding_size=0),
+                policy=PolicyArchitecture(state_embedding_dim=32, belief_embedding_dim=32, layers=(64,),
+                                          squash_action_mean=False),
+                reward_decoder=RewardDecoderArchitecture(layers=(64, 64), input_prev_state=False,
+                                                         input_action=False)),
+            ppo=PPOConfig(num_steps=50, epochs=8, num_minibatch=4, clip=0.05, eps=1e-5, entropy_coef=0.1,
+                          gamma=0.98, gae_lambda=0.95, use_proper_time_limits=False),
+            vae=VAEConfig(buffer_size=100_000, batch_num_trajs=25, kl_weight=0.1, subsample_elbos=0,
+                          subsample_decodes=0),
+        )
+    if env_id == "SparseHalfCheetahDir":
+        return replace(
+            base, num_frames=30_000_000, episodes_per_task=1,
+            architecture=replace(arch, policy=replace(arch.policy, state_embedding_dim=32, belief_embedding_dim=32,
+                                                      squash_action_mean=False)),
+            ppo=PPOConfig(num_steps=200, epochs=2, num_minibatch=4, entropy_coef=1e-4, normalise_belief=False),
+            vae=VAEConfig(precollect_len=500, kl_weight=1.0, subsample_elbos=0, subsample_decodes=0,
+                          avg_elbo_terms=True),
+        )
+    if env_id == "SparseAntGoal":
+        # The table reads 9 rollouts per task; the thesis's results show 6 episodes, used here.
+        return replace(
+            base, num_frames=400_000_000, episodes_per_task=6,
+            architecture=replace(arch, encoder=replace(arch.encoder, latent_dim=2),
+                                 policy=replace(arch.policy, layers=(128, 128, 128))),
+            ppo=PPOConfig(num_steps=1200, epochs=2, num_minibatch=8, lr=3e-4, entropy_coef=1e-3, gamma=0.99,
+                          normalise_rewards=False),
+            vae=VAEConfig(num_updates=10, precollect_len=50_000, kl_weight=1.0, avg_elbo_terms=True,
+                          subsample_decodes=0),
+        )
+    return base  # MuJoCo locomotion: the CheetahDir column of table B.4
 
 
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:

@@ -1,11 +1,12 @@
-"""Meta-train a variBAD agent.
+"""Meta-train a variBAD (or HyperX, RL², oracle) agent.
 
-    python -m training.meta_train --env Gridworld [--set ppo.lr=3e-4 ...] [--out runs/NAME]
+    python -m training.meta_train --env Gridworld [--algorithm hyperx] [--set ppo.lr=3e-4 ...] [--out runs/NAME]
 
 Each iteration rolls out ``ppo.num_processes`` BAMDPs in lockstep through ``Agent.step`` (the
 function the policy node runs), adds the finished trajectories to the VAE buffer, trains the
 VAE (encoder + reward decoder) on its own optimiser, then the policy with PPO on detached
-beliefs. The run directory gets ``config.json``, ``progress.csv`` and checkpoints that
+beliefs; HyperX adds its exploration bonuses to the rewards (``training.exploration``). The run
+directory gets ``config.json``, ``progress.csv`` and checkpoints that
 ``policy_node`` loads.
 """
 from __future__ import annotations
@@ -23,8 +24,9 @@ from torch import nn
 
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
-from training.config import TrainConfig, apply_overrides, default_config
-from training import ppo, vae
+from training.config import ALGORITHMS, TrainConfig, apply_overrides, default_config
+from training import exploration, ppo, vae
+from training.exploration import ExplorationBonuses
 from training.evaluate import default_eval_episodes, episode_returns
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
@@ -57,6 +59,9 @@ class Trainer:
                              f"{self.envs.bamdp_steps} steps, got {config.ppo.num_steps}")
         self.ppo = PPO(self.agent.policy, config.ppo, self.agent.encoder if config.rl_loss_through_encoder else None)
         self.return_scaler = ReturnScaler(len(self.envs), config.ppo.gamma)
+        bonuses = ExplorationBonuses(config.exploration, self.agent, len(self.envs), config.ppo.gamma,
+                                     config.num_frames)
+        self.exploration = bonuses if bonuses.enabled else None
         self.buffer = TrajectoryBuffer(config.vae.buffer_size, self.envs.bamdp_steps, obs_spec.size,
                                        action_spec.network_size)
         self.frames = 0
@@ -109,11 +114,16 @@ class Trainer:
             self.belief, self.out = self.agent.step(self.belief, next_obs, applied, reward,
                                                     torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool),
                                                     deterministic=False, task=self.task)
-            bamdp_over = False
+            bamdp_over = episode_over and self._episode + 1 == self.envs.episodes_per_task
+            extrinsic = self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards else reward
+            if self.exploration is not None:  # on the hyper-state the transition reached
+                extrinsic = extrinsic + self.exploration(
+                    self.frames, next_obs, self.agent.policy_condition(self.belief, self.task), self.belief,
+                    transition, bamdp_over)
+            record["rewards"].append(extrinsic)
             if episode_over:
                 self._episode_returns[self._episode].extend(self._running_return.tolist())
                 self._running_return.zero_()
-                bamdp_over = self._episode + 1 == self.envs.episodes_per_task
                 if bamdp_over:
                     self._finish_trajectories()
                 self._episode = 0 if bamdp_over else self._episode + 1
@@ -124,8 +134,6 @@ class Trainer:
                     self.belief, self.out = self.agent.step(self.belief, next_obs, applied, torch.zeros(n),
                                                             torch.zeros(n, dtype=torch.bool), new_task,
                                                             deterministic=False, task=self.task)
-            record["rewards"].append(self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards
-                                     else reward)
             record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
             self.obs = next_obs
         self.frames += steps * n
@@ -201,6 +209,8 @@ class Trainer:
     def iterate(self) -> dict[str, float]:
         rollout = self.collect()
         stats = {**self.update_vae(), **self.update_policy(rollout)}
+        if self.exploration is not None:
+            stats.update(self.exploration.update(self.frames, self.generator))
         self.iteration += 1
         return stats
 
@@ -224,6 +234,7 @@ class Trainer:
             "envs": [env.rng_state() for env in self.envs.envs],
             "episode_returns": [[k, v] for k, v in self._episode_returns.items()],
             "at_task_boundary": self._needs_tasks, "vae_pretrained": self._pretrained,
+            "exploration": None if self.exploration is None else self.exploration.state(),
         }
 
     def load_training_state(self, state: dict, log=print) -> None:
@@ -244,6 +255,8 @@ class Trainer:
         self._episode_returns = defaultdict(list, {k: v for k, v in state["episode_returns"]})
         self._needs_tasks = True
         self._pretrained = state["vae_pretrained"]
+        if self.exploration is not None:
+            self.exploration.load_state(state["exploration"])
         if not state["at_task_boundary"]:
             log("note: the run was saved in the middle of its BAMDPs; they restart with new tasks")
 
@@ -270,7 +283,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     k, eval_episodes = config.episodes_per_task, default_eval_episodes(config.episodes_per_task)
     columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
-               + list(vae.STATS) + list(ppo.STATS))
+               + list(vae.STATS) + list(ppo.STATS) + (list(exploration.STATS) if trainer.exploration else []))
     logger = RunLogger(run_dir, columns, iterations * frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
     start, start_frames = time.monotonic(), trainer.frames
@@ -304,7 +317,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", help="task distribution, e.g. Gridworld or HalfCheetahDir")
-    parser.add_argument("--algorithm", default="varibad", help="varibad or oracle")
+    parser.add_argument("--algorithm", default="varibad", choices=ALGORITHMS)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. ppo.lr=3e-4 (repeatable)")
     parser.add_argument("--out", type=Path, help="run directory (default runs/ENV-ALGORITHM-seedN)")

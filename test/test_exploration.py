@@ -1,0 +1,167 @@
+"""HyperX's exploration bonuses: novelty on hyper-states, the VAE error, normalisation, annealing."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.belief_encoder import Belief
+from training.config import ALGORITHMS, ExplorationConfig, apply_overrides, default_config
+from training.exploration import ExplorationBonuses
+from training.meta_train import Trainer
+from sim_bridge.registry import ENV_IDS, make_env
+
+
+def bonuses_for(env_id="TreasureMountain", **changes) -> ExplorationBonuses:
+    config = default_config(env_id, "hyperx")
+    env = make_env(env_id)
+    torch.manual_seed(0)
+    agent = Agent(config.architecture, env.observation_spec, env.action_spec)
+    exploration = replace(config.exploration, **changes)
+    return ExplorationBonuses(exploration, agent, num_envs=4, gamma=0.97, total_frames=1000)
+
+
+def belief(mean: torch.Tensor, logvar: float = 0.0) -> Belief:
+    return Belief(torch.zeros(len(mean), 128), mean, torch.full_like(mean, logvar))
+
+
+def novelty(bonuses: ExplorationBonuses, obs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return bonuses.rnd(bonuses.hyperstate(obs, condition))
+
+
+def train_predictor_on(bonuses: ExplorationBonuses, obs, condition, iterations=400):
+    for _ in range(iterations):
+        bonuses.buffer.add(bonuses.hyperstate(obs, condition))
+        bonuses._new_hyperstates = [bonuses.hyperstate(obs, condition).repeat(8, 1)]
+        bonuses.update(frames=0, generator=torch.Generator().manual_seed(0))
+
+
+def test_novelty_falls_where_the_predictor_trained_and_the_prior_stays_fixed():
+    bonuses = bonuses_for(rnd_lr=1e-3)
+    seen = torch.tensor([[0.0, -1.0, 0.0, 0.0]]).repeat(4, 1)
+    unseen = torch.tensor([[1.0, 0.5, 0.0, 0.0]]).repeat(4, 1)
+    condition = torch.zeros(4, 50)
+    prior_before = [p.clone() for p in bonuses.rnd.prior.parameters()]
+    before = novelty(bonuses, seen, condition)
+    train_predictor_on(bonuses, seen, condition)
+    after_seen, after_unseen = novelty(bonuses, seen, condition), novelty(bonuses, unseen, condition)
+    assert (after_seen < 0.1 * before).all()
+    assert (after_unseen > 10 * after_seen).all()
+    assert all(torch.equal(a, b) for a, b in zip(prior_before, bonuses.rnd.prior.parameters()))
+
+
+def test_the_prior_networks_weight_scale_spreads_its_outputs():
+    x = torch.randn(64, 54)
+    spread = {}
+    for scale in (1.0, 10.0):
+        torch.manual_seed(0)
+        bonuses = bonuses_for(rnd_weight_scale=scale)
+        spread[scale] = bonuses.rnd.prior(x[:, : bonuses.rnd.prior[0].in_features]).std()
+    assert spread[10.0] > 100 * spread[1.0]  # three scaled layers
+
+
+def test_the_same_state_under_another_belief_is_novel_but_not_for_state_novelty():
+    obs = torch.tensor([[0.0, -1.0, 0.0, 0.0]]).repeat(4, 1)
+    prior_belief, posterior = torch.zeros(4, 50), torch.cat((torch.ones(4, 25), -torch.ones(4, 25)), -1)
+    hyper = bonuses_for(rnd_lr=1e-3)
+    train_predictor_on(hyper, obs, prior_belief)
+    assert (novelty(hyper, obs, posterior) > 10 * novelty(hyper, obs, prior_belief)).all()
+    state_only = bonuses_for(rnd_lr=1e-3, novelty_input="state")
+    train_predictor_on(state_only, obs, prior_belief)
+    assert torch.equal(novelty(state_only, obs, posterior), novelty(state_only, obs, prior_belief))
+
+
+def test_novelty_sees_only_the_chosen_state_elements():
+    bonuses = bonuses_for("SparseHalfCheetahDir")
+    assert bonuses.config.novelty_state_elements == ("torso/x",)
+    names = bonuses.agent.observation_space.names
+    obs = torch.randn(4, len(names))
+    other = obs.clone()
+    other[:, [i for i, n in enumerate(names) if n != "torso/x"]] += 5.0
+    condition = torch.randn(4, 10)
+    assert torch.equal(novelty(bonuses, obs, condition), novelty(bonuses, other, condition))
+    other[:, names.index("torso/x")] += 1.0
+    assert not torch.equal(novelty(bonuses, obs, condition), novelty(bonuses, other, condition))
+    with pytest.raises(ValueError, match="torso/w"):
+        bonuses_for("SparseHalfCheetahDir", novelty_state_elements=("torso/w",))
+
+
+def test_the_vae_error_is_the_decoders_loss_at_a_belief_sample():
+    bonuses = bonuses_for(hyperstate_weight=0.0)
+    agent = bonuses.agent
+    g = torch.Generator().manual_seed(1)
+    transition = {"prev_obs": torch.randn(4, 4, generator=g), "actions": torch.rand(4, 2, generator=g) * 0.2 - 0.1,
+                  "rewards": torch.randn(4, generator=g), "next_obs": torch.randn(4, 4, generator=g)}
+    mean = torch.randn(4, 25, generator=g)
+    sure = belief(mean, logvar=-60.0)  # a sample is the mean
+    with torch.no_grad():
+        reward = agent.reward_decoder(mean, transition["prev_obs"], transition["actions"], transition["next_obs"])
+        state = agent.state_decoder(mean, transition["prev_obs"], transition["actions"])
+    expected = (reward - transition["rewards"]) ** 2 + ((state - transition["next_obs"]) ** 2).sum(-1)
+    torch.testing.assert_close(bonuses.vae_error(sure, transition), expected)
+    # An uncertain belief's samples scatter: the error varies between draws.
+    assert not torch.equal(bonuses.vae_error(belief(mean, 2.0), transition),
+                           bonuses.vae_error(belief(mean, 2.0), transition))
+
+
+def test_weights_anneal_to_zero_over_the_run():
+    bonuses = bonuses_for(hyperstate_weight=2.0, vae_error_weight=1.0)
+    assert bonuses.weights(0) == {"hyperstate": 2.0, "vae_error": 1.0}
+    assert bonuses.weights(500) == {"hyperstate": 1.0, "vae_error": 0.5}
+    assert bonuses.weights(1000) == bonuses.weights(5000) == {"hyperstate": 0.0, "vae_error": 0.0}
+    assert bonuses_for(anneal=False, hyperstate_weight=2.0).weights(900)["hyperstate"] == 2.0
+
+
+def test_each_bonus_is_normalised_by_its_own_return_scale():
+    """A bonus ten thousand times larger adds the same normalised reward."""
+    added = []
+    for scale in (1.0, 1e4):
+        bonuses = bonuses_for(vae_error_weight=0.0)
+        bonuses.rnd = lambda x, scale=scale: scale * x.pow(2).sum(-1)  # a novelty of known scale
+        g = torch.Generator().manual_seed(2)
+        rewards = []
+        for t in range(30):
+            obs = torch.randn(4, 4, generator=g)
+            rewards.append(bonuses(0, obs, torch.zeros(4, 50), belief(torch.zeros(4, 25)), {}, t == 29))
+        added.append(torch.stack(rewards))
+    torch.testing.assert_close(added[0], added[1], rtol=1e-4, atol=0)
+    assert added[0].std() > 0.1  # of order one, whatever the raw scale
+    raw = bonuses_for(vae_error_weight=0.0, normalise=False)
+    obs = torch.randn(4, 4)
+    torch.testing.assert_close(raw(0, obs, torch.zeros(4, 50), belief(torch.zeros(4, 25)), {}, False),
+                               novelty(raw, obs, torch.zeros(4, 50)))
+
+
+def test_the_trainers_rewards_carry_the_bonus_and_variBAD_gets_none():
+    small = ["ppo.num_processes=2", "ppo.num_steps=100", "num_frames=100000", "ppo.normalise_rewards=false"]
+    for algorithm in ("hyperx", "varibad"):
+        trainer = Trainer(apply_overrides(default_config("TreasureMountain", algorithm), small))
+        rollout = trainer.collect()
+        bonus = rollout.rewards - rollout.transitions["rewards"]
+        if algorithm == "hyperx":
+            assert (bonus > 0).all()  # novelty is a squared error, never exactly 0
+            stats = trainer.exploration.update(trainer.frames)
+            assert stats["bonus/hyperstate"] > 0 and stats["bonus/vae_error"] > 0 and "bonus/rnd_loss" in stats
+        else:
+            assert trainer.exploration is None and torch.equal(bonus, torch.zeros_like(bonus))
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_every_environment_has_usable_hyperx_defaults(env_id):
+    assert "hyperx" in ALGORITHMS
+    config = default_config(env_id, "hyperx")
+    assert config.exploration.hyperstate_weight > 0 and config.exploration.vae_error_weight > 0
+    assert default_config(env_id, "varibad").exploration == ExplorationConfig()  # no bonus
+    bonuses = bonuses_for(env_id)
+    assert bonuses.enabled and bonuses.rnd is not None
+
+
+def test_an_error_bonus_without_a_decoder_is_refused():
+    with pytest.raises(ValueError, match="reward decoder"):
+        env = make_env("TreasureMountain")
+        config = default_config("TreasureMountain", "oracle")
+        agent = Agent(config.architecture, env.observation_spec, env.action_spec)
+        ExplorationBonuses(ExplorationConfig(vae_error_weight=1.0), agent, 2, 0.9, 100)

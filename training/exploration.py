@@ -1,0 +1,201 @@
+"""HyperX's meta-training exploration bonuses (thesis chapter 8), used in training only.
+
+- Hyper-state novelty r_hyper(s+) = ||f(s+) - g(s+)||^2, random network distillation on the
+  hyper-state: the chosen state elements and what the policy conditions on (the belief mean
+  and log-variance; the exact belief for the belief oracle). g is a fixed random prior network
+  with its initial weights scaled up, f a predictor trained on recently visited hyper-states.
+  With ``novelty_input="state"`` it sees the state alone: variBAD + r(s), an ablation.
+- VAE error r_error = -log p(r_t | s_{t-1}, a_{t-1}, s_t, m) (and -log p(s_t | s_{t-1}, a_{t-1}, m)
+  with a state decoder), m one sample of the belief after the transition: high where the belief
+  model has not yet learned to explain what the agent sees.
+
+Each bonus is divided by a running std of its own discounted return, apart from the extrinsic
+reward's, and weighted by a weight annealed linearly to zero over the run, so that the final
+policy maximises the environment's return alone. The deployed agent never sees either.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from fastadapt_ros.agent import Agent
+from fastadapt_ros.belief_encoder import Belief
+from fastadapt_ros.spaces import SpaceSpec
+from training.config import ExplorationConfig
+from training.return_scaler import ReturnScaler
+
+#: What ``ExplorationBonuses`` reports per iteration, in this order.
+STATS = ("bonus/hyperstate", "bonus/vae_error", "bonus/hyperstate_weight", "bonus/vae_error_weight",
+         "bonus/rnd_loss")
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for fan_in, fan_out in zip(sizes[:-2], sizes[1:-1]):
+        layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(sizes[-2], sizes[-1]))
+
+
+class RandomNetworkDistillation(nn.Module):
+    """A fixed random prior network and a predictor trained to match it; their gap is novelty."""
+
+    def __init__(self, input_size: int, config: ExplorationConfig):
+        super().__init__()
+        self.prior = _mlp([input_size, *config.rnd_prior_layers, config.rnd_output_dim])
+        self.predictor = _mlp([input_size, *config.rnd_predictor_layers, config.rnd_output_dim])
+        with torch.no_grad():  # a larger scale spreads the prior's outputs (thesis D.3: "wsi")
+            for p in self.prior.parameters():
+                p.mul_(config.rnd_weight_scale)
+        self.prior.requires_grad_(False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Squared prediction error per input, [N]."""
+        return (self.predictor(x) - self.prior(x)).pow(2).sum(-1)
+
+
+class HyperStateBuffer:
+    """The most recent hyper-states (a ring of ``capacity`` rows), allocated as it fills."""
+
+    def __init__(self, capacity: int, width: int):
+        self.capacity, self.width = capacity, width
+        self.data = torch.zeros(0, width)
+        self._next = 0
+
+    def add(self, rows: torch.Tensor) -> None:
+        rows = rows[-self.capacity:]
+        if len(self.data) < self.capacity:
+            grow = min(self.capacity - len(self.data), len(rows))
+            self.data = torch.cat((self.data, rows[:grow]))
+            rows = rows[grow:]
+            self._next = len(self.data) % self.capacity
+        if len(rows):
+            index = (self._next + torch.arange(len(rows))) % self.capacity
+            self.data[index] = rows
+            self._next = int((self._next + len(rows)) % self.capacity)
+
+    def sample(self, n: int, generator: torch.Generator | None) -> torch.Tensor:
+        return self.data[torch.randint(len(self.data), (n,), generator=generator)]
+
+    def state(self) -> dict:
+        return {"data": self.data, "next": self._next}
+
+    def load_state(self, state: dict) -> None:
+        self.data, self._next = state["data"].clone(), state["next"]
+
+
+def state_element_indices(spec: SpaceSpec, names: tuple[str, ...]) -> list[int]:
+    """Indices of the named observation elements (all of them for an empty tuple)."""
+    if not names:
+        return list(range(spec.size))
+    unknown = [n for n in names if n not in spec.names]
+    if unknown:
+        raise ValueError(f"exploration.novelty_state_elements {unknown} are not observation elements; "
+                         f"the observation has {list(spec.names)}")
+    return [spec.names.index(n) for n in names]
+
+
+class ExplorationBonuses:
+    """The weighted, normalised bonus rewards of one training run, and the networks behind them."""
+
+    def __init__(self, config: ExplorationConfig, agent: Agent, num_envs: int, gamma: float, total_frames: int):
+        if config.novelty_input not in ("hyperstate", "state"):
+            raise ValueError(f"exploration.novelty_input must be 'hyperstate' or 'state', got {config.novelty_input!r}")
+        if config.vae_error_weight and agent.reward_decoder is None:
+            raise ValueError("the VAE error bonus needs a reward decoder; this agent has none")
+        self.config, self.agent, self.total_frames = config, agent, total_frames
+        self.state_index = state_element_indices(agent.observation_space, config.novelty_state_elements)
+        self.rnd = None
+        if config.hyperstate_weight:
+            condition = agent.arch.policy_condition_size if config.novelty_input == "hyperstate" else 0
+            self.rnd = RandomNetworkDistillation(len(self.state_index) + condition, config)
+            self.optimiser = torch.optim.Adam(self.rnd.predictor.parameters(), lr=config.rnd_lr)
+            self.buffer = HyperStateBuffer(config.rnd_buffer_size, len(self.state_index) + condition)
+        clip = config.clip if config.clip > 0 else math.inf
+        self.scalers = {name: ReturnScaler(num_envs, gamma, clip) for name in ("hyperstate", "vae_error")}
+        self._new_hyperstates: list[torch.Tensor] = []
+        self._raw: dict[str, list[float]] = {"hyperstate": [], "vae_error": []}
+        self._updates = 0
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.config.hyperstate_weight or self.config.vae_error_weight)
+
+    def weights(self, frames: int) -> dict[str, float]:
+        left = max(0.0, 1.0 - frames / self.total_frames) if self.config.anneal else 1.0
+        return {"hyperstate": self.config.hyperstate_weight * left, "vae_error": self.config.vae_error_weight * left}
+
+    def hyperstate(self, obs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        """The novelty network's input: the chosen state elements and, for hyper-states, the condition."""
+        state = obs[:, self.state_index]
+        return torch.cat((state, condition), -1) if self.config.novelty_input == "hyperstate" else state
+
+    @torch.no_grad()
+    def vae_error(self, belief: Belief, transition: dict[str, torch.Tensor]) -> torch.Tensor:
+        """-log-likelihood of the transition's reward (and state) under one sample of ``belief``, [N]."""
+        agent = self.agent
+        latent = belief.mean + torch.exp(0.5 * belief.logvar) * torch.randn_like(belief.mean)
+        prev_obs, actions, next_obs = transition["prev_obs"], transition["actions"], transition["next_obs"]
+        error = agent.reward_decoder.reconstruction_loss(
+            agent.reward_decoder(latent, prev_obs, actions, next_obs), transition["rewards"])
+        if agent.state_decoder is not None:
+            error = error + agent.state_decoder.reconstruction_loss(agent.state_decoder(latent, prev_obs, actions),
+                                                                    next_obs)
+        return error
+
+    @torch.no_grad()
+    def __call__(self, frames: int, next_obs: torch.Tensor, condition: torch.Tensor, belief: Belief,
+                 transition: dict[str, torch.Tensor], bamdp_over: bool) -> torch.Tensor:
+        """The bonus reward [N] for arriving at ``next_obs`` with ``belief`` (policy input ``condition``)."""
+        weights, bonus = self.weights(frames), torch.zeros(len(next_obs))
+        raw = {}
+        if self.rnd is not None:
+            x = self.hyperstate(next_obs, condition)
+            self._new_hyperstates.append(x)
+            raw["hyperstate"] = self.rnd(x)
+        if self.config.vae_error_weight:
+            raw["vae_error"] = self.vae_error(belief, transition)
+        for name, value in raw.items():
+            self._raw[name].append(float(value.mean()))
+            scaled = self.scalers[name](value, bamdp_over) if self.config.normalise else value
+            bonus += weights[name] * scaled
+        return bonus
+
+    def update(self, frames: int, generator: torch.Generator | None = None) -> dict[str, float]:
+        """Train the predictor on the buffer (about one pass over the newly visited hyper-states)."""
+        weights = self.weights(frames)
+        stats = {f"bonus/{k}": sum(v) / len(v) for k, v in self._raw.items() if v}
+        stats.update({f"bonus/{k}_weight": w for k, w in weights.items()})
+        self._raw = {k: [] for k in self._raw}
+        if self.rnd is None or not self._new_hyperstates:
+            return stats
+        new = torch.cat(self._new_hyperstates)
+        self._new_hyperstates = []
+        self.buffer.add(new)
+        self._updates += 1
+        if self._updates % self.config.rnd_update_frequency:
+            return stats
+        c = self.config
+        for _ in range(math.ceil(len(new) * c.rnd_update_frequency / c.rnd_batch_size)):
+            loss = self.rnd(self.buffer.sample(c.rnd_batch_size, generator)).mean()
+            self.optimiser.zero_grad()
+            loss.backward()
+            self.optimiser.step()
+        stats["bonus/rnd_loss"] = loss.item()
+        return stats
+
+    def state(self) -> dict:
+        state = {"scalers": {k: s.state() for k, s in self.scalers.items()}, "updates": self._updates}
+        if self.rnd is not None:
+            state.update(rnd=self.rnd.state_dict(), optimiser=self.optimiser.state_dict(), buffer=self.buffer.state())
+        return state
+
+    def load_state(self, state: dict) -> None:
+        for name, scaler in self.scalers.items():
+            scaler.load_state(state["scalers"][name])
+        self._updates = state["updates"]
+        if self.rnd is not None:
+            self.rnd.load_state_dict(state["rnd"])
+            self.optimiser.load_state_dict(state["optimiser"])
+            self.buffer.load_state(state["buffer"])
