@@ -69,6 +69,9 @@ class AgentArchitecture:
     #: 0: the policy conditions on the belief. n > 0: on the true task (n numbers) instead, the
     #: multi-task oracle baseline; it needs the task, so it is for evaluation, not deployment.
     oracle_task_dim: int = 0
+    #: What the oracle is given: "task" (the true task) or "exact_belief" (the exact posterior
+    #: over tasks, the belief oracle of thesis section 8.4.3).
+    oracle_input: str = "task"
 
     @property
     def policy_condition_size(self) -> int:
@@ -86,7 +89,8 @@ class AgentArchitecture:
         reward, state = data.get("reward_decoder"), data.get("state_decoder")
         return cls(EncoderArchitecture(**tuples(data["encoder"])), PolicyArchitecture(**tuples(data["policy"])),
                    RewardDecoderArchitecture(**tuples(reward)) if reward else None,
-                   StateDecoderArchitecture(**tuples(state)) if state else None, data.get("oracle_task_dim", 0))
+                   StateDecoderArchitecture(**tuples(state)) if state else None, data.get("oracle_task_dim", 0),
+                   data.get("oracle_input", "task"))
 
 
 _MUJOCO = AgentArchitecture()

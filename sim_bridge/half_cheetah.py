@@ -70,8 +70,25 @@ class SparseHalfCheetahDir(HalfCheetahDir):
     env_id = "SparseHalfCheetahDir"
     default_episodes_per_task = 1
 
+    def __init__(self):
+        super().__init__()
+        self._revealed = False  # the dense reward, which tells the direction, has been seen
+
+    def set_task(self, task, check_support: bool = True) -> None:
+        super().set_task(task, check_support)
+        self._revealed = False
+
     def task_reward(self, forward_velocity: float, x: float) -> float:
-        return super().task_reward(forward_velocity, x) if abs(x) > SPARSE_HALF_WIDTH else 0.0
+        if abs(x) <= SPARSE_HALF_WIDTH:
+            return 0.0
+        self._revealed = True
+        return super().task_reward(forward_velocity, x)
+
+    def exact_belief(self) -> np.ndarray:
+        """[p(backwards), p(forwards)]: [0.5, 0.5] until a reward from beyond |x| = 5 tells the direction."""
+        if not self._revealed:
+            return np.array([0.5, 0.5])
+        return np.array([1.0, 0.0]) if self._direction < 0 else np.array([0.0, 1.0])
 
 
 class HalfCheetahVel(_HalfCheetahTaskEnv):

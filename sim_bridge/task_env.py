@@ -51,6 +51,13 @@ class TaskEnv(gym.Env, abc.ABC):
     def action_spec(self) -> SpaceSpec:
         """Named description of the action space."""
 
+    def exact_belief(self) -> np.ndarray:
+        """The exact posterior over the tasks given this task's history so far (for the belief oracle).
+
+        Only task distributions simple enough to compute it have one.
+        """
+        raise NotImplementedError(f"{self.env_id} has no exact belief")
+
     def joint_state(self):
         """(names, positions, velocities) of the robot's joints, or None for non-robots."""
         return None

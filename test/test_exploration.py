@@ -165,3 +165,33 @@ def test_an_error_bonus_without_a_decoder_is_refused():
         config = default_config("TreasureMountain", "oracle")
         agent = Agent(config.architecture, env.observation_spec, env.action_spec)
         ExplorationBonuses(ExplorationConfig(vae_error_weight=1.0), agent, 2, 0.9, 100)
+
+
+def test_the_belief_oracle_acts_on_the_exact_belief_of_every_step(monkeypatch):
+    config = apply_overrides(default_config("SparseHalfCheetahDir", "belief_oracle"),
+                             ["ppo.num_processes=2", "ppo.num_steps=50"])
+    arch = config.architecture
+    assert (arch.oracle_task_dim, arch.oracle_input, arch.reward_decoder) == (2, "exact_belief", None)
+    assert config.exploration.novelty_state_elements == ("torso/x",) and config.exploration.hyperstate_weight == 0
+    trainer = Trainer(config)
+    revealed_at = 20  # pretend both envs see a dense reward at their 20th step
+    steps = iter(range(10_000))
+    beliefs = {}
+
+    def exact_beliefs(envs):
+        t = next(steps)
+        beliefs[t] = torch.tensor([[0.5, 0.5], [0.5, 0.5]]) if t < revealed_at else torch.tensor([[1.0, 0.0],
+                                                                                                 [0.0, 1.0]])
+        return beliefs[t]
+
+    monkeypatch.setattr(type(trainer.envs), "exact_beliefs", exact_beliefs)
+    rollout = trainer.collect()
+    # The action at step t is chosen on the belief after the transitions before it.
+    for t in range(50):
+        assert torch.equal(rollout.beliefs[t], beliefs[t])
+    with pytest.raises(ValueError, match="exact belief"):
+        default_config("HalfCheetahDir", "belief_oracle")
+    # With HyperX's hyper-state bonus, the novelty input is (x, exact belief).
+    with_bonus = apply_overrides(config, ["exploration.hyperstate_weight=1.0"])
+    bonuses = Trainer(with_bonus).exploration
+    assert bonuses.rnd.prior[0].in_features == 1 + 2

@@ -112,6 +112,26 @@ def test_sparse_half_cheetah_dir_pays_only_outside_the_interval():
         assert abs(info["x_position"]) <= 5.0 and reward == pytest.approx(-0.05 * np.sum(a**2))
 
 
+@pytest.mark.parametrize("direction,posterior", [(1.0, [0.0, 1.0]), (-1.0, [1.0, 0.0])])
+def test_sparse_half_cheetah_dirs_exact_belief_is_the_prior_until_a_dense_reward(direction, posterior):
+    env = make_env("SparseHalfCheetahDir")
+    env.set_task([direction])
+    env.reset(seed=0)
+    for a in np.random.default_rng(0).uniform(-1, 1, size=(10, 6)):
+        env.step(a)
+        assert env.exact_belief().tolist() == [0.5, 0.5]
+    env.data.qpos[0] = 5.5 * direction  # carried beyond the sparse interval: the next reward tells
+    env.step(np.zeros(6))
+    assert env.exact_belief().tolist() == posterior
+    env.data.qpos[0] = 0.0
+    env.step(np.zeros(6))
+    assert env.exact_belief().tolist() == posterior  # what was learned stays learned in the task
+    env.set_task([direction])
+    assert env.exact_belief().tolist() == [0.5, 0.5]  # a new task starts from the prior
+    with pytest.raises(NotImplementedError):
+        make_env("HalfCheetahDir").exact_belief()
+
+
 def test_sparse_ant_goal_pays_only_near_the_goal():
     env = make_env("SparseAntGoal")
     env.set_task([1.0, 1.0])

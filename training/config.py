@@ -20,8 +20,10 @@ from fastadapt_ros.architecture import (
 #: varibad: the thesis's method. hyperx: variBAD with HyperX's exploration bonuses for
 #: meta-training (thesis chapter 8). rl2: RL² (the same recurrent encoder trained end to end by
 #: the RL loss, no decoder or KL). oracle: the multi-task upper bound, a policy that sees the true
-#: task. All share the PPO settings.
-ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle")
+#: task. belief_oracle: a policy given the exact belief over tasks, where the task distribution
+#: can compute it (sparse HalfCheetahDir; thesis section 8.4.3), with or without HyperX's
+#: hyper-state bonus (exploration.hyperstate_weight). All share the PPO settings.
+ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle", "belief_oracle")
 
 
 @dataclass(frozen=True)
@@ -161,10 +163,18 @@ def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
     base = _thesis_settings(TrainConfig(env_id=env_id, algorithm=algorithm,
                                         architecture=default_architecture(env_id)))
     architecture = base.architecture
-    if algorithm == "oracle":
+    if algorithm in ("oracle", "belief_oracle"):
         from sim_bridge.registry import make_env
 
-        architecture = replace(architecture, oracle_task_dim=len(make_env(env_id).task_names), reward_decoder=None,
+        env = make_env(env_id)
+        if algorithm == "oracle":
+            size, given = len(env.task_names), "task"
+        else:
+            try:
+                size, given = len(env.exact_belief()), "exact_belief"
+            except NotImplementedError:
+                raise ValueError(f"belief_oracle needs an exact belief, which {env_id} does not have") from None
+        architecture = replace(architecture, oracle_task_dim=size, oracle_input=given, reward_decoder=None,
                                state_decoder=None)
     if algorithm == "rl2":
         # The policy reads the GRU through a wide head, not a 5-d bottleneck (thesis: RL² with a
@@ -175,6 +185,9 @@ def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
     if algorithm == "hyperx":
         config = replace(config, exploration=_HYPERX_BONUSES.get(
             env_id, ExplorationConfig(hyperstate_weight=1.0, vae_error_weight=1.0)))
+    if algorithm == "belief_oracle":  # no bonus unless asked for; HyperX's state elements if it is
+        elements = _HYPERX_BONUSES.get(env_id, ExplorationConfig()).novelty_state_elements
+        config = replace(config, exploration=ExplorationConfig(novelty_state_elements=elements))
     if algorithm == "rl2":  # learned end to end, the features need no running normalisation
         config = replace(config, ppo=replace(config.ppo, normalise_belief=False))
     return config

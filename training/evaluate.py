@@ -34,6 +34,13 @@ class TestRollout:
     logvars: np.ndarray
 
 
+def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
+    """What an oracle conditions on now, [N, n]: the true tasks or the exact beliefs; None for others."""
+    if not agent.is_oracle:
+        return None
+    return envs.exact_beliefs() if agent.arch.oracle_input == "exact_belief" else envs.tasks()
+
+
 @torch.no_grad()
 def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
                  deterministic: bool) -> TestRollout:
@@ -43,7 +50,7 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
     yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     obs, new_task = envs.start_tasks()
     tasks = envs.tasks()
-    task = tasks if agent.is_oracle else None  # one task per env throughout
+    task = oracle_input(agent, envs)
     belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task,
                              deterministic, task)
     trace = [(obs, belief)]
@@ -53,10 +60,12 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
             applied = agent.applied_action(out.action)
             obs, reward, _ = envs.step(applied)
             returns[:, episode] += reward.numpy()
+            task = oracle_input(agent, envs)
             belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic, task)
             trace.append((obs, belief))
         if episode + 1 < episodes:
             obs, new_task = envs.next_episodes()
+            task = oracle_input(agent, envs)
             belief, out = agent.step(belief, obs, applied, torch.zeros(n), no, new_task, deterministic, task)
             trace.append((obs, belief))
     stack = lambda get: np.stack([get(o, b).numpy() for o, b in trace])  # noqa: E731

@@ -27,7 +27,7 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from training.config import ALGORITHMS, TrainConfig, apply_overrides, default_config
 from training import exploration, ppo, vae
 from training.exploration import ExplorationBonuses
-from training.evaluate import default_eval_episodes, episode_returns
+from training.evaluate import default_eval_episodes, episode_returns, oracle_input
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
@@ -88,7 +88,7 @@ class Trainer:
         self._running_return = torch.zeros(n)
 
     def _oracle_task(self) -> torch.Tensor | None:
-        return self.envs.tasks() if self.agent.is_oracle else None
+        return oracle_input(self.agent, self.envs)
 
     @torch.no_grad()
     def collect(self) -> Rollout:
@@ -105,6 +105,7 @@ class Trainer:
             record["values"].append(self.out.value)
             applied = self.agent.applied_action(action)
             next_obs, reward, episode_over = self.envs.step(applied)
+            self.task = self._oracle_task()  # the exact belief changes within a task
             transition = {"prev_obs": self.obs, "actions": self.agent.encoder_action(applied),
                           "rewards": reward, "next_obs": next_obs}
             self._trajectory.append(transition)
@@ -131,6 +132,7 @@ class Trainer:
                 if not bamdp_over:
                     # An episode start within the task: no transition, the belief is kept.
                     next_obs, new_task = self.envs.next_episodes()
+                    self.task = self._oracle_task()
                     self.belief, self.out = self.agent.step(self.belief, next_obs, applied, torch.zeros(n),
                                                             torch.zeros(n, dtype=torch.bool), new_task,
                                                             deterministic=False, task=self.task)

@@ -94,6 +94,32 @@ def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizo
     return _save(fig, path)
 
 
+def plot_treasure_mountain_paths(rollouts: list[TestRollout], path: Path, labels: list[str], tasks: int = 6) -> Path:
+    """Paths on the first ``tasks`` held-out tasks (columns), one row per rollout set."""
+    from sim_bridge.treasure_mountain import MOUNTAIN_RADIUS, MOUNTAIN_TOP_RADIUS, START, WALL
+
+    fig, axes = plt.subplots(len(rollouts), tasks, figsize=(2.2 * tasks, 2.4 * len(rollouts)), squeeze=False)
+    angles = np.linspace(0, 2 * np.pi, 200)
+    for row, (rollout, label) in enumerate(zip(rollouts, labels)):
+        for i, ax in enumerate(axes[row]):
+            ax.plot(np.cos(angles), np.sin(angles), color="grey", linestyle=":", linewidth=1)
+            ax.add_patch(plt.Circle((0, 0), MOUNTAIN_RADIUS, color="tan", alpha=0.5))
+            ax.add_patch(plt.Circle((0, 0), MOUNTAIN_TOP_RADIUS, color="saddlebrown", alpha=0.8))
+            positions = rollout.obs[:, i, :2]
+            ax.plot(positions[:, 0], positions[:, 1], color="C0", linewidth=1.2)
+            ax.plot(*START, marker="o", color="k", markersize=4)
+            ax.plot(*rollout.tasks[i], marker="*", color="gold", markeredgecolor="k", markersize=12)
+            ax.set_xlim(-WALL, WALL)
+            ax.set_ylim(-WALL, WALL)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_ylabel(label, fontsize=8)
+    fig.suptitle("Treasure Mountain: path from the start (dot) in one episode; treasure (star), mountain top (dark)")
+    return _save(fig, path)
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -117,6 +143,8 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
         paths.append(plot_belief_rollout(rollout, run_dir / "belief_rollout.png", env.task_names))
         if info.env_id == "Gridworld" and agent.reward_decoder is not None:
             paths.append(plot_gridworld_belief(agent, rollout, run_dir / "gridworld_belief.png", env.horizon))
+    if info.env_id == "TreasureMountain":
+        paths.append(plot_treasure_mountain_paths([rollout], run_dir / "treasure_mountain_paths.png", [run_dir.name]))
     return paths
 
 

@@ -50,6 +50,10 @@ class VecBAMDP:
         """The current task of every env, [N, task size] (for the oracle and for plots)."""
         return torch.as_tensor(np.stack([env.task for env in self.envs]), dtype=torch.float32)
 
+    def exact_beliefs(self) -> torch.Tensor:
+        """Every env's exact posterior over its tasks so far, [N, belief size] (the belief oracle's input)."""
+        return torch.as_tensor(np.stack([env.env.exact_belief() for env in self.envs]), dtype=torch.float32)
+
     @staticmethod
     def _obs(results: list[StepResult]) -> torch.Tensor:
         return torch.as_tensor(np.stack([r.obs for r in results]), dtype=torch.float32)
