@@ -21,6 +21,6 @@ def test_shipped_checkpoint_loads_fits_its_env_and_deploys(path):
     agent, info = load_checkpoint(path)
     env = make_env(info.env_id)
     assert info.observation_space == env.observation_spec and info.action_space == env.action_spec
-    assert info.algorithm == "varibad" and info.frames > 0 and info.training_config is not None
+    assert info.algorithm in ("varibad", "hyperx") and info.frames > 0 and info.training_config is not None
     assert agent.reward_decoder is not None  # the belief can be drawn per cell / checked against rewards
     assert LoadedModel.load(str(path)).info == info
