@@ -32,6 +32,8 @@ class TestRollout:
     obs: np.ndarray
     means: np.ndarray
     logvars: np.ndarray
+    #: [messages, N]: the reward each message carried (0 at episode starts).
+    rewards: np.ndarray
 
 
 def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
@@ -53,7 +55,7 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
     task = oracle_input(agent, envs)
     belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task,
                              deterministic, task)
-    trace = [(obs, belief)]
+    trace, rewards = [(obs, belief)], [np.zeros(n)]
     returns = np.zeros((n, episodes))
     for episode in range(episodes):
         for _ in range(envs.horizon):
@@ -63,14 +65,16 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
             task = oracle_input(agent, envs)
             belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic, task)
             trace.append((obs, belief))
+            rewards.append(reward.numpy())
         if episode + 1 < episodes:
             obs, new_task = envs.next_episodes()
             task = oracle_input(agent, envs)
             belief, out = agent.step(belief, obs, applied, torch.zeros(n), no, new_task, deterministic, task)
             trace.append((obs, belief))
+            rewards.append(np.zeros(n))
     stack = lambda get: np.stack([get(o, b).numpy() for o, b in trace])  # noqa: E731
     return TestRollout(returns, tasks.numpy(), stack(lambda o, b: o), stack(lambda o, b: b.mean),
-                       stack(lambda o, b: b.logvar))
+                       stack(lambda o, b: b.logvar), np.stack(rewards))
 
 
 def episode_returns(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,

@@ -1,0 +1,51 @@
+"""Classifying sparse-reward behaviour into the thesis's strategies (Treasure Mountain s1/s2, goal stages)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from training.behaviour_report import (
+    MULTI_STAGE, TREASURE_MOUNTAIN, main, multi_stage_stage, treasure_mountain_strategy,
+)
+
+
+def segment(start, end, steps):
+    return np.linspace(start, end, steps)
+
+
+def test_treasure_mountain_strategies_from_paths():
+    treasure = np.array([0.0, 1.0])  # the top of the circle, opposite the start
+    up_the_mountain = np.concatenate((segment([0, -1], [0, 0], 11), segment([0, 0], treasure, 11)[1:]))
+    strategy, top, found = treasure_mountain_strategy(up_the_mountain, treasure)
+    assert strategy == TREASURE_MOUNTAIN[0] and 8 <= top <= 10 and 18 <= found <= 20  # within 0.1 of each
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 40)  # round the circle, from the bottom
+    around = np.stack((np.cos(angles), np.sin(angles)), 1)
+    strategy, top, found = treasure_mountain_strategy(around, treasure)
+    assert strategy == TREASURE_MOUNTAIN[1] and top is None and found is not None and found > 30
+    assert treasure_mountain_strategy(segment([0, -1], [0, 0], 11), treasure)[0] == TREASURE_MOUNTAIN[2]
+    assert treasure_mountain_strategy(segment([0, -1], [1.2, -1.2], 11), treasure)[0] == TREASURE_MOUNTAIN[3]
+    # The treasure reached first, the top afterwards: still s1.
+    late_top = np.concatenate((around, segment(treasure, [0, 0], 11)))
+    assert treasure_mountain_strategy(late_top, treasure)[0] == TREASURE_MOUNTAIN[1]
+
+
+@pytest.mark.parametrize("rewards,stage", [
+    ([0, -0.1, -0.1, 1.0, 1.0, -0.1, 10.0, -0.1, 100.0, 100.0], "G3 reached"),
+    ([0, -0.1, 1.0, -0.1, 10.0, 10.0], "G2 reached"),
+    ([0, -0.1, 1.0, 1.0, 1.0], "G1 reached"),
+    ([0, -0.1, -0.1], "no goal"),
+])
+def test_multi_stage_goal_reached_from_rewards(rewards, stage):
+    assert stage in MULTI_STAGE and multi_stage_stage(np.array(rewards)) == stage
+
+
+@pytest.mark.parametrize("env_id", ["TreasureMountain", "MultiStageGridworld"])
+def test_the_report_runs_on_a_checkpoint(tmp_path, capsys, env_id):
+    from fastadapt_ros.make_checkpoint import main as make_checkpoint
+
+    make_checkpoint(["--env", env_id, "--out", str(tmp_path / "agent.safetensors")])
+    main([str(tmp_path / "agent.safetensors"), "--tasks", "8", "--plot", str(tmp_path / "paths.png")])
+    out = capsys.readouterr().out
+    names = TREASURE_MOUNTAIN if env_id == "TreasureMountain" else MULTI_STAGE
+    assert "8 held-out tasks" in out and all(name in out for name in names)
+    assert (tmp_path / "paths.png").exists() == (env_id == "TreasureMountain")

@@ -1,0 +1,100 @@
+"""Which strategy a sparse-reward agent meta-learned, per held-out task (thesis chapter 8).
+
+    python -m training.behaviour_report CHECKPOINT [CHECKPOINT ...] [--tasks 100] [--plot paths.png]
+
+Each deterministic rollout on a held-out task is classified by what the agent did:
+- TreasureMountain: s2, it climbs to the mountain top, where the treasure's position shows, then
+  reaches the treasure (the Bayes-optimal strategy HyperX learns); s1, it reaches the treasure
+  without visiting the top (walking the circle, what variBAD learns); top only; neither.
+- MultiStageGridworld: the last goal it reached in order, G3 (HyperX), G2 (variBAD + r(s)), G1
+  (variBAD) or none.
+``--plot`` draws Treasure Mountain paths of every checkpoint given, one row each.
+"""
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from sim_bridge.multi_stage_gridworld import GOAL_REWARDS
+from sim_bridge.treasure_mountain import MOUNTAIN_TOP_RADIUS, TREASURE_RADIUS
+
+TREASURE_MOUNTAIN = ("s2: top, then treasure", "s1: treasure without the top", "top only", "neither")
+MULTI_STAGE = ("G3 reached", "G2 reached", "G1 reached", "no goal")
+
+
+def first_step(hits: np.ndarray) -> int | None:
+    index = np.flatnonzero(hits)
+    return int(index[0]) if index.size else None
+
+
+def treasure_mountain_strategy(positions: np.ndarray, treasure: np.ndarray) -> tuple[str, int | None, int | None]:
+    """(strategy, step the top is first reached, step the treasure is first reached) of [T, 2] positions."""
+    top = first_step(np.linalg.norm(positions, axis=1) <= MOUNTAIN_TOP_RADIUS)
+    found = first_step(np.linalg.norm(positions - treasure, axis=1) <= TREASURE_RADIUS)
+    if found is not None:
+        strategy = TREASURE_MOUNTAIN[0] if top is not None and top < found else TREASURE_MOUNTAIN[1]
+    else:
+        strategy = TREASURE_MOUNTAIN[2] if top is not None else TREASURE_MOUNTAIN[3]
+    return strategy, top, found
+
+
+def multi_stage_stage(rewards: np.ndarray) -> str:
+    """The last goal reached, from the rewards of one rollout (each goal pays its own reward)."""
+    for goal_reward, stage in zip(reversed(GOAL_REWARDS), MULTI_STAGE):
+        if np.any(np.isclose(rewards, goal_reward)):
+            return stage
+    return MULTI_STAGE[-1]
+
+
+def behaviours(env_id: str, rollout) -> tuple[tuple[str, ...], list[str]]:
+    """(the env's behaviour names, the behaviour on each task of ``rollout``)."""
+    tasks = range(rollout.returns.shape[0])
+    if env_id == "TreasureMountain":
+        return TREASURE_MOUNTAIN, [treasure_mountain_strategy(rollout.obs[:, i, :2], rollout.tasks[i])[0]
+                                   for i in tasks]
+    if env_id == "MultiStageGridworld":
+        return MULTI_STAGE, [multi_stage_stage(rollout.rewards[:, i]) for i in tasks]
+    raise SystemExit(f"no behaviour classes for {env_id}; this report knows TreasureMountain and MultiStageGridworld")
+
+
+def report(checkpoint: Path, tasks: int, seed: int) -> tuple[str, str, object]:
+    """(text, env id, rollout) for one checkpoint on ``tasks`` held-out tasks."""
+    from fastadapt_ros.checkpoint import load_checkpoint
+    from training.evaluate import confidence_interval, test_rollout
+
+    agent, info = load_checkpoint(checkpoint)
+    rollout = test_rollout(agent, info.env_id, tasks, 1, seed, deterministic=True)
+    names, found = behaviours(info.env_id, rollout)
+    counts = Counter(found)
+    mean, low, high = confidence_interval(rollout.returns[:, 0])
+    lines = [f"{checkpoint} ({info.env_id}, {info.algorithm}, {info.frames:,} frames), {tasks} held-out tasks:",
+             f"  return {mean:.1f} [{low:.1f}, {high:.1f}]"]
+    lines += [f"  {name}: {counts[name]} ({counts[name] / tasks:.0%})" for name in names]
+    return "\n".join(lines), info.env_id, rollout
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoints", type=Path, nargs="+")
+    parser.add_argument("--tasks", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--plot", type=Path, help="draw the Treasure Mountain paths on six tasks into this file")
+    args = parser.parse_args(argv)
+    paths, labels = [], []
+    for checkpoint in args.checkpoints:
+        text, env_id, rollout = report(checkpoint, args.tasks, args.seed)
+        print(text)
+        if env_id == "TreasureMountain":
+            paths.append(rollout)
+            labels.append(checkpoint.parent.name or checkpoint.stem)
+    if args.plot and paths:
+        from training.plots import plot_treasure_mountain_paths
+
+        print(plot_treasure_mountain_paths(paths, args.plot, labels))
+
+
+if __name__ == "__main__":
+    main()
