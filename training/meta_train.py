@@ -116,12 +116,12 @@ class Trainer:
                                                     torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool),
                                                     deterministic=False, task=self.task)
             bamdp_over = episode_over and self._episode + 1 == self.envs.episodes_per_task
-            extrinsic = self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards else reward
-            if self.exploration is not None:  # on the hyper-state the transition reached
-                extrinsic = extrinsic + self.exploration(
+            ppo_reward = self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards else reward
+            if self.exploration is not None:  # bonuses for the hyper-state the transition reached
+                ppo_reward = ppo_reward + self.exploration(
                     self.frames, next_obs, self.agent.policy_condition(self.belief, self.task), self.belief,
                     transition, bamdp_over)
-            record["rewards"].append(extrinsic)
+            record["rewards"].append(ppo_reward)
             if episode_over:
                 self._episode_returns[self._episode].extend(self._running_return.tolist())
                 self._running_return.zero_()
