@@ -4,7 +4,7 @@
 and against the stream so far, and returns the action and the new belief, or raises
 ``TransitionRejected`` saying why; ``last_surprise`` then says how surprised the belief was
 (computed on demand, so that a node can send the action first). ``policy_node`` runs it on live
-messages and ``fastadapt_ros.replay`` on recorded ones, so a replay computes what the node did.
+messages and ``fastadapt_ros.replay`` on recorded ones, so a replay computes exactly what the node did.
 """
 from __future__ import annotations
 
@@ -130,8 +130,8 @@ class OnlineAgent:
     def _sampled_step(self, belief, obs, prev_action, reward, is_transition, new_task):
         """``NumpyStep``'s signature over the PyTorch ``Agent.step``, sampling the action."""
         agent = self.agent
-        prev = agent.null_action(1) if prev_action is None else torch.from_numpy(prev_action).reshape(
-            agent.null_action(1).shape)
+        null = agent.null_action(1)
+        prev = null if prev_action is None else torch.from_numpy(prev_action).reshape(null.shape)
         with torch.no_grad():
             new_belief, out = agent.step(Belief(*(torch.from_numpy(b)[None] for b in belief)),
                                          torch.from_numpy(obs)[None], prev, torch.tensor([reward], dtype=torch.float32),

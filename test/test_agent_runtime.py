@@ -149,3 +149,30 @@ def test_the_numpy_step_refuses_what_it_cannot_run():
     agent.policy.trunk[1] = torch.nn.ELU()
     with pytest.raises(TypeError, match="ELU"):
         NumpyStep(agent)
+
+
+@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir"])
+def test_the_online_agent_samples_in_pytorch_on_the_same_belief(env_id):
+    """Sampled acting (PyTorch) and deterministic acting (NumPy) filter the same belief when fed the
+    same applied actions; only the actions differ."""
+    from fastadapt_ros.online_agent import OnlineAgent
+    from fastadapt_ros.wire_format import Transition, encode_transition, transition_label
+
+    agent, env = make_agent(env_id, seed=2)
+    label = transition_label(env.observation_spec.names)
+    sampled, mean_acting = OnlineAgent(agent, deterministic=False), OnlineAgent(agent)
+    obs, actions, rewards = random_transitions(agent, 1, 10, seed=5)
+    differ = 0
+    for t in range(10):
+        data = encode_transition(Transition(t, 0, 0, t, float(rewards[t, 0]), False, False, t == 0, t == 0,
+                                            obs[t, 0].numpy()))
+        prev = None if t == 0 else actions[t - 1].numpy()
+        a, b = sampled.step(label, data, prev), mean_acting.step(label, data, prev)
+        for x, y in zip((a.belief.hidden, a.belief.mean, a.belief.logvar),
+                        (b.belief.hidden, b.belief.mean, b.belief.logvar)):
+            np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=0, atol=1e-5)
+        assert a.action.dtype == np.float64 and a.action.shape == b.action.shape
+        if not env.action_spec.is_discrete:
+            assert np.all(a.action >= env.action_spec.low) and np.all(a.action <= env.action_spec.high)
+        differ += not np.array_equal(a.action, b.action)
+    assert differ >= 5
