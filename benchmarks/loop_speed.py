@@ -80,7 +80,16 @@ class Monitor:
                                       ri.DIAGNOSTICS_QOS)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        threading.Thread(target=self.executor.spin, daemon=True).start()
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass  # close() shut the context down
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
@@ -90,9 +99,10 @@ class Monitor:
     def close(self) -> None:
         import rclpy
 
+        rclpy.try_shutdown(context=self.context)  # ends the spin: joined, no thread outlives the context
+        self.thread.join(timeout=10)
         self.executor.shutdown()
         self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 def rss_mb(pid: int) -> float:

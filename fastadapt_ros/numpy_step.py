@@ -69,7 +69,8 @@ class _Normaliser:
         self.clip = np.float32(normaliser.clip)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return np.clip((x - self.mean) / self.std, -self.clip, self.clip)
+        # minimum/maximum: half the call overhead of np.clip at this size
+        return np.minimum(np.maximum((x - self.mean) / self.std, -self.clip), self.clip)
 
 
 class _GRUCell:
@@ -84,9 +85,10 @@ class _GRUCell:
 
     def __call__(self, x: np.ndarray, h: np.ndarray) -> np.ndarray:
         gx, gh, n = self.w_ih @ x + self.b_ih, self.w_hh @ h + self.b_hh, self.size
-        reset, update = _sigmoid(gx[:n] + gh[:n]), _sigmoid(gx[n:2 * n] + gh[n:2 * n])
+        gates = _sigmoid(gx[:2 * n] + gh[:2 * n])  # reset and update together: fewer NumPy calls
+        reset, update = gates[:n], gates[n:]
         candidate = np.tanh(gx[2 * n:] + reset * gh[2 * n:])
-        return (1.0 - update) * candidate + update * h
+        return candidate + update * (h - candidate)  # (1 - update) * candidate + update * h
 
 
 class NumpyStep:

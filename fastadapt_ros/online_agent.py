@@ -42,11 +42,14 @@ class Surprise:
 class StepOutput:
     transition: Transition
     action: np.ndarray  # as applied: clipped to the action space's bounds (float64)
-    belief: Belief | None  # None for a repeated step (the belief did not change)
+    # The belief after the step (float32, 1-D; NumPy, not torch: this is on the action's
+    # critical path); None for a repeated step (the belief did not change).
+    belief_mean: np.ndarray | None
+    belief_logvar: np.ndarray | None
 
     @property
     def repeated(self) -> bool:
-        return self.belief is None
+        return self.belief_mean is None
 
 
 class OnlineAgent:
@@ -103,7 +106,7 @@ class OnlineAgent:
             raise TransitionRejected("malformed", f"malformed transition: {e}") from None
         if self.last is not None and tr.step == self.last_step:
             if np.array_equal(values, self._last_data):
-                return StepOutput(tr, self.last.action, None)
+                return StepOutput(tr, self.last.action, None, None)
             raise TransitionRejected("conflicting_duplicate",
                                      f"transition {tr.step} differs from the step {tr.step} already answered")
         if tr.step < self.last_step and not tr.new_task:
@@ -120,7 +123,7 @@ class OnlineAgent:
         step = self._numpy_step if self.deterministic else self._sampled_step
         *belief, applied = step(self._belief, obs, self._prev_action, tr.reward, is_transition, tr.new_task)
         self._belief, self._prev_action, self._prev_obs, self._last_data = tuple(belief), applied, obs, values
-        self.last = StepOutput(tr, applied.astype(np.float64), self.belief)
+        self.last = StepOutput(tr, applied.astype(np.float64), belief[1], belief[2])
         return self.last
 
     @property

@@ -25,6 +25,7 @@ import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
@@ -41,6 +42,9 @@ from fastadapt_ros.wire_format import (
 DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-varibad.safetensors"
 #: Every reason a transition is refused, as counted on /diagnostics.
 REJECTED = (*REJECTION_REASONS, "env_mismatch")
+#: No QoS event handlers on the publishers: a subscriber with incompatible QoS reports it itself,
+#: and each handler is two more entities the executor handles around every message.
+QUIET = PublisherEventCallbacks(use_default_callbacks=False)
 
 
 def default_checkpoint() -> str:
@@ -134,15 +138,19 @@ class PolicyNode(Node):
         self._stalled = False
         torch.set_num_threads(1)  # one small batch per message: threads only add latency
 
-        self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
-        self.belief_pub = self.create_publisher(Float32MultiArray, ri.BELIEF_TOPIC, ri.STREAM_QOS)
-        self.surprise_pub = self.create_publisher(Float64MultiArray, ri.SURPRISE_TOPIC, ri.STREAM_QOS)
-        self.model_pub = self.create_publisher(String, ri.MODEL_TOPIC, ri.LATCHED_QOS)
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, ri.DIAGNOSTICS_TOPIC, ri.DIAGNOSTICS_QOS)
+        publish = dict(event_callbacks=QUIET)
+        self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS, **publish)
+        self.belief_pub = self.create_publisher(Float32MultiArray, ri.BELIEF_TOPIC, ri.STREAM_QOS, **publish)
+        self.surprise_pub = self.create_publisher(Float64MultiArray, ri.SURPRISE_TOPIC, ri.STREAM_QOS, **publish)
+        self.model_pub = self.create_publisher(String, ri.MODEL_TOPIC, ri.LATCHED_QOS, **publish)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, ri.DIAGNOSTICS_TOPIC, ri.DIAGNOSTICS_QOS,
+                                                     **publish)
         self.create_subscription(Float64MultiArray, ri.TRANSITION_TOPIC, self._on_transition, ri.STREAM_QOS)
         self.create_subscription(String, ri.ENV_INFO_TOPIC, self._on_env_info, ri.LATCHED_QOS)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.create_timer(0.1, self._watch_stream)
+        # A watchdog, reset by every transition: it runs only while the stream pauses (every
+        # 0.1 s then), never between two steps of a loop faster than 10 Hz.
+        self._stream_watchdog = self.create_timer(0.1, self._watch_stream)
         self.create_timer(diagnostics_period, self._publish_diagnostics)
         self._log_model("loaded")
 
@@ -252,10 +260,11 @@ class PolicyNode(Node):
             received_ns = msg_info.get("received_timestamp", 0)
             if received_ns:
                 self._latencies_us.append((time.time_ns() - received_ns) / 1e3)
+            self._stream_watchdog.reset()
             if out.repeated:
                 return
             step = out.transition.step
-            mean, logvar = out.belief.mean[0].numpy(), out.belief.logvar[0].numpy()
+            mean, logvar = out.belief_mean, out.belief_logvar
             self.belief_pub.publish(ri.belief_msg(step, mean, logvar))
             surprise = self._online.last_surprise() if self._publish_surprise else None
             if surprise is not None:

@@ -60,7 +60,7 @@ def replay(rec: Recording, online: OnlineAgent) -> ReplayResult:
             out = online.step(rec.label, data, prev_action=prev)
         except TransitionRejected as e:
             raise RecordingError(f"{rec.path}: step {tr.step}: {e}") from None
-        mean, logvar = out.belief.mean[0].numpy(), out.belief.logvar[0].numpy()
+        mean, logvar = out.belief_mean, out.belief_logvar
         result.steps.append(tr.step)
         result.means.append(mean)
         result.logvars.append(logvar)

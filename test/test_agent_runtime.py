@@ -168,9 +168,9 @@ def test_the_online_agent_samples_in_pytorch_on_the_same_belief(env_id):
                                             obs[t, 0].numpy()))
         prev = None if t == 0 else actions[t - 1].numpy()
         a, b = sampled.step(label, data, prev), mean_acting.step(label, data, prev)
-        for x, y in zip((a.belief.hidden, a.belief.mean, a.belief.logvar),
-                        (b.belief.hidden, b.belief.mean, b.belief.logvar)):
-            np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=0, atol=1e-5)
+        np.testing.assert_allclose(a.belief_mean, b.belief_mean, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(a.belief_logvar, b.belief_logvar, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(sampled.belief.hidden.numpy(), mean_acting.belief.hidden.numpy(), rtol=0, atol=1e-5)
         assert a.action.dtype == np.float64 and a.action.shape == b.action.shape
         if not env.action_spec.is_discrete:
             assert np.all(a.action >= env.action_spec.low) and np.all(a.action <= env.action_spec.high)
