@@ -1,29 +1,23 @@
 """Task distributions by name."""
 from __future__ import annotations
 
+import importlib
+
 from sim_bridge.task_env import TaskEnv
 
-
-def _constructors():
-    # Imported lazily so that a Gridworld user never loads MuJoCo.
-    from sim_bridge.ant import AntDir, AntGoal, SparseAntGoal
-    from sim_bridge.gridworld import Gridworld
-    from sim_bridge.half_cheetah import HalfCheetahDir, HalfCheetahVel, SparseHalfCheetahDir
-    from sim_bridge.multi_stage_gridworld import MultiStageGridworld
-    from sim_bridge.point_robot import SparsePointRobot
-    from sim_bridge.treasure_mountain import TreasureMountain
-
-    return {cls.env_id: cls for cls in (Gridworld, SparsePointRobot, HalfCheetahDir, HalfCheetahVel, AntDir,
-                                        AntGoal, TreasureMountain, MultiStageGridworld, SparseHalfCheetahDir,
-                                        SparseAntGoal)}
-
-
-ENV_IDS = ("Gridworld", "SparsePointRobot", "HalfCheetahDir", "HalfCheetahVel", "AntDir", "AntGoal",
-           "TreasureMountain", "MultiStageGridworld", "SparseHalfCheetahDir", "SparseAntGoal")
+# Each module is imported only when one of its distributions is made: a Gridworld user never
+# loads MuJoCo, nor a MuJoCo user Meta-World.
+_MODULES = {
+    "Gridworld": "gridworld", "SparsePointRobot": "point_robot", "HalfCheetahDir": "half_cheetah",
+    "HalfCheetahVel": "half_cheetah", "AntDir": "ant", "AntGoal": "ant", "TreasureMountain": "treasure_mountain",
+    "MultiStageGridworld": "multi_stage_gridworld", "SparseHalfCheetahDir": "half_cheetah", "SparseAntGoal": "ant",
+    "ML1Reach": "meta_world", "ML1Push": "meta_world", "ML1PickPlace": "meta_world",
+    "SparseML1Reach": "meta_world", "SparseML1Push": "meta_world", "SparseML1PickPlace": "meta_world",
+}
+ENV_IDS = tuple(_MODULES)
 
 
 def make_env(env_id: str) -> TaskEnv:
-    constructors = _constructors()
-    if env_id not in constructors:
+    if env_id not in _MODULES:
         raise ValueError(f"unknown env {env_id!r}; choose one of {', '.join(ENV_IDS)}")
-    return constructors[env_id]()
+    return getattr(importlib.import_module(f"sim_bridge.{_MODULES[env_id]}"), env_id)()

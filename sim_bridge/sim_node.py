@@ -46,6 +46,11 @@ class SimNode(Node):
             "task", [float("nan")],
             _describe(f"fixed task {list(self.env.task_names)} for every task; [nan] samples each task"),
         ).value
+        if self.declare_parameter(
+                "held_out_tasks", False,
+                _describe("sample the benchmark's held-out test tasks (Meta-World's test goals); "
+                          "other distributions have one task set")).value:
+            self.env.use_held_out_tasks()
         outside_support = self.declare_parameter(
             "allow_task_outside_support", False,
             _describe("accept a fixed task outside the training distribution (to test generalisation)"),

@@ -24,6 +24,8 @@ class TaskEnv(gym.Env, abc.ABC):
     default_episodes_per_task: int
     #: One name per element of the task vector.
     task_names: tuple[str, ...]
+    #: Every step's info carries a ``success`` flag (Meta-World's benchmarks).
+    reports_success: bool = False
 
     @abc.abstractmethod
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
@@ -50,6 +52,13 @@ class TaskEnv(gym.Env, abc.ABC):
     @abc.abstractmethod
     def action_spec(self) -> SpaceSpec:
         """Named description of the action space."""
+
+    def use_held_out_tasks(self) -> None:
+        """Draw the following tasks from the held-out test set, where the distribution has one.
+
+        Meta-World's benchmarks do; for the others held-out tasks are fresh draws of the same
+        distribution (a separate seed), and this changes nothing.
+        """
 
     def exact_belief(self) -> np.ndarray:
         """The exact posterior over the tasks given this task's history so far (for the belief oracle).

@@ -15,7 +15,7 @@ EPISODES_PER_TASK = 2
 EPISODES = 3  # two tasks: the belief must reset at the second
 
 
-@pytest.mark.parametrize("env_id", ["HalfCheetahDir", "Gridworld"])
+@pytest.mark.parametrize("env_id", ["HalfCheetahDir", "Gridworld", "ML1Reach"])
 def test_loop_runs_full_episodes_with_one_action_per_transition(ros, tmp_path, env_id):
     # HalfCheetahDir runs both nodes with their defaults: they must find and fit each other.
     policy_params, sim_params = [], []

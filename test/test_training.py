@@ -125,10 +125,10 @@ def test_ppo_loss_against_hand_computed_values():
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
                                               ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2"),
-                                              ("TreasureMountain", "hyperx")])
+                                              ("TreasureMountain", "hyperx"), ("ML1Reach", "hyperx")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
-             "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10"]
+             "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4"]
     steps = 60 if env_id == "Gridworld" else 400
     config = apply_overrides(default_config(env_id, algorithm),
                              small + [f"ppo.num_steps={steps}", f"num_frames={3 * 2 * steps}"])
@@ -151,6 +151,8 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
 
         assert LoadedModel.load(str(tmp_path / "agent.safetensors")).info.algorithm == algorithm
     assert rows[-1]["eval/episode_1"] and rows[-1][f"eval/episode_{k + 1}"]  # more episodes than trained
+    # Success rates per episode where the benchmark defines success (Meta-World), else no column.
+    assert (0 <= float(rows[-1]["eval/success_1"]) <= 1) if "ML1" in env_id else "eval/success_1" not in rows[-1]
     assert json.loads((tmp_path / "config.json").read_text())["env_id"] == env_id
     agent, info = load_checkpoint(tmp_path / "agent.safetensors")
     assert info.algorithm == algorithm and info.frames == trainer.frames

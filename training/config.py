@@ -203,6 +203,8 @@ _HYPERX_BONUSES = {
     "SparseAntGoal": ExplorationConfig(hyperstate_weight=5.0, vae_error_weight=1.0, clip=10.0, rnd_update_frequency=3,
                                        rnd_buffer_size=1_000_000,
                                        novelty_state_elements=("qpos/root/x", "qpos/root/y")),
+    **{env_id: ExplorationConfig(hyperstate_weight=1.0, vae_error_weight=1.0, clip=10.0)
+       for env_id in ("ML1Reach", "ML1Push", "ML1PickPlace", "SparseML1Reach", "SparseML1Push", "SparseML1PickPlace")},
 }
 
 
@@ -273,7 +275,29 @@ def _thesis_settings(base: TrainConfig) -> TrainConfig:
             vae=VAEConfig(num_updates=10, precollect_len=50_000, kl_weight=1.0, avg_elbo_terms=True,
                           subsample_decodes=0),
         )
+    if "ML1" in env_id:
+        return _meta_world_settings(base)
     return base  # MuJoCo locomotion: the CheetahDir column of table B.4
+
+
+def _meta_world_settings(base: TrainConfig) -> TrainConfig:
+    """Meta-World ML1, from the HyperX table's ML1 columns (complete for reach, push and pick-place;
+    table B.4 has push only): 2 episodes, 8 processes x 600 steps (the table's garbled "009" read
+    as 600), VAE on 50 sampled ELBO terms and decodes (v3's episodes are 500 steps, v1's 150),
+    5e7 frames (the thesis's Meta-World budget). Pick-place also decodes states, with wider decoders.
+    """
+    arch = base.architecture
+    pick_place = "PickPlace" in base.env_id
+    decoder_layers = (128, 64, 32) if pick_place else (64, 32)
+    return replace(
+        base, num_frames=50_000_000, episodes_per_task=2,
+        architecture=replace(
+            arch, policy=replace(arch.policy, layers=(128, 128), squash_action_mean=False),
+            reward_decoder=replace(arch.reward_decoder, layers=decoder_layers),
+            state_decoder=StateDecoderArchitecture(layers=decoder_layers) if pick_place else None),
+        ppo=PPOConfig(num_processes=8, num_steps=600, epochs=2, num_minibatch=8, entropy_coef=1e-3),
+        vae=VAEConfig(num_updates=3 if pick_place else 1, kl_weight=1.0),
+    )
 
 
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:

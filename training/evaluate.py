@@ -2,8 +2,11 @@
 
     python -m training.evaluate CHECKPOINT [--tasks 100] [--episodes K] [--seed 0] [--sample]
 
-Prints the mean return of each episode k of the BAMDP with a 95% confidence interval. The
-trainer logs the same numbers (``eval/episode_k``) through the same function.
+Prints the mean return of each episode k of the BAMDP with a 95% confidence interval, and for
+task distributions that report success (Meta-World) the success rate of each episode k: an
+episode succeeds if ``success`` is set at any of its steps. The trainer logs the same numbers
+(``eval/episode_k``, ``eval/success_k``) through the same function. Held-out tasks are the
+benchmark's test goals where it has them (Meta-World), else fresh draws.
 """
 from __future__ import annotations
 
@@ -34,6 +37,8 @@ class TestRollout:
     logvars: np.ndarray
     #: [messages, N]: the reward each message carried (0 at episode starts).
     rewards: np.ndarray
+    #: [N, episodes]: whether the episode succeeded; None where the env reports no success.
+    successes: np.ndarray | None = None
 
 
 def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
@@ -47,7 +52,7 @@ def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
 def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
                  deterministic: bool) -> TestRollout:
     """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks."""
-    envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET)
+    envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=True)
     n = len(envs)
     yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     obs, new_task = envs.start_tasks()
@@ -56,12 +61,14 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
     belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task,
                              deterministic, task)
     trace, rewards = [(obs, belief)], [np.zeros(n)]
-    returns = np.zeros((n, episodes))
+    returns, successes = np.zeros((n, episodes)), np.zeros((n, episodes), dtype=bool)
     for episode in range(episodes):
         for _ in range(envs.horizon):
             applied = agent.applied_action(out.action)
             obs, reward, _ = envs.step(applied)
             returns[:, episode] += reward.numpy()
+            if envs.reports_success:
+                successes[:, episode] |= [info["success"] for info in envs.last_infos]
             task = oracle_input(agent, envs)
             belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic, task)
             trace.append((obs, belief))
@@ -74,13 +81,7 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
             rewards.append(np.zeros(n))
     stack = lambda get: np.stack([get(o, b).numpy() for o, b in trace])  # noqa: E731
     return TestRollout(returns, tasks.numpy(), stack(lambda o, b: o), stack(lambda o, b: b.mean),
-                       stack(lambda o, b: b.logvar), np.stack(rewards))
-
-
-def episode_returns(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
-                    deterministic: bool) -> np.ndarray:
-    """[num_tasks, episodes] returns on held-out tasks (see ``test_rollout``)."""
-    return test_rollout(agent, env_id, num_tasks, episodes, seed, deterministic).returns
+                       stack(lambda o, b: b.logvar), np.stack(rewards), successes if envs.reports_success else None)
 
 
 def default_eval_episodes(trained_episodes: int) -> int:
@@ -107,12 +108,14 @@ def main(argv=None) -> None:
     agent, info = load_checkpoint(args.checkpoint)
     trained = int(info.extra.get("episodes_per_task", 1))
     episodes = args.episodes or default_eval_episodes(trained)
-    returns = episode_returns(agent, info.env_id, args.tasks, episodes, args.seed, deterministic=not args.sample)
+    rollout = test_rollout(agent, info.env_id, args.tasks, episodes, args.seed, deterministic=not args.sample)
+    returns = rollout.returns
     print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} held-out tasks, "
           f"{'sampled' if args.sample else 'deterministic'} actions; trained on {trained} episode(s) per task")
     for k in range(episodes):
         mean, low, high = confidence_interval(returns[:, k])
-        print(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")
+        success = "" if rollout.successes is None else f"  success {rollout.successes[:, k].mean():6.1%}"
+        print(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]{success}")
     mean, low, high = confidence_interval(returns[:, :trained].sum(1))
     print(f"  first {trained} episode(s) together: {mean:.2f}  95% CI [{low:.2f}, {high:.2f}]")
 

@@ -27,7 +27,7 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from training.config import ALGORITHMS, TrainConfig, apply_overrides, default_config
 from training import exploration, ppo, vae
 from training.exploration import ExplorationBonuses
-from training.evaluate import default_eval_episodes, episode_returns, oracle_input
+from training.evaluate import default_eval_episodes, oracle_input, test_rollout
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
@@ -285,6 +285,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     k, eval_episodes = config.episodes_per_task, default_eval_episodes(config.episodes_per_task)
     columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
+               + ([f"eval/success_{i + 1}" for i in range(eval_episodes)] if trainer.envs.reports_success else [])
                + list(vae.STATS) + list(ppo.STATS) + (list(exploration.STATS) if trainer.exploration else []))
     logger = RunLogger(run_dir, columns, iterations * frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
@@ -300,9 +301,11 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                        "wall_s": round(previous_wall + elapsed, 1),
                        **trainer.pop_episode_returns(), **stats}
                 if trainer.iteration % config.eval_interval == 0 or last:
-                    returns = episode_returns(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
-                                              config.seed, deterministic=True)
-                    row.update({f"eval/episode_{i + 1}": float(v) for i, v in enumerate(returns.mean(0))})
+                    rollout = test_rollout(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
+                                           config.seed, deterministic=True)
+                    row.update({f"eval/episode_{i + 1}": float(v) for i, v in enumerate(rollout.returns.mean(0))})
+                    if rollout.successes is not None:
+                        row.update({f"eval/success_{i + 1}": float(v) for i, v in enumerate(rollout.successes.mean(0))})
                 logger.log(row)
             if trainer.iteration % config.save_interval == 0 or last:
                 # The training state first: the deployable checkpoint never runs ahead of it.

@@ -46,6 +46,8 @@ class RunLogger:
             line += f"  return {row['return/bamdp']:.2f}"
         if "eval/episode_1" in row:
             line += f"  eval ep1 {row['eval/episode_1']:.2f}"
+        if "eval/success_1" in row:
+            line += f" (success {row['eval/success_1']:.0%})"
         return line
 
     def close(self) -> None:

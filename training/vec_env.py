@@ -13,14 +13,22 @@ from sim_bridge.registry import make_env
 
 
 class VecBAMDP:
-    def __init__(self, env_id: str, num_envs: int, episodes_per_task: int, seed: int):
-        self.envs = [MultiEpisodeEnv(make_env(env_id), episodes_per_task, seed=seed * 10_000 + i)
-                     for i in range(num_envs)]
+    def __init__(self, env_id: str, num_envs: int, episodes_per_task: int, seed: int, held_out: bool = False):
+        """``held_out``: draw tasks from the distribution's held-out test set, where it has one."""
+        self.envs = []
+        for i in range(num_envs):
+            env = make_env(env_id)
+            if held_out:
+                env.use_held_out_tasks()
+            self.envs.append(MultiEpisodeEnv(env, episodes_per_task, seed=seed * 10_000 + i))
         first = self.envs[0].env
         self.observation_spec, self.action_spec = first.observation_spec, first.action_spec
         self.horizon = first.horizon
         self.episodes_per_task = episodes_per_task
         self.bamdp_steps = episodes_per_task * first.horizon
+        self.reports_success = first.reports_success
+        #: Each env's info of the last step (Meta-World's carries ``success``).
+        self.last_infos: list[dict] = []
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -41,6 +49,7 @@ class VecBAMDP:
             results = [env.step(int(a)) for env, a in zip(self.envs, values)]
         else:
             results = [env.step(a.astype(np.float64)) for env, a in zip(self.envs, values)]
+        self.last_infos = [r.info for r in results]
         done = {r.done for r in results}
         if len(done) != 1:
             raise RuntimeError("episodes ended on different steps: all envs must share one fixed horizon")

@@ -1,0 +1,146 @@
+"""Meta-World v3 ML1 task distributions (thesis section 6.3.4, appendix D.2): reach, push, pick-place.
+
+Tasks come from the metaworld package's own ML1 benchmark: its 50 train goals for training and
+its 50 test goals for evaluation (``use_held_out_tasks``), each an object and goal position
+(the benchmark's ``rand_vec``, this distribution's task vector). The benchmark is built with a
+fixed seed, so every process (trainer, sim node, evaluation) sees the same two goal sets. The
+goal is hidden from the observation, as ML1 defines it; the episode length is the benchmark's
+(500 steps). Dense rewards are the benchmark's; the sparse variants (appendix D.2) pay 1 when
+the step's ``success`` flag is set, else 0. Every step's info carries ``success``, and an
+episode counts as a success if it is set at any step.
+
+Meta-World keeps a task as a pickle of its own making (``metaworld.Task``), built here in this
+process: no file is ever unpickled.
+"""
+from __future__ import annotations
+
+import functools
+import pickle
+
+import metaworld
+import numpy as np
+from gymnasium.spaces import Box
+
+from fastadapt_ros.spaces import SpaceSpec
+from sim_bridge.mujoco_robot import MujocoRobotMixin
+from sim_bridge.task_env import TaskEnv
+
+#: Seed of the benchmark's goal sets: fixed, so that training and evaluation agree on them.
+BENCHMARK_SEED = 0
+TASK_NAMES = ("object/x", "object/y", "object/z", "goal/x", "goal/y", "goal/z")
+# One frame of the observation: hand, gripper opening and two objects' pose (padded with zeros).
+_FRAME = ("hand/x", "hand/y", "hand/z", "gripper/opening",
+          *(f"{obj}/{part}" for obj in ("object", "object2") for part in ("x", "y", "z", "qw", "qx", "qy", "qz")))
+OBSERVATION_NAMES = (*_FRAME, *(f"previous/{name}" for name in _FRAME), "goal/x", "goal/y", "goal/z")
+ACTION_NAMES = ("hand/dx", "hand/dy", "hand/dz", "gripper/effort")
+
+
+@functools.lru_cache(maxsize=None)
+def _benchmark(name: str) -> metaworld.ML1:
+    # One per process: building it steps an environment 100 times.
+    return metaworld.ML1(name, seed=BENCHMARK_SEED)
+
+
+def _rand_vec(task) -> np.ndarray:
+    return np.asarray(pickle.loads(task.data)["rand_vec"], dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=None)
+def benchmark_goals(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """The benchmark's (train, test) task vectors, [50, 6] each."""
+    benchmark = _benchmark(name)
+    return (np.stack([_rand_vec(t) for t in benchmark.train_tasks]),
+            np.stack([_rand_vec(t) for t in benchmark.test_tasks]))
+
+
+class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
+    benchmark_name: str
+    sparse: bool = False
+    default_episodes_per_task = 2
+    task_names = TASK_NAMES
+    reports_success = True
+
+    def __init__(self):
+        super().__init__()
+        benchmark = _benchmark(self.benchmark_name)
+        self._env = benchmark.train_classes[self.benchmark_name]()
+        self._tasks = list(benchmark.train_tasks) + list(benchmark.test_tasks)
+        self._train_goals, self._test_goals = benchmark_goals(self.benchmark_name)
+        self._goals = np.concatenate((self._train_goals, self._test_goals))
+        self._sampled_goals = self._train_goals
+        self.horizon = int(self._env.max_path_length)
+        self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
+        self.action_space = self._env.action_space
+        self.set_task(self._train_goals[0])
+
+    # The arm's joints, for joint_states (MujocoRobotMixin reads model and data).
+    @property
+    def model(self):
+        return self._env.model
+
+    @property
+    def data(self):
+        return self._env.data
+
+    def _observation_names(self) -> list[str]:
+        return list(OBSERVATION_NAMES)
+
+    @property
+    def action_spec(self) -> SpaceSpec:
+        # The hand is moved by a mocap body, so the actions are not the model's actuators.
+        return SpaceSpec.box(ACTION_NAMES, self._env.action_space.low, self._env.action_space.high)
+
+    def use_held_out_tasks(self) -> None:
+        self._sampled_goals = self._test_goals
+
+    def sample_task(self, rng: np.random.Generator) -> np.ndarray:
+        return self._sampled_goals[rng.integers(len(self._sampled_goals))].copy()
+
+    def set_task(self, task, check_support: bool = True) -> None:
+        task = self._check_task(task, len(TASK_NAMES))
+        matches = np.flatnonzero(np.all(np.isclose(self._goals, task, rtol=0, atol=1e-9), axis=1))
+        if matches.size:
+            mw_task = self._tasks[matches[0]]
+        elif check_support:
+            raise ValueError(f"{self.env_id} task {task} is not one of the benchmark's train or test goals")
+        else:  # a goal outside the benchmark's sets: the benchmark's task data with this vector
+            data = pickle.loads(self._tasks[0].data)
+            data["rand_vec"] = task
+            mw_task = metaworld.Task(env_name=self.benchmark_name, data=pickle.dumps(data))
+        self._env.set_task(mw_task)
+        self._task = task
+
+    def get_task(self) -> np.ndarray:
+        return self._task.copy()
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._env.seed(seed)  # Meta-World's reset ignores its seed argument
+        return self._env.reset()
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float32))
+        info = {**info, "success": bool(info["success"])}
+        if self.sparse:
+            reward = float(info["success"])
+        return obs, float(reward), terminated, truncated, info
+
+    def close(self):
+        self._env.close()
+
+
+def _ml1(env_id: str, name: str, sparse: bool) -> type[_MetaWorldML1]:
+    what = "sparse reward: 1 on success, else 0" if sparse else "the benchmark's dense reward"
+    return type(env_id, (_MetaWorldML1,), {"env_id": env_id, "benchmark_name": name, "sparse": sparse,
+                                          "__doc__": f"Meta-World ML1 {name} ({what}).",
+                                          "__module__": __name__})
+
+
+ML1Reach = _ml1("ML1Reach", "reach-v3", False)
+ML1Push = _ml1("ML1Push", "push-v3", False)
+ML1PickPlace = _ml1("ML1PickPlace", "pick-place-v3", False)
+SparseML1Reach = _ml1("SparseML1Reach", "reach-v3", True)
+SparseML1Push = _ml1("SparseML1Push", "push-v3", True)
+SparseML1PickPlace = _ml1("SparseML1PickPlace", "pick-place-v3", True)
+ENVS = (ML1Reach, ML1Push, ML1PickPlace, SparseML1Reach, SparseML1Push, SparseML1PickPlace)

@@ -1,0 +1,111 @@
+"""Meta-World ML1 through the benchmark's own API: its goal sets, its episodes, its success flag."""
+from __future__ import annotations
+
+import pickle
+
+import metaworld
+import numpy as np
+import pytest
+
+from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+from fastadapt_ros.checkpoint import load_checkpoint
+from sim_bridge.bamdp import MultiEpisodeEnv
+from sim_bridge.meta_world import BENCHMARK_SEED
+from sim_bridge.registry import make_env
+from training import evaluate
+
+BENCHMARKS = {"ML1Reach": "reach-v3", "ML1Push": "push-v3", "ML1PickPlace": "pick-place-v3"}
+
+
+@pytest.fixture(scope="module")
+def benchmarks():
+    return {name: metaworld.ML1(name, seed=BENCHMARK_SEED) for name in BENCHMARKS.values()}
+
+
+def goals(tasks) -> set[tuple]:
+    # Meta-World's tasks are pickles it made in this process.
+    return {tuple(pickle.loads(task.data)["rand_vec"]) for task in tasks}
+
+
+def scripted_reach(bamdp, steps):
+    """Start a task and move the hand straight to its goal: (rewards, successes) of each step."""
+    result, rewards, successes = bamdp.start_task(), [], []
+    goal = bamdp.task[3:]
+    for _ in range(steps):
+        action = np.append(np.clip(20 * (goal - result.obs[:3]), -1, 1), 0.0)
+        result = bamdp.step(action)
+        rewards.append(result.reward)
+        successes.append(result.info["success"])
+    return rewards, successes
+
+
+@pytest.mark.parametrize("env_id", list(BENCHMARKS))
+def test_training_samples_the_train_goals_and_evaluation_the_disjoint_test_goals(benchmarks, env_id):
+    benchmark = benchmarks[BENCHMARKS[env_id]]
+    train, test = goals(benchmark.train_tasks), goals(benchmark.test_tasks)
+    assert len(train) == len(test) == 50 and not train & test
+    env, rng = make_env(env_id), np.random.default_rng(0)
+    sampled = {tuple(env.sample_task(rng)) for _ in range(300)}
+    assert sampled <= train and len(sampled) > 40
+    env.use_held_out_tasks()
+    held_out = {tuple(env.sample_task(rng)) for _ in range(300)}
+    assert held_out <= test and len(held_out) > 40
+    with pytest.raises(ValueError, match="not one of the benchmark's"):
+        env.set_task(np.mean(list(train), axis=0))
+
+
+@pytest.mark.parametrize("env_id", list(BENCHMARKS))
+def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
+    """Same task, same actions: the same observations, dense rewards and success flags as the
+    benchmark's own environment, for the whole 500-step episode."""
+    name = BENCHMARKS[env_id]
+    benchmark = benchmarks[name]
+    task = benchmark.test_tasks[7]
+    reference = benchmark.test_classes[name]()
+    reference.set_task(task)
+    ours = make_env(env_id)
+    ours.set_task(pickle.loads(task.data)["rand_vec"])
+    assert ours.horizon == reference.max_path_length == 500
+    expected, _ = reference.reset()
+    obs, _ = ours.reset()
+    np.testing.assert_array_equal(obs, expected)
+    assert np.all(obs[-3:] == 0)  # the goal is hidden, as ML1 defines
+    rng = np.random.default_rng(1)
+    for t in range(ours.horizon):
+        action = rng.uniform(-1, 1, 4).astype(np.float32)
+        expected, expected_reward, _, expected_truncated, expected_info = reference.step(action)
+        obs, reward, terminated, truncated, info = ours.step(action)
+        np.testing.assert_array_equal(obs, expected)
+        assert reward == expected_reward and info["success"] == bool(expected_info["success"])
+        assert not terminated and truncated == expected_truncated == (t == ours.horizon - 1)
+
+
+def test_sparse_reward_is_the_success_flag():
+    rewards, successes = scripted_reach(MultiEpisodeEnv(make_env("SparseML1Reach"), 1, seed=3), 150)
+    assert rewards == [float(s) for s in successes]
+    assert 0 < sum(successes) < len(successes)  # reached after a while, then held
+
+
+def test_a_goal_outside_the_benchmark_only_when_allowed_and_then_used():
+    goal = np.array([0.0, 0.6, 0.02, 0.1, 0.8, 0.2])
+    bamdp = MultiEpisodeEnv(make_env("SparseML1Reach"), 1, fixed_task=goal, outside_support=True)
+    _, successes = scripted_reach(bamdp, 150)
+    assert any(successes)
+    with pytest.raises(ValueError):
+        MultiEpisodeEnv(make_env("SparseML1Reach"), 1, fixed_task=goal)
+
+
+def test_the_arm_reports_its_joints_and_actions_move_the_hand():
+    env = make_env("ML1Reach")
+    names, positions, velocities = env.joint_state()
+    assert names[:7] == [f"right_j{i}" for i in range(7)] and len(positions) == len(velocities) == len(names)
+    assert env.action_spec.names == ("hand/dx", "hand/dy", "hand/dz", "gripper/effort")
+    assert env.observation_spec.size == 39 and env.observation_spec.names[:3] == ("hand/x", "hand/y", "hand/z")
+
+
+def test_evaluation_reports_success_per_episode_on_test_goals(benchmarks, tmp_path):
+    agent, _ = load_checkpoint(make_untrained_checkpoint("ML1Reach", tmp_path / "reach.safetensors", seed=0))
+    rollout = evaluate.test_rollout(agent, "ML1Reach", 3, 2, seed=0, deterministic=True)
+    assert {tuple(task) for task in rollout.tasks.astype(np.float64)} <= {
+        tuple(np.float32(goal)) for goal in goals(benchmarks["reach-v3"].test_tasks)}
+    assert rollout.successes.shape == (3, 2) and rollout.successes.dtype == bool
