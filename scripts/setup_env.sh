@@ -12,7 +12,8 @@ if [ ! -x "$venv/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; 
   python=$(command -v python3.11 || command -v python3)
   "$python" -c 'import sys; assert sys.version_info[:2] == (3, 11), "Python 3.11 is required"' >&2
   echo "setting up $venv (one time; a few minutes)" >&2
-  "$python" -m venv "$venv"
+  # From scratch: upgrading in place can leave files of the old versions behind (MuJoCo's plugins).
+  "$python" -m venv --clear "$venv"
   "$venv/bin/python" -m pip install --quiet --upgrade pip >&2
   "$venv/bin/python" -m pip install --quiet -r "$root/requirements.txt" >&2
   echo "$want" >"$stamp"

@@ -82,6 +82,10 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     def data(self):
         return self._env.data
 
+    @property
+    def dt(self) -> float:
+        return self._env.dt
+
     def _observation_names(self) -> list[str]:
         return list(OBSERVATION_NAMES)
 

@@ -129,7 +129,7 @@ def test_ppo_loss_against_hand_computed_values():
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4"]
-    steps = 60 if env_id == "Gridworld" else 400
+    steps = {"Gridworld": 60, "ML1Reach": 1000}.get(env_id, 400)  # whole BAMDPs: every row logs their returns
     config = apply_overrides(default_config(env_id, algorithm),
                              small + [f"ppo.num_steps={steps}", f"num_frames={3 * 2 * steps}"])
     trainer = train(config, tmp_path, log=lambda line: None)
@@ -170,7 +170,7 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
                                               ("TreasureMountain", "hyperx")])
 def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_id, algorithm):
-    steps = 60 if env_id == "Gridworld" else 400
+    steps = {"Gridworld": 60, "ML1Reach": 1000}.get(env_id, 400)  # whole BAMDPs: every row logs their returns
     small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_interval=1",
              "eval_interval=1000", "vae.precollect_len=0", "ppo.epochs=2", "vae.batch_num_trajs=2",
              "vae.buffer_size=3", "num_threads=1"]

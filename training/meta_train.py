@@ -175,8 +175,11 @@ class Trainer:
 
     def update_vae(self) -> dict[str, float]:
         c = self.config.vae
-        if self.vae_optimiser is None or self.buffer.size * self.envs.bamdp_steps < c.precollect_len:
-            return {}  # the oracle has no belief to learn
+        # The oracle has no belief to learn; and until a whole trajectory is in (a BAMDP can be
+        # longer than one rollout, as Meta-World's), there is nothing to train on.
+        if (self.vae_optimiser is None or self.buffer.size == 0
+                or self.buffer.size * self.envs.bamdp_steps < c.precollect_len):
+            return {}
         stats: dict[str, float] = {}
         updates = c.num_updates if self._pretrained else c.pretrain_len
         self._pretrained = True

@@ -25,8 +25,21 @@ def _column(rows, key):
 
 
 def plot_learning_curve(run_dir: Path, reference: float | None = None) -> Path:
+    """Returns over frames; where the benchmark defines success (Meta-World), the test success
+    rate of each episode k in a second panel."""
     rows = list(csv.DictReader(open(run_dir / "progress.csv")))
-    fig, ax = plt.subplots(figsize=(7, 4))
+    success_keys = sorted(k for k in rows[0] if k.startswith("eval/success_"))
+    if success_keys:
+        fig, (ax, success_ax) = plt.subplots(1, 2, figsize=(12, 4))
+        for key in success_keys:
+            column = _column(rows, key)
+            if column is not None:
+                success_ax.plot(*column, label=f"episode {key.rsplit('_', 1)[1]}")
+        success_ax.set(xlabel="frames", ylabel="test success rate", ylim=(-0.02, 1.02))
+        success_ax.legend()
+        success_ax.grid(alpha=0.3)
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4))
     episode_keys = sorted(k for k in rows[0] if k.startswith("eval/episode_"))
     training = _column(rows, "return/bamdp")
     if training is not None:
@@ -95,8 +108,10 @@ def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizo
 
 
 def plot_treasure_mountain_paths(rollouts: list[TestRollout], path: Path, labels: list[str], tasks: int = 6) -> Path:
-    """Paths on the first ``tasks`` held-out tasks (columns), one row per rollout set."""
+    """Paths on the first ``tasks`` held-out tasks (columns; fewer if fewer were rolled out), one row per rollout set."""
     from sim_bridge.treasure_mountain import MOUNTAIN_RADIUS, MOUNTAIN_TOP_RADIUS, START, WALL
+
+    tasks = min(tasks, *(len(rollout.tasks) for rollout in rollouts))
 
     fig, axes = plt.subplots(len(rollouts), tasks, figsize=(2.2 * tasks, 2.4 * len(rollouts)), squeeze=False)
     angles = np.linspace(0, 2 * np.pi, 200)

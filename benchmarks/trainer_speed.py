@@ -1,0 +1,77 @@
+"""Where the trainer's time goes, per iteration, for one task distribution (default ML1Reach).
+
+    python benchmarks/trainer_speed.py [--env ML1Reach] [--iterations 3] [--algorithm varibad]
+
+Prints the environment's step alone (one env, random actions: the simulator's limit), then the
+trainer at the env's thesis settings: frames/s, and each iteration split into the rollout
+(environment steps plus the batched agent step), the VAE update and the PPO update.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sim_bridge.bamdp import MultiEpisodeEnv  # noqa: E402
+from sim_bridge.registry import make_env  # noqa: E402
+from training.config import apply_overrides, default_config  # noqa: E402
+from training.meta_train import Trainer  # noqa: E402
+
+
+def env_steps_per_second(env_id: str, steps: int) -> float:
+    env = make_env(env_id)
+    bamdp, rng = MultiEpisodeEnv(env, 1, seed=0), np.random.default_rng(0)
+    bamdp.start_task()
+    spec = env.action_spec
+    start = time.perf_counter()
+    for _ in range(steps):
+        action = rng.integers(spec.n) if spec.is_discrete else rng.uniform(spec.low, spec.high)
+        if bamdp.step(action).done:
+            bamdp.next_episode()
+    return steps / (time.perf_counter() - start)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="ML1Reach")
+    parser.add_argument("--algorithm", default="varibad")
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (training runs use 1 or 2)")
+    args = parser.parse_args(argv)
+
+    alone = env_steps_per_second(args.env, 3000)
+    print(f"{args.env} step alone (one env, random actions): {alone:,.0f} steps/s")
+    # The VAE trains from the first iteration on, as it does after the thesis's precollection.
+    config = apply_overrides(default_config(args.env, args.algorithm),
+                             ["vae.precollect_len=0", f"num_threads={args.threads}"])
+    trainer = Trainer(config)
+    frames = config.ppo.num_processes * config.ppo.num_steps
+    trainer.iterate()  # warm-up: buffers, first trajectories
+    parts = {"rollout": [], "VAE update": [], "PPO update": []}
+    for _ in range(args.iterations):
+        start = time.perf_counter()
+        rollout = trainer.collect()
+        collected = time.perf_counter()
+        trainer.update_vae()
+        trained_vae = time.perf_counter()
+        trainer.update_policy(rollout)
+        parts["rollout"].append(collected - start)
+        parts["VAE update"].append(trained_vae - collected)
+        parts["PPO update"].append(time.perf_counter() - trained_vae)
+    total = sum(np.mean(v) for v in parts.values())
+    env_share = frames / alone / np.mean(parts["rollout"])
+    print(f"trainer ({args.algorithm}, {config.ppo.num_processes} x {config.ppo.num_steps} steps per iteration, "
+          f"{args.threads} thread(s)): {frames / total:,.0f} frames/s, {total:.2f} s per iteration")
+    for name, times in parts.items():
+        print(f"  {name}: {np.mean(times):.2f} s ({np.mean(times) / total:.0%})")
+    print(f"  of the rollout, environment steps take about {env_share:.0%} (at the rate of the step alone); "
+          "the rest is the agent's batched step and bookkeeping")
+
+
+if __name__ == "__main__":
+    main()
