@@ -109,3 +109,14 @@ def test_evaluation_reports_success_per_episode_on_test_goals(benchmarks, tmp_pa
     assert {tuple(task) for task in rollout.tasks.astype(np.float64)} <= {
         tuple(np.float32(goal)) for goal in goals(benchmarks["reach-v3"].test_tasks)}
     assert rollout.successes.shape == (3, 2) and rollout.successes.dtype == bool
+
+
+def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks):
+    from rclpy.parameter import Parameter
+
+    from sim_bridge.sim_node import SimNode
+
+    test = goals(benchmarks["reach-v3"].test_tasks)
+    sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value="ML1Reach"),
+                                                  Parameter("held_out_tasks", value=True)])
+    assert tuple(sim.bamdp.task) in test

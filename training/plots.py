@@ -108,7 +108,7 @@ def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizo
 
 
 def plot_treasure_mountain_paths(rollouts: list[TestRollout], path: Path, labels: list[str], tasks: int = 6) -> Path:
-    """Paths on the first ``tasks`` held-out tasks (columns; fewer if fewer were rolled out), one row per rollout set."""
+    """Paths on the first ``tasks`` held-out tasks (columns; fewer if fewer ran), one row per rollout set."""
     from sim_bridge.treasure_mountain import MOUNTAIN_RADIUS, MOUNTAIN_TOP_RADIUS, START, WALL
 
     tasks = min(tasks, *(len(rollout.tasks) for rollout in rollouts))
