@@ -16,6 +16,7 @@ from fastadapt_ros.architecture import (
     AgentArchitecture, EncoderArchitecture, PolicyArchitecture, RewardDecoderArchitecture, StateDecoderArchitecture,
     default_architecture,
 )
+from sim_bridge.registry import ENV_IDS
 
 #: varibad: the thesis's method. hyperx: variBAD with HyperX's exploration bonuses for
 #: meta-training (thesis chapter 8). rl2: RL² (the same recurrent encoder trained end to end by
@@ -193,6 +194,10 @@ def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
     return config
 
 
+def _is_meta_world(env_id: str) -> bool:
+    return "ML1" in env_id
+
+
 #: HyperX's bonus settings per environment (appendix D.3); elsewhere both weights 1, on the whole state.
 _HYPERX_BONUSES = {
     "TreasureMountain": ExplorationConfig(hyperstate_weight=1.0, vae_error_weight=1.0),
@@ -204,7 +209,7 @@ _HYPERX_BONUSES = {
                                        rnd_buffer_size=1_000_000,
                                        novelty_state_elements=("qpos/root/x", "qpos/root/y")),
     **{env_id: ExplorationConfig(hyperstate_weight=1.0, vae_error_weight=1.0, clip=10.0)
-       for env_id in ("ML1Reach", "ML1Push", "ML1PickPlace", "SparseML1Reach", "SparseML1Push", "SparseML1PickPlace")},
+       for env_id in ENV_IDS if _is_meta_world(env_id)},
 }
 
 
@@ -275,7 +280,7 @@ def _thesis_settings(base: TrainConfig) -> TrainConfig:
             vae=VAEConfig(num_updates=10, precollect_len=50_000, kl_weight=1.0, avg_elbo_terms=True,
                           subsample_decodes=0),
         )
-    if "ML1" in env_id:
+    if _is_meta_world(env_id):
         return _meta_world_settings(base)
     return base  # MuJoCo locomotion: the CheetahDir column of table B.4
 
