@@ -74,6 +74,18 @@ def test_the_same_state_under_another_belief_is_novel_but_not_for_state_novelty(
     assert torch.equal(novelty(state_only, obs, posterior), novelty(state_only, obs, prior_belief))
 
 
+def test_belief_novelty_ignores_the_state_and_sees_the_belief():
+    obs, elsewhere = torch.tensor([[0.0, -1.0, 0.0, 0.0]]).repeat(4, 1), torch.tensor([[1.0, 0.5, 0.3, 0.2]]).repeat(4, 1)
+    prior_belief, posterior = torch.zeros(4, 50), torch.cat((torch.ones(4, 25), -torch.ones(4, 25)), -1)
+    belief_only = bonuses_for(rnd_lr=1e-3, novelty_input="belief")
+    assert belief_only.rnd.prior[0].in_features == 50
+    train_predictor_on(belief_only, obs, prior_belief)
+    assert torch.equal(novelty(belief_only, elsewhere, prior_belief), novelty(belief_only, obs, prior_belief))
+    assert (novelty(belief_only, obs, posterior) > 10 * novelty(belief_only, obs, prior_belief)).all()
+    with pytest.raises(ValueError, match="hyperstate, state, belief"):
+        bonuses_for(novelty_input="task")
+
+
 def test_novelty_sees_only_the_chosen_state_elements():
     bonuses = bonuses_for("SparseHalfCheetahDir")
     assert bonuses.config.novelty_state_elements == ("torso/x",)

@@ -83,7 +83,8 @@ class ExplorationConfig:
     hyperstate_weight: float = 0.0
     #: Initial weight of the VAE reconstruction-error bonus r_error (intrinsic_weight_vae_loss).
     vae_error_weight: float = 0.0
-    #: "hyperstate": novelty of (state, belief); "state": of the state alone (variBAD + r(s)).
+    #: "hyperstate": novelty of (state, belief); "state": of the state alone (variBAD + r(s));
+    #: "belief": of the belief alone (r(b)).
     novelty_input: str = "hyperstate"
     #: Observation elements the novelty bonus sees, by name (state_expl_idx); empty: all.
     novelty_state_elements: tuple[str, ...] = ()

@@ -4,7 +4,8 @@
   hyper-state: the chosen state elements and what the policy conditions on (the belief mean
   and log-variance; the exact belief for the belief oracle). g is a fixed random prior network
   with its initial weights scaled up, f a predictor trained on recently visited hyper-states.
-  With ``novelty_input="state"`` it sees the state alone: variBAD + r(s), an ablation.
+  With ``novelty_input="state"`` it sees the state alone (variBAD + r(s)), with "belief" the
+  belief alone (r(b)): the thesis's ablations.
 - VAE error r_error = -log p(r_t | s_{t-1}, a_{t-1}, s_t, m) (and -log p(s_t | s_{t-1}, a_{t-1}, m)
   with a state decoder), m one sample of the belief after the transition: high where the belief
   model has not yet learned to explain what the agent sees.
@@ -96,22 +97,28 @@ def state_element_indices(spec: SpaceSpec, names: tuple[str, ...]) -> list[int]:
     return [spec.names.index(n) for n in names]
 
 
+#: What the novelty network sees for each ``novelty_input``: (the chosen state elements, the condition).
+NOVELTY_INPUTS = {"hyperstate": (True, True), "state": (True, False), "belief": (False, True)}
+
+
 class ExplorationBonuses:
     """The weighted, normalised bonus rewards of one training run, and the networks behind them."""
 
     def __init__(self, config: ExplorationConfig, agent: Agent, num_envs: int, gamma: float, total_frames: int):
-        if config.novelty_input not in ("hyperstate", "state"):
-            raise ValueError(f"exploration.novelty_input must be 'hyperstate' or 'state', got {config.novelty_input!r}")
+        if config.novelty_input not in NOVELTY_INPUTS:
+            raise ValueError(f"exploration.novelty_input must be one of {', '.join(NOVELTY_INPUTS)}, "
+                             f"got {config.novelty_input!r}")
         if config.vae_error_weight and agent.reward_decoder is None:
             raise ValueError("the VAE error bonus needs a reward decoder; this agent has none")
         self.config, self.agent, self.total_frames = config, agent, total_frames
         self.state_index = state_element_indices(agent.observation_space, config.novelty_state_elements)
+        self.sees_state, self.sees_condition = NOVELTY_INPUTS[config.novelty_input]
         self.rnd = None
         if config.hyperstate_weight:
-            condition = agent.arch.policy_condition_size if config.novelty_input == "hyperstate" else 0
-            self.rnd = RandomNetworkDistillation(len(self.state_index) + condition, config)
+            width = self.sees_state * len(self.state_index) + self.sees_condition * agent.arch.policy_condition_size
+            self.rnd = RandomNetworkDistillation(width, config)
             self.optimiser = torch.optim.Adam(self.rnd.predictor.parameters(), lr=config.rnd_lr)
-            self.buffer = HyperStateBuffer(config.rnd_buffer_size, len(self.state_index) + condition)
+            self.buffer = HyperStateBuffer(config.rnd_buffer_size, width)
         clip = config.clip if config.clip > 0 else math.inf
         self.scalers = {name: ReturnScaler(num_envs, gamma, clip) for name in ("hyperstate", "vae_error")}
         self._new_hyperstates: list[torch.Tensor] = []
@@ -127,9 +134,9 @@ class ExplorationBonuses:
         return {"hyperstate": self.config.hyperstate_weight * left, "vae_error": self.config.vae_error_weight * left}
 
     def hyperstate(self, obs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
-        """The novelty network's input: the chosen state elements and, for hyper-states, the condition."""
-        state = obs[:, self.state_index]
-        return torch.cat((state, condition), -1) if self.config.novelty_input == "hyperstate" else state
+        """The novelty network's input: the chosen state elements and/or the condition."""
+        parts = [obs[:, self.state_index]] * self.sees_state + [condition] * self.sees_condition
+        return torch.cat(parts, -1)
 
     @torch.no_grad()
     def vae_error(self, belief: Belief, transition: dict[str, torch.Tensor]) -> torch.Tensor:
