@@ -13,6 +13,24 @@ from torch import nn
 from fastadapt_ros.architecture import RewardDecoderArchitecture, StateDecoderArchitecture
 
 
+def _decode(trunk: nn.Sequential, head: nn.Linear, latent: torch.Tensor, transition: list[torch.Tensor]) -> torch.Tensor:
+    """head(trunk([latent, *transition])), the inputs broadcast against each other.
+
+    The broadcast concatenation is never built: the first layer meets the latent and the
+    transition with their own columns of its weight, at their own shapes, and the two products
+    broadcast when added. The ELBO decodes every transition from every timestep's latent, T^2
+    rows, so this saves most of the VAE update's work.
+    """
+    shape = torch.broadcast_shapes(*(p.shape[:-1] for p in transition))
+    transition = torch.cat([p.expand(*shape, p.shape[-1]) for p in transition], dim=-1)
+    first, *rest = [*trunk, head]
+    width = latent.shape[-1]
+    x = F.linear(transition, first.weight[:, width:], first.bias) + F.linear(latent, first.weight[:, :width])
+    for layer in rest:
+        x = layer(x)
+    return x
+
+
 class RewardDecoder(nn.Module):
     """p(r | m, s, a, s'): reward from a latent task sample and the transition."""
 
@@ -35,14 +53,12 @@ class RewardDecoder(nn.Module):
 
         Inputs broadcast against each other, so one latent can decode many transitions.
         """
-        parts = [latent, F.relu(self.state_embedding(next_obs))]
+        transition = [F.relu(self.state_embedding(next_obs))]
         if self.arch.input_prev_state:
-            parts.append(F.relu(self.state_embedding(prev_obs)))
+            transition.append(F.relu(self.state_embedding(prev_obs)))
         if self.action_embedding is not None:
-            parts.append(F.relu(self.action_embedding(action)))
-        shape = torch.broadcast_shapes(*(p.shape[:-1] for p in parts))
-        x = torch.cat([p.expand(*shape, p.shape[-1]) for p in parts], dim=-1)
-        return self.head(self.trunk(x)).squeeze(-1)
+            transition.append(F.relu(self.action_embedding(action)))
+        return _decode(self.trunk, self.head, latent, transition).squeeze(-1)
 
     def expected_reward_signal(self, prediction: torch.Tensor) -> torch.Tensor:
         """The prediction as a reward (Gaussian) or as a probability of the goal reward (Bernoulli)."""
@@ -73,9 +89,8 @@ class StateDecoder(nn.Module):
         self.head = nn.Linear(width, obs_size)
 
     def forward(self, latent, prev_obs, action) -> torch.Tensor:
-        parts = [latent, F.relu(self.state_embedding(prev_obs)), F.relu(self.action_embedding(action))]
-        shape = torch.broadcast_shapes(*(p.shape[:-1] for p in parts))
-        return self.head(self.trunk(torch.cat([p.expand(*shape, p.shape[-1]) for p in parts], dim=-1)))
+        transition = [F.relu(self.state_embedding(prev_obs)), F.relu(self.action_embedding(action))]
+        return _decode(self.trunk, self.head, latent, transition)
 
     @staticmethod
     def reconstruction_loss(prediction: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
