@@ -26,6 +26,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from training.config import ALGORITHMS, TrainConfig, apply_overrides, default_config
 from training import exploration, ppo, vae
+from training.allocator import keep_freed_memory
 from training.exploration import ExplorationBonuses
 from training.evaluate import default_eval_episodes, oracle_input, test_rollout
 from training.plots import write_run_plots
@@ -45,6 +46,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
         torch.set_num_threads(config.num_threads)
+        keep_freed_memory()
         self.generator = torch.Generator().manual_seed(config.seed)
         self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
