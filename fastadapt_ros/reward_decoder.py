@@ -13,7 +13,8 @@ from torch import nn
 from fastadapt_ros.architecture import RewardDecoderArchitecture, StateDecoderArchitecture
 
 
-def _decode(trunk: nn.Sequential, head: nn.Linear, latent: torch.Tensor, transition: list[torch.Tensor]) -> torch.Tensor:
+def _decode(trunk: nn.Sequential, head: nn.Linear, latent: torch.Tensor,
+            transition: list[torch.Tensor]) -> torch.Tensor:
     """head(trunk([latent, *transition])), the inputs broadcast against each other.
 
     The broadcast concatenation is never built: the first layer meets the latent and the

@@ -1,15 +1,16 @@
 """HyperX's exploration bonuses: novelty on hyper-states, the VAE error, normalisation, annealing."""
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import pytest
 import torch
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.belief_encoder import Belief
 from training.config import ALGORITHMS, ExplorationConfig, apply_overrides, default_config
 from training.exploration import ExplorationBonuses
+from training.return_scaler import ReturnScaler
 from training.meta_train import Trainer
 from sim_bridge.registry import ENV_IDS, make_env
 
@@ -23,8 +24,11 @@ def bonuses_for(env_id="TreasureMountain", **changes) -> ExplorationBonuses:
     return ExplorationBonuses(exploration, agent, num_envs=4, gamma=0.97, total_frames=1000)
 
 
-def belief(mean: torch.Tensor, logvar: float = 0.0) -> Belief:
-    return Belief(torch.zeros(len(mean), 128), mean, torch.full_like(mean, logvar))
+def rollout_bonus(bonuses: ExplorationBonuses, obs: torch.Tensor, bamdp_over=None) -> torch.Tensor:
+    """The bonuses of a [T, N] rollout at ``obs`` under the prior belief (frames 0: full weight)."""
+    steps, n = obs.shape[:2]
+    mean = torch.zeros(steps, n, 25)
+    return bonuses(0, obs, torch.zeros(steps, n, 50), mean, mean, {}, bamdp_over or [False] * steps)
 
 
 def novelty(bonuses: ExplorationBonuses, obs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
@@ -75,7 +79,8 @@ def test_the_same_state_under_another_belief_is_novel_but_not_for_state_novelty(
 
 
 def test_belief_novelty_ignores_the_state_and_sees_the_belief():
-    obs, elsewhere = torch.tensor([[0.0, -1.0, 0.0, 0.0]]).repeat(4, 1), torch.tensor([[1.0, 0.5, 0.3, 0.2]]).repeat(4, 1)
+    obs = torch.tensor([[0.0, -1.0, 0.0, 0.0]]).repeat(4, 1)
+    elsewhere = torch.tensor([[1.0, 0.5, 0.3, 0.2]]).repeat(4, 1)
     prior_belief, posterior = torch.zeros(4, 50), torch.cat((torch.ones(4, 25), -torch.ones(4, 25)), -1)
     belief_only = bonuses_for(rnd_lr=1e-3, novelty_input="belief")
     assert belief_only.rnd.prior[0].in_features == 50
@@ -108,15 +113,15 @@ def test_the_vae_error_is_the_decoders_loss_at_a_belief_sample():
     transition = {"prev_obs": torch.randn(4, 4, generator=g), "actions": torch.rand(4, 2, generator=g) * 0.2 - 0.1,
                   "rewards": torch.randn(4, generator=g), "next_obs": torch.randn(4, 4, generator=g)}
     mean = torch.randn(4, 25, generator=g)
-    sure = belief(mean, logvar=-60.0)  # a sample is the mean
     with torch.no_grad():
         reward = agent.reward_decoder(mean, transition["prev_obs"], transition["actions"], transition["next_obs"])
         state = agent.state_decoder(mean, transition["prev_obs"], transition["actions"])
     expected = (reward - transition["rewards"]) ** 2 + ((state - transition["next_obs"]) ** 2).sum(-1)
-    torch.testing.assert_close(bonuses.vae_error(sure, transition), expected)
+    sure = torch.full_like(mean, -60.0)  # a sample is the mean
+    torch.testing.assert_close(bonuses.vae_error(mean, sure, transition), expected)
     # An uncertain belief's samples scatter: the error varies between draws.
-    assert not torch.equal(bonuses.vae_error(belief(mean, 2.0), transition),
-                           bonuses.vae_error(belief(mean, 2.0), transition))
+    unsure = torch.full_like(mean, 2.0)
+    assert not torch.equal(bonuses.vae_error(mean, unsure, transition), bonuses.vae_error(mean, unsure, transition))
 
 
 def test_weights_anneal_to_zero_over_the_run():
@@ -133,18 +138,26 @@ def test_each_bonus_is_normalised_by_its_own_return_scale():
     for scale in (1.0, 1e4):
         bonuses = bonuses_for(vae_error_weight=0.0)
         bonuses.rnd = lambda x, scale=scale: scale * x.pow(2).sum(-1)  # a novelty of known scale
-        g = torch.Generator().manual_seed(2)
-        rewards = []
-        for t in range(30):
-            obs = torch.randn(4, 4, generator=g)
-            rewards.append(bonuses(0, obs, torch.zeros(4, 50), belief(torch.zeros(4, 25)), {}, t == 29))
-        added.append(torch.stack(rewards))
+        obs = torch.randn(30, 4, 4, generator=torch.Generator().manual_seed(2))
+        added.append(rollout_bonus(bonuses, obs))
     torch.testing.assert_close(added[0], added[1], rtol=1e-4, atol=0)
     assert added[0].std() > 0.1  # of order one, whatever the raw scale
     raw = bonuses_for(vae_error_weight=0.0, normalise=False)
-    obs = torch.randn(4, 4)
-    torch.testing.assert_close(raw(0, obs, torch.zeros(4, 50), belief(torch.zeros(4, 25)), {}, False),
-                               novelty(raw, obs, torch.zeros(4, 50)))
+    torch.testing.assert_close(rollout_bonus(raw, obs), novelty(raw, obs, torch.zeros(30, 4, 50)))
+
+
+def test_a_rollouts_bonuses_are_scaled_step_by_step_as_they_accrue():
+    """Each step's bonus is divided by the std of the bonus returns up to that step, not by the
+    rollout's final std, and the discounted return restarts where the BAMDPs end."""
+    bonuses = bonuses_for(vae_error_weight=0.0)
+    bonuses.rnd = lambda x: x.pow(2).sum(-1)
+    obs = torch.randn(30, 4, 4, generator=torch.Generator().manual_seed(3))
+    over = [t in (9, 29) for t in range(30)]
+    bonus = rollout_bonus(bonuses, obs, over)
+    scaler, expected = ReturnScaler(4, 0.97, math.inf), []
+    for t in range(30):
+        expected.append(scaler(obs[t].pow(2).sum(-1), over[t]))
+    torch.testing.assert_close(bonus, torch.stack(expected))
 
 
 def test_the_trainers_rewards_carry_the_bonus_and_variBAD_gets_none():

@@ -17,12 +17,12 @@ policy maximises the environment's return alone. The deployed agent never sees e
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.belief_encoder import Belief
 from fastadapt_ros.spaces import SpaceSpec
 from training.config import ExplorationConfig
 from training.return_scaler import ReturnScaler
@@ -135,14 +135,15 @@ class ExplorationBonuses:
 
     def hyperstate(self, obs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
         """The novelty network's input: the chosen state elements and/or the condition."""
-        parts = [obs[:, self.state_index]] * self.sees_state + [condition] * self.sees_condition
+        parts = [obs[..., self.state_index]] * self.sees_state + [condition] * self.sees_condition
         return torch.cat(parts, -1)
 
     @torch.no_grad()
-    def vae_error(self, belief: Belief, transition: dict[str, torch.Tensor]) -> torch.Tensor:
-        """-log-likelihood of the transition's reward (and state) under one sample of ``belief``, [N]."""
+    def vae_error(self, mean: torch.Tensor, logvar: torch.Tensor, transition: dict[str, torch.Tensor]) -> torch.Tensor:
+        """-log-likelihood of the transitions' rewards (and states) under one sample of the belief
+        N(mean, exp(logvar)); any leading shape, [N] or [T, N]."""
         agent = self.agent
-        latent = belief.mean + torch.exp(0.5 * belief.logvar) * torch.randn_like(belief.mean)
+        latent = mean + torch.exp(0.5 * logvar) * torch.randn_like(mean)
         prev_obs, actions, next_obs = transition["prev_obs"], transition["actions"], transition["next_obs"]
         error = agent.reward_decoder.reconstruction_loss(
             agent.reward_decoder(latent, prev_obs, actions, next_obs), transition["rewards"])
@@ -152,21 +153,28 @@ class ExplorationBonuses:
         return error
 
     @torch.no_grad()
-    def __call__(self, frames: int, next_obs: torch.Tensor, condition: torch.Tensor, belief: Belief,
-                 transition: dict[str, torch.Tensor], bamdp_over: bool) -> torch.Tensor:
-        """The bonus reward [N] for arriving at ``next_obs`` with ``belief`` (policy input ``condition``)."""
-        weights, bonus = self.weights(frames), torch.zeros(len(next_obs))
+    def __call__(self, frames: int, next_obs: torch.Tensor, condition: torch.Tensor, belief_mean: torch.Tensor,
+                 belief_logvar: torch.Tensor, transitions: dict[str, torch.Tensor],
+                 bamdp_over: Sequence[bool]) -> torch.Tensor:
+        """The bonus rewards [T, N] of one rollout, for arriving at ``next_obs`` [T, N, ...] with the
+        belief after each transition (``condition``: the policy's input); ``bamdp_over[t]``: the
+        BAMDPs ended at step t. Computed once the rollout is over (neither network changes during
+        one), so the networks see all T x N hyper-states in one batch.
+        """
+        weights, bonus = self.weights(frames), torch.zeros(next_obs.shape[:2])
         raw = {}
         if self.rnd is not None:
             x = self.hyperstate(next_obs, condition)
-            self._new_hyperstates.append(x)
+            self._new_hyperstates.append(x.reshape(-1, x.shape[-1]))
             raw["hyperstate"] = self.rnd(x)
         if self.config.vae_error_weight:
-            raw["vae_error"] = self.vae_error(belief, transition)
+            raw["vae_error"] = self.vae_error(belief_mean, belief_logvar, transitions)
         for name, value in raw.items():
             self._raw[name].append(float(value.mean()))
-            scaled = self.scalers[name](value, bamdp_over) if self.config.normalise else value
-            bonus += weights[name] * scaled
+            if self.config.normalise:  # step by step: a step's bonus is scaled by the return std so far
+                scaler = self.scalers[name]
+                value = torch.stack([scaler(v, over) for v, over in zip(value, bamdp_over)])
+            bonus += weights[name] * value
         return bonus
 
     def update(self, frames: int, generator: torch.Generator | None = None) -> dict[str, float]:

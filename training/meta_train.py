@@ -119,11 +119,12 @@ class Trainer:
                                                     deterministic=False, task=self.task)
             bamdp_over = episode_over and self._episode + 1 == self.envs.episodes_per_task
             ppo_reward = self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards else reward
-            if self.exploration is not None:  # bonuses for the hyper-state the transition reached
-                ppo_reward = ppo_reward + self.exploration(
-                    self.frames, next_obs, self.agent.policy_condition(self.belief, self.task), self.belief,
-                    transition, bamdp_over)
             record["rewards"].append(ppo_reward)
+            if self.exploration is not None:  # the hyper-state the transition reached, for the bonuses
+                record["next_conditions"].append(self.agent.policy_condition(self.belief, self.task))
+                record["next_belief_means"].append(self.belief.mean)
+                record["next_belief_logvars"].append(self.belief.logvar)
+                record["bamdp_over"].append(bamdp_over)
             if episode_over:
                 self._episode_returns[self._episode].extend(self._running_return.tolist())
                 self._running_return.zero_()
@@ -140,10 +141,16 @@ class Trainer:
                                                             deterministic=False, task=self.task)
             record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
             self.obs = next_obs
-        self.frames += steps * n
         transitions = record.pop("transitions")
+        bamdp_over = record.pop("bamdp_over", [])
         stacked = {k: torch.stack(v) for k, v in record.items()}
         stacked["transitions"] = {k: torch.stack([tr[k] for tr in transitions]) for k in transitions[0]}
+        if self.exploration is not None:
+            stacked["rewards"] = stacked["rewards"] + self.exploration(
+                self.frames, stacked["transitions"]["next_obs"], stacked.pop("next_conditions"),
+                stacked.pop("next_belief_means"), stacked.pop("next_belief_logvars"), stacked["transitions"],
+                bamdp_over)
+        self.frames += steps * n
         # Every BAMDP end is a time limit: no env terminates early. After one nothing bootstraps.
         last_value = torch.zeros(n) if self._needs_tasks else self.out.value
         return Rollout(**stacked, bad_masks=stacked["masks"].clone(), last_value=last_value)
