@@ -57,6 +57,21 @@ def test_novelty_falls_where_the_predictor_trained_and_the_prior_stays_fixed():
     assert all(torch.equal(a, b) for a, b in zip(prior_before, bonuses.rnd.prior.parameters()))
 
 
+@pytest.mark.parametrize("frequency, steps", [(1, 1), (3, 1), (2, 5)])
+def test_the_predictor_takes_its_gradient_steps_at_its_update_frequency(frequency, steps):
+    """One step per iteration as in the thesis's algorithm, however many hyper-states came in."""
+    bonuses = bonuses_for(rnd_update_frequency=frequency, rnd_steps_per_update=steps)
+    taken = []
+    step = bonuses.optimiser.step
+    bonuses.optimiser.step = lambda: (taken.append(1), step())
+    for iteration in range(1, 7):
+        before = len(taken)
+        bonuses._new_hyperstates = [torch.randn(3200, 54)]  # a whole rollout's worth
+        bonuses.update(frames=0)
+        assert len(taken) - before == (steps if iteration % frequency == 0 else 0)
+    assert len(bonuses.buffer.data) == bonuses.config.rnd_buffer_size  # every rollout still goes in
+
+
 def test_the_prior_networks_weight_scale_spreads_its_outputs():
     x = torch.randn(64, 54)
     spread = {}

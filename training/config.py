@@ -96,8 +96,11 @@ class ExplorationConfig:
     clip: float = 0.0
     rnd_lr: float = 1e-4
     rnd_batch_size: int = 128
-    #: Train the predictor every this many iterations.
+    #: Train the predictor every this many iterations (rpf_update_frequency) ...
     rnd_update_frequency: int = 1
+    #: ... by this many gradient steps on batches of rnd_batch_size. The thesis's algorithm 8.1
+    #: takes one; more make the novelty of a visited hyper-state fade faster.
+    rnd_steps_per_update: int = 1
     rnd_buffer_size: int = 10_000
     rnd_output_dim: int = 128
     rnd_prior_layers: tuple[int, ...] = (256, 256)

@@ -178,7 +178,8 @@ class ExplorationBonuses:
         return bonus
 
     def update(self, frames: int, generator: torch.Generator | None = None) -> dict[str, float]:
-        """Train the predictor on the buffer (about one pass over the newly visited hyper-states)."""
+        """Train the predictor on batches from the buffer: ``rnd_steps_per_update`` gradient steps
+        every ``rnd_update_frequency`` iterations (the thesis's algorithm 8.1: one)."""
         weights = self.weights(frames)
         stats = {f"bonus/{k}": sum(v) / len(v) for k, v in self._raw.items() if v}
         stats.update({f"bonus/{k}_weight": w for k, w in weights.items()})
@@ -192,7 +193,7 @@ class ExplorationBonuses:
         if self._updates % self.config.rnd_update_frequency:
             return stats
         c = self.config
-        for _ in range(math.ceil(len(new) * c.rnd_update_frequency / c.rnd_batch_size)):
+        for _ in range(c.rnd_steps_per_update):
             loss = self.rnd(self.buffer.sample(c.rnd_batch_size, generator)).mean()
             self.optimiser.zero_grad()
             loss.backward()
