@@ -48,6 +48,9 @@ class RewardDecoderArchitecture:
     input_action: bool = True
     state_embedding_size: int = 32
     action_embedding_size: int = 16
+    #: Gaussian only: predict the reward divided by the largest |reward| seen in training
+    #: (normalise_rew_targets), so that its error is on the state decoder's scale.
+    normalise_targets: bool = False
 
 
 @dataclass(frozen=True)

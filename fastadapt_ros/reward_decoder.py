@@ -48,9 +48,24 @@ class RewardDecoder(nn.Module):
             width = hidden
         self.trunk = nn.Sequential(*layers)
         self.head = nn.Linear(width, 1)
+        if arch.normalise_targets:
+            if arch.likelihood != "gaussian":
+                raise ValueError("normalise_targets applies to a Gaussian reward likelihood only")
+            # The largest |reward| training has seen: a buffer, so it travels in the checkpoint.
+            self.register_buffer("reward_scale", torch.zeros(()))
+
+    def observe_rewards(self, rewards: torch.Tensor) -> None:
+        """Widen the target scale to cover ``rewards`` (training calls this with every rollout)."""
+        if self.arch.normalise_targets:
+            self.reward_scale.copy_(torch.maximum(self.reward_scale, rewards.abs().max()))
+
+    def _target(self, reward: torch.Tensor) -> torch.Tensor:
+        return reward / self.reward_scale.clamp_min(1e-8) if self.arch.normalise_targets else reward
 
     def forward(self, latent, prev_obs, action, next_obs) -> torch.Tensor:
-        """Predicted reward (or its logit of being the goal reward, for a Bernoulli likelihood).
+        """Predicted reward (in units of ``reward_scale`` with normalise_targets;
+        ``expected_reward_signal`` gives it in reward units), or for a Bernoulli likelihood the
+        logit of its being the goal reward.
 
         Inputs broadcast against each other, so one latent can decode many transitions.
         """
@@ -63,14 +78,16 @@ class RewardDecoder(nn.Module):
 
     def expected_reward_signal(self, prediction: torch.Tensor) -> torch.Tensor:
         """The prediction as a reward (Gaussian) or as a probability of the goal reward (Bernoulli)."""
-        return torch.sigmoid(prediction) if self.arch.likelihood == "bernoulli" else prediction
+        if self.arch.likelihood == "bernoulli":
+            return torch.sigmoid(prediction)
+        return prediction * self.reward_scale if self.arch.normalise_targets else prediction
 
     def reconstruction_loss(self, prediction: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
         """Negative log-likelihood (up to a constant) of each reward; ``reward`` broadcasts."""
         reward = reward.expand_as(prediction)
         if self.arch.likelihood == "bernoulli":
             return F.binary_cross_entropy_with_logits(prediction, (reward > 0).to(prediction.dtype), reduction="none")
-        return (prediction - reward) ** 2
+        return (prediction - self._target(reward)) ** 2
 
 
 

@@ -1,13 +1,19 @@
-"""variBAD's decoders broadcast one latent over many transitions exactly as the plain MLP would."""
+"""variBAD's decoders: one latent broadcast over many transitions as the plain MLP would decode
+them, and reward targets normalised by the largest reward seen."""
 from __future__ import annotations
+
+from dataclasses import replace
 
 import pytest
 import torch
 import torch.nn.functional as F
 
 from fastadapt_ros.agent import Agent
+from fastadapt_ros.checkpoint import CheckpointInfo, load_checkpoint, save_checkpoint
+from fastadapt_ros.reward_decoder import RewardDecoder
 from sim_bridge.registry import make_env
-from training.config import default_config
+from training.config import apply_overrides, default_config
+from training.meta_train import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -44,3 +50,39 @@ def test_the_state_decoder_equals_its_mlp_on_broadcast_inputs(agent):
     prediction = d(latent, prev_obs, action)
     assert prediction.shape == (6, 4, 4)
     torch.testing.assert_close(prediction, plain_mlp(d, inputs))
+
+
+def test_normalised_targets_are_rewards_over_the_largest_seen_and_read_back_in_reward_units(agent):
+    d = agent.reward_decoder
+    assert d.arch.normalise_targets  # Treasure Mountain's setting (HyperX table)
+    d.observe_rewards(torch.tensor([-5.5, 3.0]))
+    d.observe_rewards(torch.tensor([[10.0, -5.0], [0.0, 2.0]]))
+    d.observe_rewards(torch.tensor([1.0]))  # never narrows
+    assert float(d.reward_scale) == 10.0
+    prediction = torch.tensor([0.5, -0.25])
+    torch.testing.assert_close(d.reconstruction_loss(prediction, torch.tensor([10.0, -5.0])),
+                               torch.tensor([0.25, 0.0625]))
+    torch.testing.assert_close(d.expected_reward_signal(prediction), torch.tensor([5.0, -2.5]))
+
+
+def test_the_target_scale_travels_in_the_checkpoint(agent, tmp_path):
+    env = make_env("TreasureMountain")
+    agent.reward_decoder.observe_rewards(torch.tensor([10.0]))
+    info = CheckpointInfo("TreasureMountain", "hyperx", agent.arch, env.observation_spec, env.action_spec)
+    loaded, info = load_checkpoint(save_checkpoint(tmp_path / "agent.safetensors", agent, info))
+    assert info.architecture.reward_decoder.normalise_targets and float(loaded.reward_decoder.reward_scale) == 10.0
+
+
+def test_the_trainer_scales_the_targets_to_the_rewards_it_collected():
+    config = apply_overrides(default_config("TreasureMountain", "hyperx"), ["ppo.num_processes=2", "ppo.num_steps=100"])
+    trainer = Trainer(config)
+    rollout = trainer.collect()
+    assert float(trainer.agent.reward_decoder.reward_scale) == float(rollout.transitions["rewards"].abs().max()) > 0
+    unnormalised = apply_overrides(config, ["architecture.reward_decoder.normalise_targets=false"])
+    assert not hasattr(Trainer(unnormalised).agent.reward_decoder, "reward_scale")
+
+
+def test_normalised_targets_need_a_gaussian_likelihood():
+    arch = replace(default_config("Gridworld").architecture.reward_decoder, normalise_targets=True)
+    with pytest.raises(ValueError, match="Gaussian"):
+        RewardDecoder(arch, 5, 2, 5)

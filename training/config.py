@@ -244,6 +244,7 @@ def _thesis_settings(base: TrainConfig) -> TrainConfig:
                 arch, encoder=replace(arch.encoder, latent_dim=25),
                 policy=PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
                                           squash_action_mean=False),
+                reward_decoder=replace(arch.reward_decoder, normalise_targets=True),
                 state_decoder=StateDecoderArchitecture()),
             ppo=PPOConfig(num_steps=200, epochs=2, num_minibatch=8, clip=0.05, entropy_coef=0.001,
                           normalise_state=False, normalise_belief=False),
@@ -293,7 +294,8 @@ def _meta_world_settings(base: TrainConfig) -> TrainConfig:
     """Meta-World ML1, from the HyperX table's ML1 columns (complete for reach, push and pick-place;
     table B.4 has push only): 2 episodes, 8 processes x 600 steps (the table's garbled "009" read
     as 600), VAE on 50 sampled ELBO terms and decodes (v3's episodes are 500 steps, v1's 150),
-    5e7 frames (the thesis's Meta-World budget). Pick-place also decodes states, with wider decoders.
+    5e7 frames (the thesis's Meta-World budget), reward targets normalised. Pick-place also
+    decodes states, with wider decoders.
     """
     arch = base.architecture
     pick_place = "PickPlace" in base.env_id
@@ -302,7 +304,7 @@ def _meta_world_settings(base: TrainConfig) -> TrainConfig:
         base, num_frames=50_000_000, episodes_per_task=2,
         architecture=replace(
             arch, policy=replace(arch.policy, layers=(128, 128), squash_action_mean=False),
-            reward_decoder=replace(arch.reward_decoder, layers=decoder_layers),
+            reward_decoder=replace(arch.reward_decoder, layers=decoder_layers, normalise_targets=True),
             state_decoder=StateDecoderArchitecture(layers=decoder_layers) if pick_place else None),
         ppo=PPOConfig(num_processes=8, num_steps=600, epochs=2, num_minibatch=8, entropy_coef=1e-3),
         vae=VAEConfig(num_updates=3 if pick_place else 1, kl_weight=1.0),

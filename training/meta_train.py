@@ -145,6 +145,8 @@ class Trainer:
         bamdp_over = record.pop("bamdp_over", [])
         stacked = {k: torch.stack(v) for k, v in record.items()}
         stacked["transitions"] = {k: torch.stack([tr[k] for tr in transitions]) for k in transitions[0]}
+        if self.agent.reward_decoder is not None:  # before the VAE error bonus and update decode them
+            self.agent.reward_decoder.observe_rewards(stacked["transitions"]["rewards"])
         if self.exploration is not None:
             stacked["rewards"] = stacked["rewards"] + self.exploration(
                 self.frames, stacked["transitions"]["next_obs"], stacked.pop("next_conditions"),
