@@ -13,6 +13,8 @@ on the mountain top (|p| <= 0.1) and zeros elsewhere. Walking the circle finds t
 """
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 
@@ -32,8 +34,9 @@ START = (0.0, -1.0)
 
 
 def treasure_mountain_reward(position: np.ndarray, treasure: np.ndarray) -> float:
-    radius = float(np.linalg.norm(position))
-    if np.linalg.norm(position - treasure) <= TREASURE_RADIUS:
+    # math.hypot, not np.linalg.norm: this runs at every training step, on two numbers
+    radius = math.hypot(position[0], position[1])
+    if math.hypot(position[0] - treasure[0], position[1] - treasure[1]) <= TREASURE_RADIUS:
         return TREASURE_REWARD
     if radius <= MOUNTAIN_RADIUS:
         return MOUNTAIN_PENALTY + radius
@@ -81,12 +84,14 @@ class TreasureMountain(TaskEnv):
         return self._observation(), {}
 
     def step(self, action):
-        step = np.clip(np.asarray(action, dtype=np.float64), -MAX_STEP, MAX_STEP)
-        self._position = np.clip(self._position + step, -WALL, WALL)
+        step = np.minimum(np.maximum(np.asarray(action, dtype=np.float64), -MAX_STEP), MAX_STEP)
+        self._position = np.minimum(np.maximum(self._position + step, -WALL), WALL)
         reward = treasure_mountain_reward(self._position, self._treasure)
         return self._observation(), reward, False, False, {}
 
     def _observation(self) -> np.ndarray:
-        on_top = np.linalg.norm(self._position) <= MOUNTAIN_TOP_RADIUS
-        hint = self._treasure if on_top else np.zeros(2)
-        return np.concatenate((self._position, hint)).astype(np.float32)
+        observation = np.zeros(4, dtype=np.float32)
+        observation[:2] = self._position
+        if math.hypot(self._position[0], self._position[1]) <= MOUNTAIN_TOP_RADIUS:
+            observation[2:] = self._treasure
+        return observation
