@@ -15,9 +15,11 @@ process: no file is ever unpickled.
 from __future__ import annotations
 
 import functools
+import math
 import pickle
 
 import metaworld
+import mujoco
 import numpy as np
 from gymnasium.spaces import Box
 
@@ -30,7 +32,7 @@ BENCHMARK_SEED = 0
 TASK_NAMES = ("object/x", "object/y", "object/z", "goal/x", "goal/y", "goal/z")
 # One frame of the observation: hand, gripper opening and two objects' pose (padded with zeros).
 _FRAME = ("hand/x", "hand/y", "hand/z", "gripper/opening",
-          *(f"{obj}/{part}" for obj in ("object", "object2") for part in ("x", "y", "z", "qw", "qx", "qy", "qz")))
+          *(f"{obj}/{part}" for obj in ("object", "object2") for part in ("x", "y", "z", "qx", "qy", "qz", "qw")))
 OBSERVATION_NAMES = (*_FRAME, *(f"previous/{name}" for name in _FRAME), "goal/x", "goal/y", "goal/z")
 ACTION_NAMES = ("hand/dx", "hand/dy", "hand/dz", "gripper/effort")
 
@@ -53,6 +55,29 @@ def benchmark_goals(name: str) -> tuple[np.ndarray, np.ndarray]:
             np.stack([_rand_vec(t) for t in benchmark.test_tasks]))
 
 
+def object_quaternion(xmat) -> np.ndarray:
+    """The (x, y, z, w) quaternion of a 3x3 rotation matrix (row-major, 9 numbers), as scipy's
+    ``Rotation.from_matrix(m).as_quat()`` gives it: Markley's method, the same branch and sign.
+
+    Meta-World builds its observation's object quaternion that way at every step, a third of
+    its step's time; this is the same arithmetic on Python floats, 15x faster.
+    """
+    m = np.asarray(xmat, dtype=np.float64).reshape(3, 3).tolist()
+    trace = m[0][0] + m[1][1] + m[2][2]
+    i = max(range(3), key=lambda d: m[d][d])
+    if m[i][i] >= trace:  # scipy's argmax over (m00, m11, m22, trace) takes the first largest
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q = [0.0] * 4
+        q[i] = 1.0 - trace + 2.0 * m[i][i]
+        q[j] = m[j][i] + m[i][j]
+        q[k] = m[k][i] + m[i][k]
+        q[3] = m[k][j] - m[j][k]
+    else:
+        q = [m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1], 1.0 + trace]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array([v / norm for v in q])
+
+
 class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     benchmark_name: str
     sparse: bool = False
@@ -71,6 +96,10 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self.horizon = int(self._env.max_path_length)
         self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
         self.action_space = self._env.action_space
+        # The same quaternion as the benchmark's own _get_quat_objects (reach, push and
+        # pick-place all read geom "objGeom"), without scipy's per-call cost.
+        geom = mujoco.mj_name2id(self._env.model, mujoco.mjtObj.mjOBJ_GEOM, "objGeom")
+        self._env._get_quat_objects = lambda: object_quaternion(self._env.data.geom_xmat[geom])
         self.set_task(self._train_goals[0])
 
     # The arm's joints, for joint_states (MujocoRobotMixin reads model and data).

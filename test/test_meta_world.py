@@ -6,11 +6,12 @@ import pickle
 import metaworld
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.bamdp import MultiEpisodeEnv
-from sim_bridge.meta_world import BENCHMARK_SEED
+from sim_bridge.meta_world import BENCHMARK_SEED, object_quaternion
 from sim_bridge.registry import make_env
 from training import evaluate
 
@@ -52,6 +53,19 @@ def test_training_samples_the_train_goals_and_evaluation_the_disjoint_test_goals
     assert held_out <= test and len(held_out) > 40
     with pytest.raises(ValueError, match="not one of the benchmark's"):
         env.set_task(np.mean(list(train), axis=0))
+
+
+def test_the_object_quaternion_is_scipys_bit_for_bit():
+    # Random rotations, and the ties between the trace and a diagonal entry (identity, half turns).
+    matrices = [*Rotation.random(3000, random_state=0).as_matrix(), np.eye(3), np.diag([1.0, -1.0, -1.0]),
+                np.diag([-1.0, 1.0, -1.0]), Rotation.from_euler("z", 120, degrees=True).as_matrix()]
+    for m in matrices:
+        np.testing.assert_array_equal(object_quaternion(m.reshape(-1)), Rotation.from_matrix(m).as_quat())
+    # The observation names the components in that (scalar-last) order: the cube starts upright.
+    env = make_env("ML1Push")
+    obs, _ = env.reset(seed=0)
+    names = env.observation_spec.names
+    assert [obs[names.index(f"object/{q}")] for q in ("qx", "qy", "qz", "qw")] == pytest.approx([0, 0, 0, 1], abs=1e-3)
 
 
 @pytest.mark.parametrize("env_id", list(BENCHMARKS))
