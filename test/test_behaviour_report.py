@@ -1,11 +1,13 @@
-"""Classifying sparse-reward behaviour into the thesis's strategies (Treasure Mountain s1/s2, goal stages)."""
+"""Classifying sparse-reward behaviour into the thesis's strategies (Treasure Mountain s1/s2, goal
+stages, sparse CheetahDir's way out of the zone without reward)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from training.behaviour_report import (
-    MULTI_STAGE, TREASURE_MOUNTAIN, main, multi_stage_stage, treasure_mountain_strategy,
+    MULTI_STAGE, SPARSE_CHEETAH, TREASURE_MOUNTAIN, main, multi_stage_stage, sparse_cheetah_exit,
+    treasure_mountain_strategy,
 )
 
 
@@ -39,13 +41,25 @@ def test_multi_stage_goal_reached_from_rewards(rewards, stage):
     assert stage in MULTI_STAGE and multi_stage_stage(np.array(rewards)) == stage
 
 
-@pytest.mark.parametrize("env_id", ["TreasureMountain", "MultiStageGridworld"])
+@pytest.mark.parametrize("path,direction,behaviour", [
+    ([0, 2, 4.9, 5.1, 9], 1, SPARSE_CHEETAH[0]),
+    ([0, -3, -5.2, -9], -1, SPARSE_CHEETAH[0]),
+    ([0, -3, -5.5, -2, 3, 5.5, 12], 1, SPARSE_CHEETAH[1]),  # wrong way, turned, out on the right side
+    ([0, 5.5, 7, 2], -1, SPARSE_CHEETAH[2]),  # out the wrong side, back in, never out the other
+    ([0, 4, -4, 5.0], 1, SPARSE_CHEETAH[3]),  # |x| = 5 is still inside
+])
+def test_sparse_cheetah_behaviour_from_where_the_zone_is_left(path, direction, behaviour):
+    assert sparse_cheetah_exit(np.array(path, dtype=float), direction) == behaviour
+
+
+@pytest.mark.parametrize("env_id", ["TreasureMountain", "MultiStageGridworld", "SparseHalfCheetahDir"])
 def test_the_report_runs_on_a_checkpoint(tmp_path, capsys, env_id):
     from fastadapt_ros.make_checkpoint import main as make_checkpoint
 
     make_checkpoint(["--env", env_id, "--out", str(tmp_path / "agent.safetensors")])
     main([str(tmp_path / "agent.safetensors"), "--tasks", "8", "--plot", str(tmp_path / "paths.png")])
     out = capsys.readouterr().out
-    names = TREASURE_MOUNTAIN if env_id == "TreasureMountain" else MULTI_STAGE
+    names = {"TreasureMountain": TREASURE_MOUNTAIN, "MultiStageGridworld": MULTI_STAGE,
+             "SparseHalfCheetahDir": SPARSE_CHEETAH}[env_id]
     assert "8 held-out tasks" in out and all(name in out for name in names)
     assert (tmp_path / "paths.png").exists() == (env_id == "TreasureMountain")

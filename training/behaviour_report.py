@@ -8,6 +8,9 @@ Each deterministic rollout on a held-out task is classified by what the agent di
   without visiting the top (walking the circle, what variBAD learns); top only; neither.
 - MultiStageGridworld: the last goal it reached in order, G3 (HyperX), G2 (variBAD + r(s)), G1
   (variBAD) or none.
+- SparseHalfCheetahDir: where it first left |x| <= 5, the zone without a task reward: on the
+  task's side; on the wrong side and then turned to the task's (the Bayes-optimal strategy when
+  the guess was wrong); on the wrong side only; or it never left (variBAD, RL²).
 ``--plot`` draws Treasure Mountain paths of every checkpoint given, one row each.
 """
 from __future__ import annotations
@@ -18,11 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
+from sim_bridge.half_cheetah import SPARSE_HALF_WIDTH
 from sim_bridge.multi_stage_gridworld import GOAL_REWARDS
 from sim_bridge.treasure_mountain import MOUNTAIN_TOP_RADIUS, TREASURE_RADIUS
 
 TREASURE_MOUNTAIN = ("s2: top, then treasure", "s1: treasure without the top", "top only", "neither")
 MULTI_STAGE = ("G3 reached", "G2 reached", "G1 reached", "no goal")
+SPARSE_CHEETAH = ("out on the task's side", "out the wrong side, then the task's", "out the wrong side only",
+                  "never out of |x| <= 5")
 
 
 def first_step(hits: np.ndarray) -> int | None:
@@ -49,7 +55,18 @@ def multi_stage_stage(rewards: np.ndarray) -> str:
     return MULTI_STAGE[-1]
 
 
-def behaviours(env_id: str, rollout) -> tuple[tuple[str, ...], list[str]]:
+def sparse_cheetah_exit(x: np.ndarray, direction: float) -> str:
+    """Where a rollout's torso x positions [T] first left the zone without a task reward."""
+    out = first_step(np.abs(x) > SPARSE_HALF_WIDTH)
+    if out is None:
+        return SPARSE_CHEETAH[3]
+    if x[out] * direction > 0:
+        return SPARSE_CHEETAH[0]
+    turned = first_step(x * direction > SPARSE_HALF_WIDTH) is not None
+    return SPARSE_CHEETAH[1] if turned else SPARSE_CHEETAH[2]
+
+
+def behaviours(env_id: str, rollout, obs_names: tuple[str, ...]) -> tuple[tuple[str, ...], list[str]]:
     """(the env's behaviour names, the behaviour on each task of ``rollout``)."""
     tasks = range(rollout.returns.shape[0])
     if env_id == "TreasureMountain":
@@ -57,7 +74,11 @@ def behaviours(env_id: str, rollout) -> tuple[tuple[str, ...], list[str]]:
                                    for i in tasks]
     if env_id == "MultiStageGridworld":
         return MULTI_STAGE, [multi_stage_stage(rollout.rewards[:, i]) for i in tasks]
-    raise SystemExit(f"no behaviour classes for {env_id}; this report knows TreasureMountain and MultiStageGridworld")
+    if env_id == "SparseHalfCheetahDir":
+        x = obs_names.index("torso/x")
+        return SPARSE_CHEETAH, [sparse_cheetah_exit(rollout.obs[:, i, x], float(rollout.tasks[i][0])) for i in tasks]
+    raise SystemExit(f"no behaviour classes for {env_id}; this report knows TreasureMountain, MultiStageGridworld "
+                     "and SparseHalfCheetahDir")
 
 
 def report(checkpoint: Path, tasks: int, seed: int) -> tuple[str, str, object]:
@@ -67,7 +88,7 @@ def report(checkpoint: Path, tasks: int, seed: int) -> tuple[str, str, object]:
 
     agent, info = load_checkpoint(checkpoint)
     rollout = test_rollout(agent, info.env_id, tasks, 1, seed, deterministic=True)
-    names, found = behaviours(info.env_id, rollout)
+    names, found = behaviours(info.env_id, rollout, agent.observation_space.names)
     counts = Counter(found)
     mean, low, high = confidence_interval(rollout.returns[:, 0])
     lines = [f"{checkpoint} ({info.env_id}, {info.algorithm}, {info.frames:,} frames), {tasks} held-out tasks:",
