@@ -1,6 +1,7 @@
 """Plots a run writes: learning curve, test return per episode, and the belief over a rollout.
 
     python -m training.plots RUN_DIR      # (re)draw the plots of a run from its files
+    python -m training.plots --compare RUN_DIR [RUN_DIR ...] --out curves.png   # runs side by side
 """
 from __future__ import annotations
 
@@ -135,6 +136,20 @@ def plot_treasure_mountain_paths(rollouts: list[TestRollout], path: Path, labels
     return _save(fig, path)
 
 
+def plot_runs_compared(run_dirs: list[Path], path: Path, labels: list[str] | None = None) -> Path:
+    """The held-out episode-1 return of several runs over frames, in one plot (ablations)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for run_dir, label in zip(run_dirs, labels or [d.name for d in run_dirs]):
+        column = _column(list(csv.DictReader(open(run_dir / "progress.csv"))), "eval/episode_1")
+        if column is None:
+            raise ValueError(f"{run_dir} has no held-out evaluations in its progress.csv yet")
+        ax.plot(*column, label=label)
+    ax.set(xlabel="frames", ylabel="test return, episode 1")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -165,11 +180,19 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("run_dirs", type=Path, nargs="+")
     parser.add_argument("--reference", type=float, help="draw this return as a reference line")
+    parser.add_argument("--compare", action="store_true", help="the runs' test returns in one plot, into --out")
+    parser.add_argument("--out", type=Path, help="the --compare plot's file")
     args = parser.parse_args(argv)
-    for path in write_run_plots(args.run_dir, reference=args.reference):
-        print(path)
+    if args.compare:
+        if args.out is None:
+            parser.error("--compare needs --out FILE")
+        print(plot_runs_compared(args.run_dirs, args.out))
+        return
+    for run_dir in args.run_dirs:
+        for path in write_run_plots(run_dir, reference=args.reference):
+            print(path)
 
 
 if __name__ == "__main__":
