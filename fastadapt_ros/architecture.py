@@ -48,8 +48,8 @@ class RewardDecoderArchitecture:
     input_action: bool = True
     state_embedding_size: int = 32
     action_embedding_size: int = 16
-    #: Gaussian only: predict the reward divided by the largest |reward| seen in training
-    #: (normalise_rew_targets), so that its error is on the state decoder's scale.
+    #: Gaussian only: predict the reward divided by the largest |reward| seen in training, at
+    #: least 1 (normalise_rew_targets), so that its error is on the state decoder's scale.
     normalise_targets: bool = False
 
 

@@ -51,8 +51,9 @@ class RewardDecoder(nn.Module):
         if arch.normalise_targets:
             if arch.likelihood != "gaussian":
                 raise ValueError("normalise_targets applies to a Gaussian reward likelihood only")
-            # The largest |reward| training has seen: a buffer, so it travels in the checkpoint.
-            self.register_buffer("reward_scale", torch.zeros(()))
+            # The largest |reward| training has seen, at least 1 (so that an untrained decoder
+            # predicts rewards as they are): a buffer, so it travels in the checkpoint.
+            self.register_buffer("reward_scale", torch.ones(()))
 
     def observe_rewards(self, rewards: torch.Tensor) -> None:
         """Widen the target scale to cover ``rewards`` (training calls this with every rollout)."""
@@ -60,7 +61,7 @@ class RewardDecoder(nn.Module):
             self.reward_scale.copy_(torch.maximum(self.reward_scale, rewards.abs().max()))
 
     def _target(self, reward: torch.Tensor) -> torch.Tensor:
-        return reward / self.reward_scale.clamp_min(1e-8) if self.arch.normalise_targets else reward
+        return reward / self.reward_scale if self.arch.normalise_targets else reward
 
     def forward(self, latent, prev_obs, action, next_obs) -> torch.Tensor:
         """Predicted reward (in units of ``reward_scale`` with normalise_targets;

@@ -55,6 +55,9 @@ def test_the_state_decoder_equals_its_mlp_on_broadcast_inputs(agent):
 def test_normalised_targets_are_rewards_over_the_largest_seen_and_read_back_in_reward_units(agent):
     d = agent.reward_decoder
     assert d.arch.normalise_targets  # Treasure Mountain's setting (HyperX table)
+    fresh = RewardDecoder(d.arch, 25, 4, 2)
+    fresh.observe_rewards(torch.tensor([0.2, -0.5]))
+    assert float(fresh.reward_scale) == 1.0  # at least 1: small rewards are not blown up
     d.observe_rewards(torch.tensor([-5.5, 3.0]))
     d.observe_rewards(torch.tensor([[10.0, -5.0], [0.0, 2.0]]))
     d.observe_rewards(torch.tensor([1.0]))  # never narrows

@@ -128,10 +128,12 @@ def test_the_vae_error_is_the_decoders_loss_at_a_belief_sample():
     transition = {"prev_obs": torch.randn(4, 4, generator=g), "actions": torch.rand(4, 2, generator=g) * 0.2 - 0.1,
                   "rewards": torch.randn(4, generator=g), "next_obs": torch.randn(4, 4, generator=g)}
     mean = torch.randn(4, 25, generator=g)
+    agent.reward_decoder.observe_rewards(transition["rewards"] * 5)  # as the trainer does: targets r / 5 max|r|
+    scale = float(transition["rewards"].abs().max() * 5)
     with torch.no_grad():
         reward = agent.reward_decoder(mean, transition["prev_obs"], transition["actions"], transition["next_obs"])
         state = agent.state_decoder(mean, transition["prev_obs"], transition["actions"])
-    expected = (reward - transition["rewards"]) ** 2 + ((state - transition["next_obs"]) ** 2).sum(-1)
+    expected = (reward - transition["rewards"] / scale) ** 2 + ((state - transition["next_obs"]) ** 2).sum(-1)
     sure = torch.full_like(mean, -60.0)  # a sample is the mean
     torch.testing.assert_close(bonuses.vae_error(mean, sure, transition), expected)
     # An uncertain belief's samples scatter: the error varies between draws.
