@@ -124,7 +124,6 @@ class Trainer:
                 record["next_conditions"].append(self.agent.policy_condition(self.belief, self.task))
                 record["next_belief_means"].append(self.belief.mean)
                 record["next_belief_logvars"].append(self.belief.logvar)
-                record["bamdp_over"].append(bamdp_over)
             if episode_over:
                 self._episode_returns[self._episode].extend(self._running_return.tolist())
                 self._running_return.zero_()
@@ -142,7 +141,6 @@ class Trainer:
             record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
             self.obs = next_obs
         transitions = record.pop("transitions")
-        bamdp_over = record.pop("bamdp_over", [])
         stacked = {k: torch.stack(v) for k, v in record.items()}
         stacked["transitions"] = {k: torch.stack([tr[k] for tr in transitions]) for k in transitions[0]}
         if self.agent.reward_decoder is not None:  # before the VAE error bonus and update decode them
@@ -151,7 +149,7 @@ class Trainer:
             stacked["rewards"] = stacked["rewards"] + self.exploration(
                 self.frames, stacked["transitions"]["next_obs"], stacked.pop("next_conditions"),
                 stacked.pop("next_belief_means"), stacked.pop("next_belief_logvars"), stacked["transitions"],
-                bamdp_over)
+                (stacked["masks"][:, 0] == 0).tolist())  # the BAMDPs (in lockstep) ended at these steps
         self.frames += steps * n
         # Every BAMDP end is a time limit: no env terminates early. After one nothing bootstraps.
         last_value = torch.zeros(n) if self._needs_tasks else self.out.value
