@@ -9,9 +9,10 @@ import torch
 
 from fastadapt_ros.agent import Agent
 from training.config import ALGORITHMS, ExplorationConfig, apply_overrides, default_config
-from training.exploration import ExplorationBonuses
+from training.exploration import ExplorationBonuses, HyperStateBuffer
 from training.return_scaler import ReturnScaler
 from training.meta_train import Trainer
+from training.training_state import load_training_state, save_training_state
 from sim_bridge.registry import ENV_IDS, make_env
 
 
@@ -70,6 +71,25 @@ def test_the_predictor_takes_its_gradient_steps_at_its_update_frequency(frequenc
         bonuses.update(frames=0)
         assert len(taken) - before == (steps if iteration % frequency == 0 else 0)
     assert len(bonuses.buffer.data) == bonuses.config.rnd_buffer_size  # every rollout still goes in
+
+
+def test_the_hyperstate_buffer_keeps_the_most_recent_rows_and_survives_a_training_state(tmp_path):
+    buffer = HyperStateBuffer(capacity=50, width=2)
+    rows = torch.arange(240.0).reshape(120, 2)
+    for start, stop in ((0, 3), (3, 10), (10, 11), (11, 40), (40, 47), (47, 113), (113, 120)):
+        buffer.add(rows[start:stop])
+        held = rows[max(0, stop - 50):stop]
+        assert len(buffer.data) == len(held)
+        assert sorted(buffer.data[:, 0].tolist()) == held[:, 0].tolist()
+    save_training_state(tmp_path / "state.safetensors", {"buffer": buffer.state()})
+    restored = HyperStateBuffer(capacity=50, width=2)
+    restored.load_state(load_training_state(tmp_path / "state.safetensors")["buffer"])
+    assert torch.equal(restored.data, buffer.data)
+    more = torch.full((4, 2), -1.0)
+    buffer.add(more), restored.add(more)  # both overwrite the same oldest rows
+    assert torch.equal(restored.data, buffer.data)
+    draw = lambda b: b.sample(16, torch.Generator().manual_seed(3))  # noqa: E731
+    assert torch.equal(draw(restored), draw(buffer))
 
 
 def test_the_prior_networks_weight_scale_spreads_its_outputs():

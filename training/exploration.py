@@ -57,33 +57,51 @@ class RandomNetworkDistillation(nn.Module):
 
 
 class HyperStateBuffer:
-    """The most recent hyper-states (a ring of ``capacity`` rows), allocated as it fills."""
+    """The most recent hyper-states (a ring of ``capacity`` rows).
+
+    Storage grows by doubling as the buffer fills: a 1e7-row buffer (the Gridworld's) is not
+    allocated up front, and adding a rollout costs its own rows, not a copy of all before it.
+    """
 
     def __init__(self, capacity: int, width: int):
         self.capacity, self.width = capacity, width
-        self.data = torch.zeros(0, width)
-        self._next = 0
+        self._storage = torch.zeros(0, width)
+        self._size = self._next = 0
+
+    @property
+    def data(self) -> torch.Tensor:
+        """The rows held, [size, width]."""
+        return self._storage[: self._size]
 
     def add(self, rows: torch.Tensor) -> None:
         rows = rows[-self.capacity:]
-        if len(self.data) < self.capacity:
-            grow = min(self.capacity - len(self.data), len(rows))
-            self.data = torch.cat((self.data, rows[:grow]))
+        if self._size < self.capacity:
+            grow = min(self.capacity - self._size, len(rows))
+            self._reserve(self._size + grow)
+            self._storage[self._size: self._size + grow] = rows[:grow]
+            self._size += grow
             rows = rows[grow:]
-            self._next = len(self.data) % self.capacity
+            self._next = self._size % self.capacity
         if len(rows):
             index = (self._next + torch.arange(len(rows))) % self.capacity
-            self.data[index] = rows
+            self._storage[index] = rows
             self._next = int((self._next + len(rows)) % self.capacity)
 
+    def _reserve(self, rows: int) -> None:
+        if rows > len(self._storage):
+            storage = torch.empty(min(self.capacity, max(rows, 2 * len(self._storage))), self.width)
+            storage[: self._size] = self.data
+            self._storage = storage
+
     def sample(self, n: int, generator: torch.Generator | None) -> torch.Tensor:
-        return self.data[torch.randint(len(self.data), (n,), generator=generator)]
+        return self._storage[torch.randint(self._size, (n,), generator=generator)]
 
     def state(self) -> dict:
         return {"data": self.data, "next": self._next}
 
     def load_state(self, state: dict) -> None:
-        self.data, self._next = state["data"].clone(), state["next"]
+        self._storage, self._next = state["data"].clone(), state["next"]
+        self._size = len(self._storage)
 
 
 def state_element_indices(spec: SpaceSpec, names: tuple[str, ...]) -> list[int]:
