@@ -6,6 +6,7 @@ import csv
 import pytest
 from matplotlib import image
 
+from training import plots
 from training.plots import main
 
 
@@ -30,3 +31,26 @@ def test_compare_draws_every_run_and_refuses_a_run_without_evaluations(tmp_path,
         main(["--compare", str(a), str(empty), "--out", str(tmp_path / "other.png")])
     with pytest.raises(SystemExit):
         main(["--compare", str(a)])
+
+
+@pytest.mark.parametrize("episodes, curves", [(1, ["test return, episode 1"]),
+                                              (2, ["test return, episodes 1-2", "test return, episode 1"])])
+def test_the_learning_curve_sums_test_episodes_only_for_several(tmp_path, monkeypatch, episodes, curves):
+    run = tmp_path / "run"
+    run.mkdir()
+    columns = ["frames", "return/bamdp"] + [f"return/episode_{k + 1}" for k in range(episodes)] + [
+        f"eval/episode_{k + 1}" for k in range(episodes + 1)]
+    with open(run / "progress.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        for frames in (1000, 2000):
+            writer.writerow({c: frames if c == "frames" else 1.0 for c in columns})
+    labels = []
+
+    def legend_of(fig, path):
+        labels.extend(t.get_text() for t in fig.axes[0].get_legend().get_texts())
+        plots.plt.close(fig)
+
+    monkeypatch.setattr(plots, "_save", legend_of)
+    plots.plot_learning_curve(run)
+    assert labels == ["training BAMDP return (sampled actions)"] + curves

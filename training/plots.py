@@ -48,7 +48,8 @@ def plot_learning_curve(run_dir: Path, reference: float | None = None) -> Path:
     trained = sum(1 for k in rows[0] if k.startswith("return/episode_"))
     evals = [_column(rows, k) for k in episode_keys[:trained]]
     if all(e is not None for e in evals) and evals:
-        ax.plot(evals[0][0], sum(e[1] for e in evals), label=f"test return, episodes 1-{trained}", color="C0")
+        if trained > 1:  # with one episode the sum is episode 1's curve
+            ax.plot(evals[0][0], sum(e[1] for e in evals), label=f"test return, episodes 1-{trained}", color="C0")
         ax.plot(*evals[0], label="test return, episode 1", color="C1")
     if reference is not None:
         ax.axhline(reference, color="k", linestyle="--", label="Bayes-optimal")
