@@ -3,6 +3,7 @@ stages, sparse CheetahDir's way out of the zone without reward)."""
 from __future__ import annotations
 
 import numpy as np
+from matplotlib import image
 import pytest
 
 from training.behaviour_report import (
@@ -53,13 +54,18 @@ def test_sparse_cheetah_behaviour_from_where_the_zone_is_left(path, direction, b
 
 
 @pytest.mark.parametrize("env_id", ["TreasureMountain", "MultiStageGridworld", "SparseHalfCheetahDir"])
-def test_the_report_runs_on_a_checkpoint(tmp_path, capsys, env_id):
+def test_the_report_runs_on_a_checkpoint_and_draws_paths_where_it_can(tmp_path, capsys, env_id):
     from fastadapt_ros.make_checkpoint import main as make_checkpoint
 
     make_checkpoint(["--env", env_id, "--out", str(tmp_path / "agent.safetensors")])
-    main([str(tmp_path / "agent.safetensors"), "--tasks", "8", "--plot", str(tmp_path / "paths.png")])
+    arguments = [str(tmp_path / "agent.safetensors"), "--tasks", "8", "--plot", str(tmp_path / "paths.png")]
+    if env_id == "SparseHalfCheetahDir":
+        with pytest.raises(SystemExit, match="--plot draws the checkpoints of one of"):
+            main(arguments)
+    else:
+        main(arguments)
+        assert image.imread(tmp_path / "paths.png").shape[1] > 1000  # six tasks side by side
     out = capsys.readouterr().out
     names = {"TreasureMountain": TREASURE_MOUNTAIN, "MultiStageGridworld": MULTI_STAGE,
              "SparseHalfCheetahDir": SPARSE_CHEETAH}[env_id]
     assert "8 held-out tasks" in out and all(name in out for name in names)
-    assert (tmp_path / "paths.png").exists() == (env_id == "TreasureMountain")

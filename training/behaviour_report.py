@@ -11,7 +11,8 @@ Each deterministic rollout on a held-out task is classified by what the agent di
 - SparseHalfCheetahDir: where it first left |x| <= 5, the zone without a task reward: on the
   task's side; on the wrong side and then turned to the task's (the Bayes-optimal strategy when
   the guess was wrong); on the wrong side only; or it never left (variBAD, RL²).
-``--plot`` draws Treasure Mountain paths of every checkpoint given, one row each.
+``--plot`` draws the paths of every checkpoint given, one row each (Treasure Mountain, multi-stage
+Gridworld).
 """
 from __future__ import annotations
 
@@ -102,19 +103,23 @@ def main(argv=None) -> None:
     parser.add_argument("checkpoints", type=Path, nargs="+")
     parser.add_argument("--tasks", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--plot", type=Path, help="draw the Treasure Mountain paths on six tasks into this file")
+    parser.add_argument("--plot", type=Path, help="draw the paths on six tasks into this file (Treasure Mountain, "
+                                                  "multi-stage Gridworld; all checkpoints of one environment)")
     args = parser.parse_args(argv)
-    paths, labels = [], []
+    rollouts, labels, env_ids = [], [], set()
     for checkpoint in args.checkpoints:
         text, env_id, rollout = report(checkpoint, args.tasks, args.seed)
         print(text)
-        if env_id == "TreasureMountain":
-            paths.append(rollout)
-            labels.append(checkpoint.parent.name or checkpoint.stem)
-    if args.plot and paths:
-        from training.plots import plot_treasure_mountain_paths
+        rollouts.append(rollout)
+        labels.append(checkpoint.parent.name or checkpoint.stem)
+        env_ids.add(env_id)
+    if args.plot:
+        from training.plots import PATH_PLOTS, plot_paths
 
-        print(plot_treasure_mountain_paths(paths, args.plot, labels))
+        if len(env_ids) != 1 or not env_ids <= PATH_PLOTS.keys():
+            raise SystemExit(f"--plot draws the checkpoints of one of {sorted(PATH_PLOTS)}; these are of "
+                             f"{sorted(env_ids)}")
+        print(plot_paths(env_ids.pop(), rollouts, args.plot, labels))
 
 
 if __name__ == "__main__":

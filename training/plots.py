@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 from pathlib import Path
 
 import matplotlib
@@ -109,31 +110,67 @@ def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizo
     return _save(fig, path)
 
 
-def plot_treasure_mountain_paths(rollouts: list[TestRollout], path: Path, labels: list[str], tasks: int = 6) -> Path:
-    """Paths on the first ``tasks`` held-out tasks (columns; fewer if fewer ran), one row per rollout set."""
+def _draw_treasure_mountain(ax, positions: np.ndarray, task: np.ndarray) -> None:
     from sim_bridge.treasure_mountain import MOUNTAIN_RADIUS, MOUNTAIN_TOP_RADIUS, START, WALL
 
-    tasks = min(tasks, *(len(rollout.tasks) for rollout in rollouts))
-
-    fig, axes = plt.subplots(len(rollouts), tasks, figsize=(2.2 * tasks, 2.4 * len(rollouts)), squeeze=False)
     angles = np.linspace(0, 2 * np.pi, 200)
-    for row, (rollout, label) in enumerate(zip(rollouts, labels)):
-        for i, ax in enumerate(axes[row]):
-            ax.plot(np.cos(angles), np.sin(angles), color="grey", linestyle=":", linewidth=1)
-            ax.add_patch(plt.Circle((0, 0), MOUNTAIN_RADIUS, color="tan", alpha=0.5))
-            ax.add_patch(plt.Circle((0, 0), MOUNTAIN_TOP_RADIUS, color="saddlebrown", alpha=0.8))
-            positions = rollout.obs[:, i, :2]
-            ax.plot(positions[:, 0], positions[:, 1], color="C0", linewidth=1.2)
-            ax.plot(*START, marker="o", color="k", markersize=4)
-            ax.plot(*rollout.tasks[i], marker="*", color="gold", markeredgecolor="k", markersize=12)
-            ax.set_xlim(-WALL, WALL)
-            ax.set_ylim(-WALL, WALL)
-            ax.set_aspect("equal")
+    ax.plot(np.cos(angles), np.sin(angles), color="grey", linestyle=":", linewidth=1)
+    ax.add_patch(plt.Circle((0, 0), MOUNTAIN_RADIUS, color="tan", alpha=0.5))
+    ax.add_patch(plt.Circle((0, 0), MOUNTAIN_TOP_RADIUS, color="saddlebrown", alpha=0.8))
+    ax.plot(positions[:, 0], positions[:, 1], color="C0", linewidth=1.2)
+    ax.plot(*START, marker="o", color="k", markersize=4)
+    ax.plot(*task, marker="*", color="gold", markeredgecolor="k", markersize=12)
+    ax.set_xlim(-WALL, WALL)
+    ax.set_ylim(-WALL, WALL)
+
+
+def _draw_multi_stage_gridworld(ax, positions: np.ndarray, task: np.ndarray) -> None:
+    from sim_bridge.multi_stage_gridworld import FLOOR, START, WIDTH
+
+    for x, y in FLOOR:
+        ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, facecolor="0.92", edgecolor="0.75", linewidth=0.5))
+    for k, (x, y) in enumerate(task.reshape(3, 2)):
+        ax.text(x, y, f"G{k + 1}", ha="center", va="center", fontsize=7, weight="bold", color=f"C{k + 1}")
+    # A small drift along the path separates steps that go back over the same cells.
+    drift = np.linspace(-0.25, 0.25, len(positions))
+    ax.plot(positions[:, 0] + drift, positions[:, 1] + drift, color="C0", linewidth=1, alpha=0.8)
+    ax.plot(*START, marker="o", color="k", markersize=3)
+    ax.set_xlim(-0.6, WIDTH - 0.4)
+    ax.set_ylim(-0.6, 2.6)
+
+
+#: Environments whose agent's path is drawn by ``plot_paths``: (draw one task, tasks per row, panel size, title).
+PATH_PLOTS = {
+    "TreasureMountain": (_draw_treasure_mountain, 6, (2.2, 2.4),
+                         "Treasure Mountain: path from the start (dot) in one episode; treasure (star), "
+                         "mountain top (dark)"),
+    "MultiStageGridworld": (_draw_multi_stage_gridworld, 3, (4.4, 1.4),
+                            "Multi-stage Gridworld: path from the start (dot) in one episode; goals G1-G3, "
+                            "open in order"),
+}
+
+
+def plot_paths(env_id: str, rollouts: list[TestRollout], path: Path, labels: list[str], tasks: int = 6) -> Path:
+    """Paths on the first ``tasks`` held-out tasks (fewer if fewer ran), one block of rows per rollout set."""
+    draw, columns, (width, height), title = PATH_PLOTS[env_id]
+    tasks = min(tasks, *(len(rollout.tasks) for rollout in rollouts))
+    columns = min(columns, tasks)
+    rows_each = math.ceil(tasks / columns)
+    fig, axes = plt.subplots(rows_each * len(rollouts), columns, figsize=(width * columns,
+                             height * rows_each * len(rollouts) + 0.4), squeeze=False)
+    for block, (rollout, label) in enumerate(zip(rollouts, labels)):
+        for i in range(rows_each * columns):
+            ax = axes[block * rows_each + i // columns, i % columns]
             ax.set_xticks([])
             ax.set_yticks([])
+            if i >= tasks:
+                ax.axis("off")
+                continue
+            draw(ax, rollout.obs[:, i, :2], rollout.tasks[i])
+            ax.set_aspect("equal")
             if i == 0:
                 ax.set_ylabel(label, fontsize=8)
-    fig.suptitle("Treasure Mountain: path from the start (dot) in one episode; treasure (star), mountain top (dark)")
+    fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 
 
@@ -174,8 +211,8 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
         paths.append(plot_belief_rollout(rollout, run_dir / "belief_rollout.png", env.task_names))
         if info.env_id == "Gridworld" and agent.reward_decoder is not None:
             paths.append(plot_gridworld_belief(agent, rollout, run_dir / "gridworld_belief.png", env.horizon))
-    if info.env_id == "TreasureMountain":
-        paths.append(plot_treasure_mountain_paths([rollout], run_dir / "treasure_mountain_paths.png", [run_dir.name]))
+    if info.env_id in PATH_PLOTS:
+        paths.append(plot_paths(info.env_id, [rollout], run_dir / "paths.png", [run_dir.name]))
     return paths
 
 
