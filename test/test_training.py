@@ -128,7 +128,7 @@ def test_ppo_loss_against_hand_computed_values():
                                               ("TreasureMountain", "hyperx"), ("ML1Reach", "hyperx")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
-             "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4"]
+             "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4", "snapshot_interval=2"]
     steps = {"Gridworld": 60, "ML1Reach": 1000}.get(env_id, 400)  # whole BAMDPs: every row logs their returns
     config = apply_overrides(default_config(env_id, algorithm),
                              small + [f"ppo.num_steps={steps}", f"num_frames={3 * 2 * steps}"])
@@ -165,6 +165,12 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert any((tmp_path / "tensorboard").iterdir())
     # The checkpoint holds the trained weights.
     assert torch.equal(agent.encoder.gru.weight_hh_l0, trainer.agent.encoder.gru.weight_hh_l0)
+    # A snapshot every second iteration: the agent as it was then.
+    assert [p.name for p in (tmp_path / "snapshots").iterdir()] == [f"agent-{4 * steps}.safetensors"]
+    snapshot, snapshot_info = load_checkpoint(tmp_path / "snapshots" / f"agent-{4 * steps}.safetensors")
+    assert snapshot_info.frames == 4 * steps and snapshot_info.algorithm == algorithm
+    final = agent.state_dict()
+    assert any(not torch.equal(v, final[k]) for k, v in snapshot.state_dict().items())  # trained on since
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),

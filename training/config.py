@@ -125,6 +125,9 @@ class TrainConfig:
     eval_interval: int = 50
     eval_tasks: int = 32
     save_interval: int = 100
+    #: Iterations between kept copies of the agent, ``snapshots/agent-FRAMES.safetensors`` in the
+    #: run directory, to look at what it did at each stage of training (0: none).
+    snapshot_interval: int = 0
     #: Let the RL loss train the encoder too (recomputing beliefs through time): RL², or an
     #: ablation of variBAD (thesis B.2). The rollout length must then be a multiple of the BAMDP's.
     rl_loss_through_encoder: bool = False

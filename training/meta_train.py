@@ -324,6 +324,9 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                 save_training_state(run_dir / TRAINING_STATE,
                                     {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
                 trainer.save(run_dir / "agent.safetensors")
+            if config.snapshot_interval and trainer.iteration % config.snapshot_interval == 0:
+                (run_dir / "snapshots").mkdir(exist_ok=True)
+                trainer.save(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors")
     finally:
         logger.close()
     if plots:
