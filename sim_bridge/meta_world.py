@@ -96,11 +96,30 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self.horizon = int(self._env.max_path_length)
         self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
         self.action_space = self._env.action_space
-        # The same quaternion as the benchmark's own _get_quat_objects (reach, push and
-        # pick-place all read geom "objGeom"), without scipy's per-call cost.
-        geom = mujoco.mj_name2id(self._env.model, mujoco.mjtObj.mjOBJ_GEOM, "objGeom")
-        self._env._get_quat_objects = lambda: object_quaternion(self._env.data.geom_xmat[geom])
+        self._env._get_curr_obs_combined_no_goal = self._one_object_frame()
         self.set_task(self._train_goals[0])
+
+    def _one_object_frame(self):
+        """The benchmark's ``_get_curr_obs_combined_no_goal`` for reach, push and pick-place (one
+        object, body "obj" and geom "objGeom"), the same numbers without its per-step overhead:
+        body lookups by name, array splits and stacks, and scipy for the quaternion (together over
+        a fifth of a step). The episode test checks it against the benchmark's own environment."""
+        model, data = self._env.model, self._env.data
+        body = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
+        hand, right, left, obj = body("hand"), body("rightclaw"), body("leftclaw"), body("obj")
+        geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "objGeom")
+        size = 4 + self._env._obs_obj_max_len  # hand xyz, gripper opening, padded object slots
+
+        def frame() -> np.ndarray:
+            out = np.zeros(size)
+            out[0:3] = data.xpos[hand]
+            # The fingers are at most about 0.1 m apart: the opening in [0, 1].
+            out[3] = np.clip(np.linalg.norm(data.xpos[right] - data.xpos[left]) / 0.1, 0.0, 1.0)
+            out[4:7] = data.xpos[obj]
+            out[7:11] = object_quaternion(data.geom_xmat[geom])
+            return out
+
+        return frame
 
     # The arm's joints, for joint_states (MujocoRobotMixin reads model and data).
     @property
