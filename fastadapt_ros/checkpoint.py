@@ -8,8 +8,10 @@ tensors and strings, so loading never executes code from the file.
 """
 from __future__ import annotations
 
+import glob
 import json
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,20 +80,30 @@ def save_checkpoint(path, agent: Agent, info: CheckpointInfo) -> Path:
 
 
 def write_safetensors_atomically(path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> Path:
-    """Write a safetensors file so that ``path`` holds either the old or the whole new file."""
+    """Write a safetensors file so that ``path`` holds either the old or the whole new file.
+
+    The file is written inside a private directory next to ``path`` (safetensors puts its own
+    temporary there too) and renamed into place. A process killed mid-write cannot clean up, so
+    each write first removes what earlier killed writes of the same file left: a training run
+    killed and resumed many times must not fill the disk with half-written gigabyte states.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        if stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+        else:
+            stale.unlink(missing_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
+        tmp = scratch / path.name
         save_file(tensors, tmp, metadata=metadata)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared
+        os.chmod(tmp, 0o644)  # temporaries are private; a checkpoint is meant to be shared
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     return path
 
 

@@ -111,3 +111,21 @@ def test_the_command_writes_a_loadable_checkpoint_for_every_env(tmp_path, env_id
     with torch.no_grad():
         out = agent.act(torch.zeros(1, env.observation_spec.size), agent.prior(1), deterministic=True)
     assert out.action.shape[0] == 1
+
+
+def test_a_write_clears_what_a_killed_write_of_the_same_file_left(cheetah):
+    agent, info = load_checkpoint(cheetah)
+    # What SIGKILL mid-write leaves: the old-style temporary file and a scratch directory
+    # holding safetensors' own half-written temporary.
+    left_file = cheetah.parent / f".{cheetah.name}.k1ll3d.tmp"
+    left_dir = cheetah.parent / f".{cheetah.name}.d34dd1r.tmp"
+    left_file.write_bytes(b"half")
+    left_dir.mkdir()
+    (left_dir / ".tmpAbC123").write_bytes(b"half")
+    unrelated = cheetah.parent / ".other.safetensors.x.tmp"
+    unrelated.write_bytes(b"not ours")
+
+    ckpt.save_checkpoint(cheetah, agent, info)
+    assert sorted(p.name for p in cheetah.parent.iterdir()) == sorted([cheetah.name, unrelated.name])
+    assert read_checkpoint_info(cheetah) == info
+    assert oct(cheetah.stat().st_mode & 0o777) == oct(0o644)
