@@ -167,6 +167,10 @@ def test_weights_anneal_to_zero_over_the_run():
     assert bonuses.weights(500) == {"hyperstate": 1.0, "vae_error": 0.5}
     assert bonuses.weights(1000) == bonuses.weights(5000) == {"hyperstate": 0.0, "vae_error": 0.0}
     assert bonuses_for(anneal=False, hyperstate_weight=2.0).weights(900)["hyperstate"] == 2.0
+    # A run extended past its first budget of 400 frames keeps the bonuses at 0 after it.
+    extended = bonuses_for(anneal_frames=400, hyperstate_weight=2.0)
+    assert extended.weights(200)["hyperstate"] == 1.0
+    assert extended.weights(400)["hyperstate"] == extended.weights(900)["hyperstate"] == 0.0
 
 
 def test_each_bonus_is_normalised_by_its_own_return_scale():

@@ -90,6 +90,9 @@ class ExplorationConfig:
     novelty_state_elements: tuple[str, ...] = ()
     #: Weights fall linearly to 0 at num_frames (intrinsic_rew_anneal_weight).
     anneal: bool = True
+    #: Frames over which they fall; 0: num_frames. Set it to the first budget to go on training a
+    #: finished run (--resume --set num_frames=N) with the bonuses left at 0.
+    anneal_frames: int = 0
     #: Divide each bonus by a running std of its own discounted return (intrinsic_rew_normalise_rewards).
     normalise: bool = True
     #: Clip each normalised bonus to [-clip, clip] (intrinsic_rew_clip_rewards); 0: no clipping.

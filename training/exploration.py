@@ -128,7 +128,8 @@ class ExplorationBonuses:
                              f"got {config.novelty_input!r}")
         if config.vae_error_weight and agent.reward_decoder is None:
             raise ValueError("the VAE error bonus needs a reward decoder; this agent has none")
-        self.config, self.agent, self.total_frames = config, agent, total_frames
+        self.config, self.agent = config, agent
+        self.anneal_frames = config.anneal_frames or total_frames
         self.state_index = state_element_indices(agent.observation_space, config.novelty_state_elements)
         self.sees_state, self.sees_condition = NOVELTY_INPUTS[config.novelty_input]
         self.rnd = None
@@ -148,7 +149,7 @@ class ExplorationBonuses:
         return bool(self.config.hyperstate_weight or self.config.vae_error_weight)
 
     def weights(self, frames: int) -> dict[str, float]:
-        left = max(0.0, 1.0 - frames / self.total_frames) if self.config.anneal else 1.0
+        left = max(0.0, 1.0 - frames / self.anneal_frames) if self.config.anneal else 1.0
         return {"hyperstate": self.config.hyperstate_weight * left, "vae_error": self.config.vae_error_weight * left}
 
     def hyperstate(self, obs: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
