@@ -2,13 +2,15 @@
 stages, sparse CheetahDir's way out of the zone without reward)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from matplotlib import image
 import pytest
 
 from training.behaviour_report import (
-    MULTI_STAGE, SPARSE_CHEETAH, TREASURE_MOUNTAIN, main, multi_stage_stage, sparse_cheetah_exit,
-    treasure_mountain_strategy,
+    MULTI_STAGE, SPARSE_CHEETAH, TREASURE_MOUNTAIN, main, multi_stage_stage, plot_label,
+    sparse_cheetah_exit, treasure_mountain_strategy,
 )
 
 
@@ -69,3 +71,9 @@ def test_the_report_runs_on_a_checkpoint_and_draws_paths_where_it_can(tmp_path, 
     names = {"TreasureMountain": TREASURE_MOUNTAIN, "MultiStageGridworld": MULTI_STAGE,
              "SparseHalfCheetahDir": SPARSE_CHEETAH}[env_id]
     assert "8 held-out tasks" in out and all(name in out for name in names)
+
+
+def test_plot_labels_name_the_run_and_its_frames_also_for_a_snapshot():
+    assert plot_label(Path("runs/tm-8e7/agent.safetensors"), 80_000_000) == "tm-8e7\n8e7 frames"
+    assert plot_label(Path("runs/tm-8e7/snapshots/agent-48640000.safetensors"), 48_640_000) == \
+        "tm-8e7\n4.86e7 frames"

@@ -19,12 +19,16 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sim_bridge.half_cheetah import SPARSE_HALF_WIDTH
 from sim_bridge.multi_stage_gridworld import GOAL_REWARDS
 from sim_bridge.treasure_mountain import MOUNTAIN_TOP_RADIUS, TREASURE_RADIUS
+
+if TYPE_CHECKING:
+    from fastadapt_ros.checkpoint import CheckpointInfo
 
 TREASURE_MOUNTAIN = ("s2: top, then treasure", "s1: treasure without the top", "top only", "neither")
 MULTI_STAGE = ("G3 reached", "G2 reached", "G1 reached", "no goal")
@@ -82,8 +86,8 @@ def behaviours(env_id: str, rollout, obs_names: tuple[str, ...]) -> tuple[tuple[
                      "and SparseHalfCheetahDir")
 
 
-def report(checkpoint: Path, tasks: int, seed: int) -> tuple[str, str, object]:
-    """(text, env id, rollout) for one checkpoint on ``tasks`` held-out tasks."""
+def report(checkpoint: Path, tasks: int, seed: int) -> tuple[str, CheckpointInfo, object]:
+    """(text, checkpoint info, rollout) for one checkpoint on ``tasks`` held-out tasks."""
     from fastadapt_ros.checkpoint import load_checkpoint
     from training.evaluate import confidence_interval, test_rollout
 
@@ -95,7 +99,13 @@ def report(checkpoint: Path, tasks: int, seed: int) -> tuple[str, str, object]:
     lines = [f"{checkpoint} ({info.env_id}, {info.algorithm}, {info.frames:,} frames), {tasks} held-out tasks:",
              f"  return {mean:.1f} [{low:.1f}, {high:.1f}]"]
     lines += [f"  {name}: {counts[name]} ({counts[name] / tasks:.0%})" for name in names]
-    return "\n".join(lines), info.env_id, rollout
+    return "\n".join(lines), info, rollout
+
+
+def plot_label(checkpoint: Path, frames: int) -> str:
+    """The run's name (a snapshot's run is two folders up) and how far it had trained."""
+    run = checkpoint.parent.parent if checkpoint.parent.name == "snapshots" else checkpoint.parent
+    return f"{run.name or checkpoint.stem}\n{frames:.3g} frames".replace("e+0", "e")
 
 
 def main(argv=None) -> None:
@@ -108,11 +118,11 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     rollouts, labels, env_ids = [], [], set()
     for checkpoint in args.checkpoints:
-        text, env_id, rollout = report(checkpoint, args.tasks, args.seed)
+        text, info, rollout = report(checkpoint, args.tasks, args.seed)
         print(text)
         rollouts.append(rollout)
-        labels.append(checkpoint.parent.name or checkpoint.stem)
-        env_ids.add(env_id)
+        labels.append(plot_label(checkpoint, info.frames))
+        env_ids.add(info.env_id)
     if args.plot:
         from training.plots import PATH_PLOTS, plot_paths
 
