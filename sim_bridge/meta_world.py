@@ -97,6 +97,7 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
         self.action_space = self._env.action_space
         self._env._get_curr_obs_combined_no_goal = self._one_object_frame()
+        self._env.touching_object = self._pads_touch
         self.set_task(self._train_goals[0])
 
     def _one_object_frame(self):
@@ -120,6 +121,22 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
             return out
 
         return frame
+
+    def _pads_touch(self, object_geom_id: int) -> bool:
+        """The benchmark's ``touching_object`` (both gripper pads press on the object; push's and
+        pick-place's reward asks at every step) with numpy over the contact arrays in place of its
+        Python loops over MjContact views (a quarter of a push step). Same contacts, same order,
+        same float sums."""
+        data = self._env.data
+        contact = data.contact
+        geoms = np.stack((contact.geom1, contact.geom2))
+        with_object = (geoms == object_geom_id).any(0)
+
+        def force(pad: str) -> float:
+            on_pad = with_object & (geoms == data.geom(pad).id).any(0)
+            return sum(data.efc_force[contact.efc_address[on_pad]].tolist())
+
+        return 0 < force("leftpad_geom") and 0 < force("rightpad_geom")
 
     # The arm's joints, for joint_states (MujocoRobotMixin reads model and data).
     @property

@@ -134,3 +134,33 @@ def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks):
     sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value="ML1Reach"),
                                                   Parameter("held_out_tasks", value=True)])
     assert tuple(sim.bamdp.task) in test
+
+
+@pytest.mark.parametrize("env_id", ["ML1Push", "ML1PickPlace"])
+def test_the_pad_contact_check_is_the_benchmarks_own(env_id):
+    """Hand onto the object with the gripper closing, then pressed on the table beside it: our
+    touching_object answers as the benchmark's loop over MjContact views at every step, through
+    grasps and through pad contacts with other geoms."""
+    env = make_env(env_id)
+    env.set_task(env.sample_task(np.random.default_rng(3)))
+    env.reset()
+    bench = env._env
+    object_id = bench._get_id_main_object()
+    pads = {bench.data.geom(name).id for name in ("leftpad_geom", "rightpad_geom")}
+    answers, pad_on_other = [], False
+    for t in range(240):
+        obs = bench._get_obs()
+        target = obs[4:7] + (np.array([0.08, 0.0, -0.1]) if t >= 120 else 0.0)  # then beside it, low
+        offset = target - obs[0:3]
+        move = np.clip(10 * offset, -1, 1)
+        if np.linalg.norm(offset[:2]) > 0.01:
+            move[2] = max(move[2], 0.0)  # over the target before going down
+        grip = 1.0 if 60 < t < 120 or t > 180 else -1.0
+        env.step(np.r_[move, grip].astype(np.float32))
+        ours = bench.touching_object(object_id)
+        assert ours == type(bench).touching_object(bench, object_id)
+        answers.append(ours)
+        contact = bench.data.contact
+        pad_on_other |= any((g1 in pads) != (g2 in pads) and object_id not in (g1, g2)
+                            for g1, g2 in zip(contact.geom1, contact.geom2))
+    assert any(answers) and not all(answers) and pad_on_other
