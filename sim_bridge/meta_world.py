@@ -97,6 +97,8 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
         self.action_space = self._env.action_space
         self._env._get_curr_obs_combined_no_goal = self._one_object_frame()
+        self._pads = tuple(mujoco.mj_name2id(self._env.model, mujoco.mjtObj.mjOBJ_GEOM, name)
+                           for name in ("leftpad_geom", "rightpad_geom"))
         self._env.touching_object = self._pads_touch
         self.set_task(self._train_goals[0])
 
@@ -132,11 +134,11 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         geoms = np.stack((contact.geom1, contact.geom2))
         with_object = (geoms == object_geom_id).any(0)
 
-        def force(pad: str) -> float:
-            on_pad = with_object & (geoms == data.geom(pad).id).any(0)
+        def force(pad: int) -> float:
+            on_pad = with_object & (geoms == pad).any(0)
             return sum(data.efc_force[contact.efc_address[on_pad]].tolist())
 
-        return 0 < force("leftpad_geom") and 0 < force("rightpad_geom")
+        return all(0 < force(pad) for pad in self._pads)
 
     # The arm's joints, for joint_states (MujocoRobotMixin reads model and data).
     @property
