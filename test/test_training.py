@@ -252,3 +252,28 @@ def test_optional_state_decoder_and_vae_pretraining():
     trainer.update_vae()
     assert len(calls) == 4  # then num_updates (1) per iteration
     assert trainer.agent.state_decoder.head.weight.grad is not None
+
+
+def test_a_test_rollout_records_the_actions_that_replay_it(tmp_path):
+    import numpy as np
+
+    from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+    from training.evaluate import HELD_OUT_SEED_OFFSET, test_rollout
+    from training.vec_env import VecBAMDP
+
+    agent, _ = load_checkpoint(make_untrained_checkpoint("TreasureMountain", tmp_path / "tm.safetensors", seed=1))
+    rollout = test_rollout(agent, "TreasureMountain", 2, 2, seed=3, deterministic=False)
+    envs = VecBAMDP("TreasureMountain", 2, 2, 3 + HELD_OUT_SEED_OFFSET, held_out=True)
+    observations, rewards = [envs.start_tasks()[0]], [torch.zeros(2)]
+    for episode in range(2):
+        if episode:
+            observations.append(envs.next_episodes()[0])
+            rewards.append(torch.zeros(2))
+            assert not rollout.actions[len(observations) - 1].any()  # the null action at an episode start
+        for _ in range(envs.horizon):
+            obs, reward, _ = envs.step(torch.as_tensor(rollout.actions[len(observations)]))
+            observations.append(obs)
+            rewards.append(reward)
+    assert rollout.actions.shape == (len(rollout.obs), 2, 2) and np.abs(rollout.actions).max() > 0
+    np.testing.assert_allclose(torch.stack(observations).numpy(), rollout.obs, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(torch.stack(rewards).numpy(), rollout.rewards, rtol=0, atol=1e-6)

@@ -37,6 +37,8 @@ class TestRollout:
     logvars: np.ndarray
     #: [messages, N]: the reward each message carried (0 at episode starts).
     rewards: np.ndarray
+    #: [messages, N, A]: the applied action that led to each message (the null action at episode starts).
+    actions: np.ndarray
     #: [N, episodes]: whether the episode succeeded; None where the env reports no success.
     successes: np.ndarray | None = None
 
@@ -60,7 +62,7 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
     task = oracle_input(agent, envs)
     belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, new_task,
                              deterministic, task)
-    trace, rewards = [(obs, belief)], [np.zeros(n)]
+    trace, rewards, actions = [(obs, belief)], [np.zeros(n)], [agent.null_action(n)]
     returns, successes = np.zeros((n, episodes)), np.zeros((n, episodes), dtype=bool)
     for episode in range(episodes):
         for _ in range(envs.horizon):
@@ -73,15 +75,18 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
             belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic, task)
             trace.append((obs, belief))
             rewards.append(reward.numpy())
+            actions.append(applied)
         if episode + 1 < episodes:
             obs, new_task = envs.next_episodes()
             task = oracle_input(agent, envs)
             belief, out = agent.step(belief, obs, applied, torch.zeros(n), no, new_task, deterministic, task)
             trace.append((obs, belief))
             rewards.append(np.zeros(n))
+            actions.append(agent.null_action(n))
     stack = lambda get: np.stack([get(o, b).numpy() for o, b in trace])  # noqa: E731
     return TestRollout(returns, tasks.numpy(), stack(lambda o, b: o), stack(lambda o, b: b.mean),
-                       stack(lambda o, b: b.logvar), np.stack(rewards), successes if envs.reports_success else None)
+                       stack(lambda o, b: b.logvar), np.stack(rewards), torch.stack(actions).numpy(),
+                       successes if envs.reports_success else None)
 
 
 def default_eval_episodes(trained_episodes: int) -> int:
