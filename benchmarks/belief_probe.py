@@ -36,7 +36,8 @@ from training.evaluate import TestRollout, test_rollout  # noqa: E402
 def decoder_rmse(agent: Agent, rollout: TestRollout, means: np.ndarray) -> float:
     """RMSE of the episode's rewards decoded from one belief mean per task, ``means`` [N, L]."""
     decoder = agent.reward_decoder
-    prev_obs, next_obs = (torch.as_tensor(rollout.obs[s], dtype=torch.float32) for s in (slice(0, -1), slice(1, None)))
+    prev_obs, next_obs = (agent.vae_states(torch.as_tensor(rollout.obs[s], dtype=torch.float32))
+                          for s in (slice(0, -1), slice(1, None)))
     actions = agent.encoder_action(torch.as_tensor(rollout.actions[1:]).flatten(0, 1)).reshape(
         *rollout.actions[1:].shape[:2], -1)
     rewards = torch.as_tensor(rollout.rewards[1:], dtype=torch.float32)
@@ -86,8 +87,8 @@ def main(argv=None) -> None:
     for t in steps:
         means = rollout.means[t]
         r2 = held_out_r2(means, rollout.tasks[:, varying])
-        print(f"{t:5d}  {decoder_rmse(agent, rollout, means):23.3f}  {decoder_rmse(agent, rollout, means[other]):10.3f}  "
-              + "  ".join(f"{v:11.2f}" for v in r2))
+        own, others = decoder_rmse(agent, rollout, means), decoder_rmse(agent, rollout, means[other])
+        print(f"{t:5d}  {own:23.3f}  {others:10.3f}  " + "  ".join(f"{v:11.2f}" for v in r2))
 
 
 if __name__ == "__main__":

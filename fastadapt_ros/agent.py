@@ -67,9 +67,14 @@ class Agent(nn.Module):
             return F.one_hot(action.long().reshape(-1), self.action_space.n).to(torch.float32)
         return action.to(torch.float32)
 
+    def vae_states(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observations as the encoder and decoders take them (any leading shape)."""
+        return self.obs_normaliser(obs) if self.arch.vae_normalised_states else obs
+
     def update_belief(self, belief: Belief, action: torch.Tensor, reward: torch.Tensor,
                       next_obs: torch.Tensor) -> Belief:
-        return self.encoder.update(belief, self.encoder_action(action), reward.reshape(-1, 1), next_obs)
+        return self.encoder.update(belief, self.encoder_action(action), reward.reshape(-1, 1),
+                                   self.vae_states(next_obs))
 
     @property
     def is_oracle(self) -> bool:

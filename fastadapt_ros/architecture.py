@@ -75,6 +75,10 @@ class AgentArchitecture:
     #: What the oracle is given: "task" (the true task) or "exact_belief" (the exact posterior
     #: over tasks, the belief oracle of thesis section 8.4.3).
     oracle_input: str = "task"
+    #: The encoder and decoders take states through the agent's running observation normaliser
+    #: (the policy's) instead of raw, as the thesis has them. Raw, a Meta-World hand position
+    #: that moves by centimetres barely changes their first layer's output.
+    vae_normalised_states: bool = False
 
     @property
     def policy_condition_size(self) -> int:
@@ -93,7 +97,7 @@ class AgentArchitecture:
         return cls(EncoderArchitecture(**tuples(data["encoder"])), PolicyArchitecture(**tuples(data["policy"])),
                    RewardDecoderArchitecture(**tuples(reward)) if reward else None,
                    StateDecoderArchitecture(**tuples(state)) if state else None, data.get("oracle_task_dim", 0),
-                   data.get("oracle_input", "task"))
+                   data.get("oracle_input", "task"), data.get("vae_normalised_states", False))
 
 
 _MUJOCO = AgentArchitecture()

@@ -112,6 +112,7 @@ class NumpyStep:
         self.mean_head, self.logvar_head = _Linear(encoder.mean_head), _Linear(encoder.logvar_head)
         self.obs_normaliser, self.belief_normaliser = _Normaliser(agent.obs_normaliser), \
             _Normaliser(agent.belief_normaliser)
+        self.vae_states = self.obs_normaliser if agent.arch.vae_normalised_states else (lambda obs: obs)
         self.policy_state, self.policy_belief = _Chain(policy.state_embedding), _Chain(policy.belief_embedding)
         self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
         self.squash = not self.discrete and policy.arch.squash_action_mean
@@ -129,7 +130,7 @@ class NumpyStep:
         return one_hot
 
     def _update(self, hidden, prev_action, reward, obs):
-        parts = [_relu(self.state_embedding(obs))]
+        parts = [_relu(self.state_embedding(self.vae_states(obs)))]
         if self.action_embedding is not None:
             parts.append(_relu(self.action_embedding(self.encoder_action(prev_action))))
         parts.append(_relu(self.reward_embedding(np.array([reward], dtype=np.float32))))
@@ -160,16 +161,16 @@ class NumpyRewardPrediction:
 
     def __init__(self, agent: Agent, step: NumpyStep):
         decoder = agent.reward_decoder
-        self.encoder_action = step.encoder_action
+        self.encoder_action, self.vae_states = step.encoder_action, step.vae_states
         self.state_embedding = _Linear(decoder.state_embedding)
         self.action_embedding = None if decoder.action_embedding is None else _Linear(decoder.action_embedding)
         self.prev_state = decoder.arch.input_prev_state
         self.trunk, self.head = _Chain(decoder.trunk), _Linear(decoder.head)
 
     def __call__(self, latent, prev_obs, action, next_obs) -> float:
-        parts = [latent, _relu(self.state_embedding(next_obs))]
+        parts = [latent, _relu(self.state_embedding(self.vae_states(next_obs)))]
         if self.prev_state:
-            parts.append(_relu(self.state_embedding(prev_obs)))
+            parts.append(_relu(self.state_embedding(self.vae_states(prev_obs))))
         if self.action_embedding is not None:
             parts.append(_relu(self.action_embedding(self.encoder_action(action))))
         return float(self.head(self.trunk(np.concatenate(parts)))[0])

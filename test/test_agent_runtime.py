@@ -8,17 +8,43 @@ import pytest
 import torch
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.architecture import default_architecture
+from fastadapt_ros.architecture import StateDecoderArchitecture, default_architecture
 from fastadapt_ros.running_normaliser import RunningNormaliser
 from fastadapt_ros.spaces import SpaceSpec
 from fastadapt_ros.numpy_step import NumpyRewardPrediction, NumpyStep
 from sim_bridge.registry import make_env
 
 
-def make_agent(env_id, seed=0):
+def make_agent(env_id, seed=0, **architecture):
     env = make_env(env_id)
     torch.manual_seed(seed)
-    return Agent(default_architecture(env_id), env.observation_spec, env.action_spec), env
+    return Agent(replace(default_architecture(env_id), **architecture), env.observation_spec, env.action_spec), env
+
+
+def test_with_vae_normalised_states_the_encoder_and_decoders_see_states_as_the_policy_does():
+    from training.config import VAEConfig
+    from training.vae import elbo_loss
+
+    arch = replace(default_architecture("HalfCheetahDir"), state_decoder=StateDecoderArchitecture())
+    env = make_env("HalfCheetahDir")
+    normalised, raw = (Agent(replace(arch, vae_normalised_states=flag), env.observation_spec, env.action_spec)
+                       for flag in (True, False))
+    raw.load_state_dict(normalised.state_dict())
+    with torch.no_grad():
+        normalised.obs_normaliser.update(torch.randn(200, env.observation_spec.size) * 5 + 2)
+    scaled = normalised.obs_normaliser
+    obs, actions, rewards = random_transitions(normalised, 3, 6, seed=2)
+    batch = {"prev_obs": torch.roll(obs, 1, 0), "actions": actions, "rewards": rewards, "next_obs": obs}
+    same = {**batch, "prev_obs": scaled(batch["prev_obs"]), "next_obs": scaled(obs)}
+    config = VAEConfig(subsample_elbos=0, subsample_decodes=0)
+    loss, _ = elbo_loss(normalised, config, batch, torch.Generator().manual_seed(0))
+    expected, _ = elbo_loss(raw, config, same, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(loss, expected)
+    assert not torch.isclose(loss, elbo_loss(raw, config, batch, torch.Generator().manual_seed(0))[0])
+    with torch.no_grad():  # the deployed step's belief, from raw observations, is the same
+        stepped = normalised.update_belief(normalised.prior(3), actions[0], rewards[0], obs[0])
+        torch.testing.assert_close(stepped.mean, raw.update_belief(raw.prior(3), actions[0], rewards[0],
+                                                                   scaled(obs[0])).mean)
 
 
 def random_transitions(agent, batch, steps, seed=0):
@@ -110,9 +136,11 @@ def test_space_spec_round_trip_and_mismatch_reasons():
         SpaceSpec.box(["a", "a"], 0, 1)
 
 
-@pytest.mark.parametrize("env_id", ["Gridworld", "HalfCheetahDir", "SparsePointRobot", "MultiStageGridworld"])
-def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id):
-    agent, _ = make_agent(env_id, seed=4)
+@pytest.mark.parametrize("env_id, vae_normalised_states", [
+    ("Gridworld", False), ("HalfCheetahDir", False), ("SparsePointRobot", False), ("MultiStageGridworld", False),
+    ("HalfCheetahDir", True)])
+def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, vae_normalised_states):
+    agent, _ = make_agent(env_id, seed=4, vae_normalised_states=vae_normalised_states)
     with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
         agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)
         agent.belief_normaliser.update(torch.randn(50, agent.arch.policy_condition_size) * 2)
@@ -126,7 +154,8 @@ def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id):
         with torch.no_grad():
             belief, out = agent.step(belief, obs[t], actions[t], rewards[t], torch.tensor([is_transition]),
                                      torch.tensor([new_task]), True)
-            reward = agent.reward_decoder(previous_mean, obs[t - 1], agent.encoder_action(actions[t]), obs[t])
+            reward = agent.reward_decoder(previous_mean, agent.vae_states(obs[t - 1]), agent.encoder_action(actions[t]),
+                                          agent.vae_states(obs[t]))
         *numpy_belief, action = step(tuple(numpy_belief), obs[t, 0].numpy(), actions[t].numpy().reshape(-1),
                                      float(rewards[t, 0]), is_transition, new_task)
         expected = agent.applied_action(out.action).numpy().reshape(-1)

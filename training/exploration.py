@@ -163,7 +163,8 @@ class ExplorationBonuses:
         N(mean, exp(logvar)); any leading shape, [N] or [T, N]."""
         agent = self.agent
         latent = mean + torch.exp(0.5 * logvar) * torch.randn_like(mean)
-        prev_obs, actions, next_obs = transition["prev_obs"], transition["actions"], transition["next_obs"]
+        prev_obs, next_obs = agent.vae_states(transition["prev_obs"]), agent.vae_states(transition["next_obs"])
+        actions = transition["actions"]
         error = agent.reward_decoder.reconstruction_loss(
             agent.reward_decoder(latent, prev_obs, actions, next_obs), transition["rewards"])
         if agent.state_decoder is not None:

@@ -171,7 +171,7 @@ class Trainer:
 
         prior = self.agent.prior(chunks * n)
         posteriors = self.agent.encoder.sequence(prior, by_bamdp(tr["actions"]), by_bamdp(tr["rewards"])[..., None],
-                                                 by_bamdp(tr["next_obs"]))
+                                                 self.agent.vae_states(by_bamdp(tr["next_obs"])))
         features = torch.stack([prior.features] + [p.features for p in posteriors[:-1]])
         return features.reshape(length, chunks, n, -1).transpose(0, 1).reshape(steps, n, -1)
 

@@ -97,7 +97,7 @@ def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizo
     fig, axes = plt.subplots(1, panels, figsize=(2 * panels, 2.4))
     for ax, t in zip(axes, steps):
         latent = torch.as_tensor(rollout.means[t, 0], dtype=torch.float32)
-        logits = agent.reward_decoder(latent[None], cells, None, cells)
+        logits = agent.reward_decoder(latent[None], agent.vae_states(cells), None, agent.vae_states(cells))
         grid = agent.reward_decoder.expected_reward_signal(logits).numpy().reshape(5, 5)
         ax.imshow(grid, origin="lower", cmap="Reds", vmin=0, vmax=1)
         path_so_far = rollout.obs[: t + 1, 0]

@@ -36,10 +36,11 @@ def elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, torch.Tensor],
     """The negative ELBO summed over timesteps, averaged over the trajectories of ``batch``.
 
     ``batch`` holds [T, B, ...] tensors: prev_obs, actions (as the encoder takes them),
-    rewards [T, B], next_obs.
+    rewards [T, B], next_obs (raw; a state decoder predicts them as the encoder takes them).
     """
     decoder = agent.reward_decoder
-    prev_obs, actions, rewards, next_obs = (batch[k] for k in ("prev_obs", "actions", "rewards", "next_obs"))
+    actions, rewards = batch["actions"], batch["rewards"]
+    prev_obs, next_obs = agent.vae_states(batch["prev_obs"]), agent.vae_states(batch["next_obs"])
     steps, trajectories = rewards.shape
     prior = agent.prior(trajectories)
     posteriors = agent.encoder.sequence(prior, actions, rewards[..., None], next_obs)
