@@ -129,3 +129,26 @@ def test_a_write_clears_what_a_killed_write_of_the_same_file_left(cheetah):
     assert sorted(p.name for p in cheetah.parent.iterdir()) == sorted([cheetah.name, unrelated.name])
     assert read_checkpoint_info(cheetah) == info
     assert oct(cheetah.stat().st_mode & 0o777) == oct(0o644)
+
+
+def test_the_architecture_round_trip_keeps_vae_normalised_states(cheetah, tmp_path):
+    from dataclasses import replace
+
+    from fastadapt_ros.agent import Agent
+
+    agent, info = load_checkpoint(cheetah)
+    older = {k: v for k, v in info.architecture.to_dict().items() if k != "vae_normalised_states"}
+    assert type(info.architecture).from_dict(older) == info.architecture  # written before the field: raw
+    arch = replace(info.architecture, vae_normalised_states=True)
+    normalised = Agent(arch, info.observation_space, info.action_space)
+    normalised.load_state_dict(agent.state_dict())
+    with torch.no_grad():
+        normalised.obs_normaliser.update(torch.randn(100, 20) * 4 + 1)
+    path = ckpt.save_checkpoint(tmp_path / "normalised.safetensors", normalised, replace(info, architecture=arch))
+    loaded, loaded_info = load_checkpoint(path)
+    assert loaded_info.architecture.vae_normalised_states is True
+    obs, action, reward = torch.randn(2, 20), torch.rand(2, 6), torch.randn(2)
+    with torch.no_grad():
+        expected = normalised.update_belief(normalised.prior(2), action, reward, obs).mean
+        torch.testing.assert_close(loaded.update_belief(loaded.prior(2), action, reward, obs).mean, expected)
+        assert not torch.allclose(agent.update_belief(agent.prior(2), action, reward, obs).mean, expected)
