@@ -10,13 +10,14 @@ from training import plots
 from training.plots import main
 
 
-def fake_run(directory, evals):
+def fake_run(directory, evals, success=False):
     directory.mkdir()
     with open(directory / "progress.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, ["frames", "return/episode_1", "eval/episode_1"])
+        writer = csv.DictWriter(f, ["frames", "return/episode_1", "eval/episode_1", "eval/success_1"])
         writer.writeheader()
         for frames, value in evals:
-            writer.writerow({"frames": frames, "return/episode_1": -1.0, "eval/episode_1": value})
+            writer.writerow({"frames": frames, "return/episode_1": -1.0, "eval/episode_1": value,
+                             "eval/success_1": 0.5 if success and value != "" else ""})
     return directory
 
 
@@ -31,6 +32,16 @@ def test_compare_draws_every_run_and_refuses_a_run_without_evaluations(tmp_path,
         main(["--compare", str(a), str(empty), "--out", str(tmp_path / "other.png")])
     with pytest.raises(SystemExit):
         main(["--compare", str(a)])
+
+
+def test_compare_adds_the_success_rate_where_every_run_reports_it(tmp_path):
+    a = fake_run(tmp_path / "a", [(1000, 0.0), (2000, 5.0)], success=True)
+    b = fake_run(tmp_path / "b", [(1000, 1.0), (3000, 9.0)], success=True)
+    c = fake_run(tmp_path / "c", [(1000, 1.0)])
+    main(["--compare", str(a), str(b), "--out", str(tmp_path / "both.png")])
+    assert image.imread(tmp_path / "both.png").shape[:2] == (400, 1200)  # return and success panels
+    main(["--compare", str(a), str(c), "--out", str(tmp_path / "returns.png")])
+    assert image.imread(tmp_path / "returns.png").shape[:2] == (400, 700)
 
 
 @pytest.mark.parametrize("episodes, curves", [(1, ["test return, episode 1"]),

@@ -175,16 +175,22 @@ def plot_paths(env_id: str, rollouts: list[TestRollout], path: Path, labels: lis
 
 
 def plot_runs_compared(run_dirs: list[Path], path: Path, labels: list[str] | None = None) -> Path:
-    """The held-out episode-1 return of several runs over frames, in one plot (ablations)."""
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for run_dir, label in zip(run_dirs, labels or [d.name for d in run_dirs]):
-        column = _column(list(csv.DictReader(open(run_dir / "progress.csv"))), "eval/episode_1")
-        if column is None:
+    """The held-out episode-1 return of several runs over frames, in one plot (ablations); where
+    every run evaluates success (Meta-World), their episode-1 test success rate beside it."""
+    runs = [list(csv.DictReader(open(run_dir / "progress.csv"))) for run_dir in run_dirs]
+    for run_dir, rows in zip(run_dirs, runs):
+        if _column(rows, "eval/episode_1") is None:
             raise ValueError(f"{run_dir} has no held-out evaluations in its progress.csv yet")
-        ax.plot(*column, label=label)
-    ax.set(xlabel="frames", ylabel="test return, episode 1")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    with_success = all(_column(rows, "eval/success_1") is not None for rows in runs)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4)) if with_success else plt.subplots(figsize=(7, 4))
+    axes = np.atleast_1d(axes)
+    panels = [("eval/episode_1", "test return, episode 1"), ("eval/success_1", "test success rate, episode 1")]
+    for ax, (key, ylabel) in zip(axes, panels):
+        for rows, label in zip(runs, labels or [d.name for d in run_dirs]):
+            ax.plot(*_column(rows, key), label=label)
+        ax.set(xlabel="frames", ylabel=ylabel)
+        ax.legend()
+        ax.grid(alpha=0.3)
     return _save(fig, path)
 
 
