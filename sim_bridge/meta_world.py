@@ -81,6 +81,9 @@ def object_quaternion(xmat) -> np.ndarray:
 class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     benchmark_name: str
     sparse: bool = False
+    #: Meta-World's "v2" reward (the v3 benchmark's own) or "v1", the reward of the Meta-World
+    #: version the thesis used, which the v3 environments still compute on request.
+    reward_function_version: str = "v2"
     default_episodes_per_task = 2
     task_names = TASK_NAMES
     reports_success = True
@@ -88,7 +91,7 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     def __init__(self):
         super().__init__()
         benchmark = _benchmark(self.benchmark_name)
-        self._env = benchmark.train_classes[self.benchmark_name]()
+        self._env = benchmark.train_classes[self.benchmark_name](reward_function_version=self.reward_function_version)
         self._tasks = list(benchmark.train_tasks) + list(benchmark.test_tasks)
         self._train_goals, self._test_goals = benchmark_goals(self.benchmark_name)
         self._goals = np.concatenate((self._train_goals, self._test_goals))
@@ -201,9 +204,11 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self._env.close()
 
 
-def _ml1(env_id: str, name: str, sparse: bool) -> type[_MetaWorldML1]:
-    what = "sparse reward: 1 on success, else 0" if sparse else "the benchmark's dense reward"
+def _ml1(env_id: str, name: str, sparse: bool, reward_function_version: str = "v2") -> type[_MetaWorldML1]:
+    what = ("sparse reward: 1 on success, else 0" if sparse else
+            "the benchmark's dense reward" if reward_function_version == "v2" else "Meta-World v1's dense reward")
     return type(env_id, (_MetaWorldML1,), {"env_id": env_id, "benchmark_name": name, "sparse": sparse,
+                                          "reward_function_version": reward_function_version,
                                           "__doc__": f"Meta-World ML1 {name} ({what}).",
                                           "__module__": __name__})
 
@@ -214,3 +219,6 @@ ML1PickPlace = _ml1("ML1PickPlace", "pick-place-v3", False)
 SparseML1Reach = _ml1("SparseML1Reach", "reach-v3", True)
 SparseML1Push = _ml1("SparseML1Push", "push-v3", True)
 SparseML1PickPlace = _ml1("SparseML1PickPlace", "pick-place-v3", True)
+ML1ReachRewardV1 = _ml1("ML1ReachRewardV1", "reach-v3", False, "v1")
+ML1PushRewardV1 = _ml1("ML1PushRewardV1", "push-v3", False, "v1")
+ML1PickPlaceRewardV1 = _ml1("ML1PickPlaceRewardV1", "pick-place-v3", False, "v1")

@@ -13,6 +13,7 @@ _MODULES = {
     "MultiStageGridworld": "multi_stage_gridworld", "SparseHalfCheetahDir": "half_cheetah", "SparseAntGoal": "ant",
     "ML1Reach": "meta_world", "ML1Push": "meta_world", "ML1PickPlace": "meta_world",
     "SparseML1Reach": "meta_world", "SparseML1Push": "meta_world", "SparseML1PickPlace": "meta_world",
+    "ML1ReachRewardV1": "meta_world", "ML1PushRewardV1": "meta_world", "ML1PickPlaceRewardV1": "meta_world",
 }
 ENV_IDS = tuple(_MODULES)
 

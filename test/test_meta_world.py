@@ -16,6 +16,8 @@ from sim_bridge.registry import make_env
 from training import evaluate
 
 BENCHMARKS = {"ML1Reach": "reach-v3", "ML1Push": "push-v3", "ML1PickPlace": "pick-place-v3"}
+#: The same tasks with the reward of Meta-World v1 (the thesis's), as the v3 environments compute it.
+V1_REWARD = {"ML1ReachRewardV1": "reach-v3", "ML1PushRewardV1": "push-v3", "ML1PickPlaceRewardV1": "pick-place-v3"}
 
 
 @pytest.fixture(scope="module")
@@ -68,14 +70,14 @@ def test_the_object_quaternion_is_scipys_bit_for_bit():
     assert [obs[names.index(f"object/{q}")] for q in ("qx", "qy", "qz", "qw")] == pytest.approx([0, 0, 0, 1], abs=1e-3)
 
 
-@pytest.mark.parametrize("env_id", list(BENCHMARKS))
+@pytest.mark.parametrize("env_id", list(BENCHMARKS) + list(V1_REWARD))
 def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
     """Same task, same actions: the same observations, dense rewards and success flags as the
     benchmark's own environment, for the whole 500-step episode."""
-    name = BENCHMARKS[env_id]
+    name = {**BENCHMARKS, **V1_REWARD}[env_id]
     benchmark = benchmarks[name]
     task = benchmark.test_tasks[7]
-    reference = benchmark.test_classes[name]()
+    reference = benchmark.test_classes[name](reward_function_version="v1" if env_id in V1_REWARD else "v2")
     reference.set_task(task)
     ours = make_env(env_id)
     ours.set_task(pickle.loads(task.data)["rand_vec"])
@@ -164,3 +166,17 @@ def test_the_pad_contact_check_is_the_benchmarks_own(env_id):
         pad_on_other |= any((g1 in pads) != (g2 in pads) and object_id not in (g1, g2)
                             for g1, g2 in zip(contact.geom1, contact.geom2))
     assert any(answers) and not all(answers) and pad_on_other
+
+
+def test_the_v1_reward_is_meta_world_v1s_and_peaks_at_the_goal():
+    """reach: 1000 (max distance - d) + 1000 (exp(-d²/0.01) + exp(-d²/0.001)), d the fingers' distance to
+    the goal; far above the v2 reward's 10 at the goal, and the two differ on the same steps."""
+    v1, v2 = (MultiEpisodeEnv(make_env(env_id), 1, seed=3) for env_id in ("ML1ReachRewardV1", "ML1Reach"))
+    (v1_rewards, v1_successes), (v2_rewards, v2_successes) = scripted_reach(v1, 150), scripted_reach(v2, 150)
+    assert v1_successes == v2_successes and any(v1_successes)
+    assert max(v2_rewards) == pytest.approx(10.0) and max(v1_rewards) > 1500
+    env = v1.env._env
+    fingers = (env._get_site_pos("rightEndEffector") + env._get_site_pos("leftEndEffector")) / 2
+    d = np.linalg.norm(fingers - env._target_pos)
+    expected = 1000 * (env.maxReachDist - d) + 1000 * (np.exp(-d**2 / 0.01) + np.exp(-d**2 / 0.001))
+    assert v1_rewards[-1] == pytest.approx(max(expected, 0.0))
