@@ -112,7 +112,7 @@ class NumpyStep:
         self.mean_head, self.logvar_head = _Linear(encoder.mean_head), _Linear(encoder.logvar_head)
         self.obs_normaliser, self.belief_normaliser = _Normaliser(agent.obs_normaliser), \
             _Normaliser(agent.belief_normaliser)
-        self.vae_states = self.obs_normaliser if agent.arch.vae_normalised_states else (lambda obs: obs)
+        self.vae_normalised_states = agent.arch.vae_normalised_states
         self.policy_state, self.policy_belief = _Chain(policy.state_embedding), _Chain(policy.belief_embedding)
         self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
         self.squash = not self.discrete and policy.arch.squash_action_mean
@@ -130,7 +130,8 @@ class NumpyStep:
         return one_hot
 
     def _update(self, hidden, prev_action, reward, obs):
-        parts = [_relu(self.state_embedding(self.vae_states(obs)))]
+        """The encoder's step; ``obs`` as the encoder takes it (normalised or raw)."""
+        parts = [_relu(self.state_embedding(obs))]
         if self.action_embedding is not None:
             parts.append(_relu(self.action_embedding(self.encoder_action(prev_action))))
         parts.append(_relu(self.reward_embedding(np.array([reward], dtype=np.float32))))
@@ -138,9 +139,9 @@ class NumpyStep:
         features = self.after_gru(hidden)
         return hidden, self.mean_head(features), self.logvar_head(features)
 
-    def _act(self, obs, mean, logvar) -> np.ndarray:
+    def _act(self, normalised_obs, mean, logvar) -> np.ndarray:
         condition = self.belief_normaliser(np.concatenate((mean, logvar)))
-        x = np.concatenate((self.policy_state(self.obs_normaliser(obs)), self.policy_belief(condition)))
+        x = np.concatenate((self.policy_state(normalised_obs), self.policy_belief(condition)))
         logits = self.action_head(self.trunk(x))
         if self.discrete:
             return np.array([np.argmax(logits)], dtype=np.int64)
@@ -151,9 +152,11 @@ class NumpyStep:
                  is_transition: bool, new_task: bool) -> tuple[np.ndarray, ...]:
         """The step from ``belief`` (hidden, mean, logvar); obs float32; prev_action as applied."""
         hidden, mean, logvar = self.prior if new_task else belief
+        normalised = self.obs_normaliser(obs)  # once, for the policy and, where it takes them so, the encoder
         if is_transition:
-            hidden, mean, logvar = self._update(hidden, prev_action, reward, obs)
-        return hidden, mean, logvar, self._act(obs, mean, logvar)
+            hidden, mean, logvar = self._update(hidden, prev_action, reward,
+                                                normalised if self.vae_normalised_states else obs)
+        return hidden, mean, logvar, self._act(normalised, mean, logvar)
 
 
 class NumpyRewardPrediction:
@@ -161,16 +164,19 @@ class NumpyRewardPrediction:
 
     def __init__(self, agent: Agent, step: NumpyStep):
         decoder = agent.reward_decoder
-        self.encoder_action, self.vae_states = step.encoder_action, step.vae_states
+        self.encoder_action = step.encoder_action
+        self.obs_normaliser = step.obs_normaliser if step.vae_normalised_states else None
         self.state_embedding = _Linear(decoder.state_embedding)
         self.action_embedding = None if decoder.action_embedding is None else _Linear(decoder.action_embedding)
         self.prev_state = decoder.arch.input_prev_state
         self.trunk, self.head = _Chain(decoder.trunk), _Linear(decoder.head)
 
     def __call__(self, latent, prev_obs, action, next_obs) -> float:
-        parts = [latent, _relu(self.state_embedding(self.vae_states(next_obs)))]
+        if self.obs_normaliser is not None:
+            prev_obs, next_obs = self.obs_normaliser(prev_obs), self.obs_normaliser(next_obs)
+        parts = [latent, _relu(self.state_embedding(next_obs))]
         if self.prev_state:
-            parts.append(_relu(self.state_embedding(self.vae_states(prev_obs))))
+            parts.append(_relu(self.state_embedding(prev_obs)))
         if self.action_embedding is not None:
             parts.append(_relu(self.action_embedding(self.encoder_action(action))))
         return float(self.head(self.trunk(np.concatenate(parts)))[0])
