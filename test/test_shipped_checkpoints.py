@@ -24,3 +24,15 @@ def test_shipped_checkpoint_loads_fits_its_env_and_deploys(path):
     assert info.algorithm in ("varibad", "hyperx") and info.frames > 0 and info.training_config is not None
     assert agent.reward_decoder is not None  # the belief can be drawn per cell / checked against rewards
     assert LoadedModel.load(str(path)).info == info
+
+
+def test_the_shipped_treasure_mountain_belief_holds_the_treasure_once_the_top_is_seen():
+    from benchmarks.belief_probe import held_out_r2
+    from benchmarks.treasure_hint_probe import (AFTER_HINT_STEP, BEFORE_HINT_STEP, climb_then_act,
+                                                evenly_spaced_treasures)
+
+    agent, _ = load_checkpoint(Path(default_checkpoint()).with_name("TreasureMountain-hyperx.safetensors"))
+    treasures = evenly_spaced_treasures(24)
+    means = climb_then_act(agent, treasures)["means"]
+    assert held_out_r2(means[BEFORE_HINT_STEP], treasures).max() < 0.2  # nothing tells it yet
+    assert held_out_r2(means[AFTER_HINT_STEP], treasures).min() > 0.9  # the hint, read off the top
