@@ -6,6 +6,9 @@ of one, so the deployed agent computes exactly what was trained.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -16,6 +19,24 @@ from fastadapt_ros.belief_encoder import Belief, BeliefEncoder
 from fastadapt_ros.reward_decoder import RewardDecoder, StateDecoder
 from fastadapt_ros.running_normaliser import RunningNormaliser
 from fastadapt_ros.spaces import SpaceSpec
+
+
+class ActionMap(NamedTuple):
+    """Policy output to applied action: clipped to [low, high], then ``* scale + offset``."""
+
+    low: np.ndarray
+    high: np.ndarray
+    scale: np.ndarray
+    offset: np.ndarray
+
+    @classmethod
+    def for_space(cls, space: SpaceSpec, normalised: bool) -> "ActionMap":
+        low, high = (np.asarray(b, dtype=np.float32) for b in (space.low, space.high))
+        if not normalised:
+            return cls(low, high, np.ones_like(low), np.zeros_like(low))
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError("normalised actions need an action box with finite bounds")
+        return cls(-np.ones_like(low), np.ones_like(low), (high - low) / 2, (high + low) / 2)
 
 
 class Agent(nn.Module):
@@ -38,8 +59,8 @@ class Agent(nn.Module):
         self.state_decoder = None if arch.state_decoder is None else StateDecoder(
             arch.state_decoder, arch.encoder.latent_dim, obs_size, action_size)
         if not action_space.is_discrete:
-            self._bounds = (torch.tensor(action_space.low, dtype=torch.float32),
-                            torch.tensor(action_space.high, dtype=torch.float32))
+            self.action_map = ActionMap.for_space(action_space, arch.policy.normalised_actions)
+            self._action_map = ActionMap(*(torch.from_numpy(a) for a in self.action_map))
 
     def prior(self, batch_size: int) -> Belief:
         return self.encoder.prior(batch_size)
@@ -51,15 +72,16 @@ class Agent(nn.Module):
         return torch.zeros(batch_size, self.action_space.size)
 
     def applied_action(self, action: torch.Tensor) -> torch.Tensor:
-        """The action as the environment applies it: clipped to the space's bounds.
+        """The action as the environment applies it: clipped to the space's bounds (with
+        ``normalised_actions``, clipped to [-1, 1] and mapped onto them).
 
         This, not the raw Gaussian sample, is what the encoder is given as the previous action,
         so that a recorded stream of applied actions reproduces the beliefs.
         """
         if self.action_space.is_discrete:
             return action
-        low, high = self._bounds
-        return torch.maximum(torch.minimum(action, high), low)
+        low, high, scale, offset = self._action_map
+        return torch.maximum(torch.minimum(action, high), low) * scale + offset
 
     def encoder_action(self, action: torch.Tensor) -> torch.Tensor:
         """Actions as the encoder takes them: one-hot for discrete, else as they are."""

@@ -35,6 +35,10 @@ class PolicyArchitecture:
     #: tanh on the Gaussian mean before sampling (thesis: norm_actions_pre_sampling).
     squash_action_mean: bool = True
     initial_log_std: float = 0.0
+    #: The Gaussian acts in [-1, 1], mapped linearly onto the action box's bounds (as the thesis's
+    #: Treasure Mountain code steps by 0.1 x an action in [-1, 1]), so that its noise and its mean's
+    #: updates are on the box's scale. Off, it acts in the box's own units, clipped to it.
+    normalised_actions: bool = False
 
 
 @dataclass(frozen=True)

@@ -117,8 +117,7 @@ class NumpyStep:
         self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
         self.squash = not self.discrete and policy.arch.squash_action_mean
         if not self.discrete:
-            self.low, self.high = (np.asarray(b, dtype=np.float32) for b in (agent.action_space.low,
-                                                                              agent.action_space.high))
+            self.action_map = agent.action_map
         self.prior = tuple(np.zeros(n, dtype=np.float32) for n in (self.gru.size, encoder.arch.latent_dim,
                                                                    encoder.arch.latent_dim))
 
@@ -146,7 +145,8 @@ class NumpyStep:
         if self.discrete:
             return np.array([np.argmax(logits)], dtype=np.int64)
         mean_action = np.tanh(logits) if self.squash else logits
-        return np.minimum(np.maximum(mean_action, self.low), self.high)
+        low, high, scale, offset = self.action_map
+        return np.minimum(np.maximum(mean_action, low), high) * scale + offset
 
     def __call__(self, belief: tuple, obs: np.ndarray, prev_action: np.ndarray | None, reward: float,
                  is_transition: bool, new_task: bool) -> tuple[np.ndarray, ...]:

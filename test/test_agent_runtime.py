@@ -136,11 +136,27 @@ def test_space_spec_round_trip_and_mismatch_reasons():
         SpaceSpec.box(["a", "a"], 0, 1)
 
 
-@pytest.mark.parametrize("env_id, vae_normalised_states", [
-    ("Gridworld", False), ("HalfCheetahDir", False), ("SparsePointRobot", False), ("MultiStageGridworld", False),
-    ("HalfCheetahDir", True)])
-def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, vae_normalised_states):
-    agent, _ = make_agent(env_id, seed=4, vae_normalised_states=vae_normalised_states)
+def test_normalised_actions_map_minus_one_to_one_onto_the_action_box():
+    env = make_env("TreasureMountain")  # steps of at most 0.1 per axis
+    arch = default_architecture("TreasureMountain")
+    normalised, raw = (Agent(replace(arch, policy=replace(arch.policy, normalised_actions=flag)), env.observation_spec,
+                             env.action_spec) for flag in (True, False))
+    policy_output = torch.tensor([[-2.0, 0.5], [1.0, -0.05]])
+    torch.testing.assert_close(normalised.applied_action(policy_output), torch.tensor([[-0.1, 0.05], [0.1, -0.005]]))
+    torch.testing.assert_close(raw.applied_action(policy_output), torch.tensor([[-0.1, 0.1], [0.1, -0.05]]))
+    unbounded = SpaceSpec.box(["a"], -np.inf, np.inf)
+    with pytest.raises(ValueError, match="finite bounds"):
+        Agent(replace(arch, policy=replace(arch.policy, normalised_actions=True)), env.observation_spec, unbounded)
+
+
+@pytest.mark.parametrize("env_id, variant", [
+    ("Gridworld", None), ("HalfCheetahDir", None), ("SparsePointRobot", None), ("MultiStageGridworld", None),
+    ("HalfCheetahDir", "vae_normalised_states"), ("SparsePointRobot", "normalised_actions")])
+def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
+    arch = default_architecture(env_id)
+    options = {"vae_normalised_states": {"vae_normalised_states": True},
+               "normalised_actions": {"policy": replace(arch.policy, normalised_actions=True)}}.get(variant, {})
+    agent, _ = make_agent(env_id, seed=4, **options)
     with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
         agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)
         agent.belief_normaliser.update(torch.randn(50, agent.arch.policy_condition_size) * 2)

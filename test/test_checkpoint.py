@@ -152,3 +152,23 @@ def test_the_architecture_round_trip_keeps_vae_normalised_states(cheetah, tmp_pa
         expected = normalised.update_belief(normalised.prior(2), action, reward, obs).mean
         torch.testing.assert_close(loaded.update_belief(loaded.prior(2), action, reward, obs).mean, expected)
         assert not torch.allclose(agent.update_belief(agent.prior(2), action, reward, obs).mean, expected)
+
+
+def test_the_architecture_round_trip_keeps_normalised_actions(cheetah, tmp_path):
+    from dataclasses import replace
+
+    from fastadapt_ros.agent import Agent
+    from fastadapt_ros.spaces import SpaceSpec
+
+    agent, info = load_checkpoint(cheetah)
+    older = info.architecture.to_dict()
+    older["policy"] = {k: v for k, v in older["policy"].items() if k != "normalised_actions"}
+    assert type(info.architecture).from_dict(older) == info.architecture  # written before the field: box units
+    arch = replace(info.architecture, policy=replace(info.architecture.policy, normalised_actions=True))
+    half_box = SpaceSpec.box(info.action_space.names, -0.5, 0.5)
+    normalised = Agent(arch, info.observation_space, half_box)
+    path = ckpt.save_checkpoint(tmp_path / "normalised.safetensors", normalised,
+                                replace(info, architecture=arch, action_space=half_box))
+    loaded, loaded_info = load_checkpoint(path)
+    assert loaded_info.architecture.policy.normalised_actions is True
+    torch.testing.assert_close(loaded.applied_action(torch.full((1, 6), 0.8)), torch.full((1, 6), 0.4))
