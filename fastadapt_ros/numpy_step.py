@@ -118,6 +118,8 @@ class NumpyStep:
         self.squash = not self.discrete and policy.arch.squash_action_mean
         if not self.discrete:
             self.action_map = agent.action_map
+            # the affine map costs ~1 us a message; only normalised actions need it
+            self.normalised_actions = policy.arch.normalised_actions
         self.prior = tuple(np.zeros(n, dtype=np.float32) for n in (self.gru.size, encoder.arch.latent_dim,
                                                                    encoder.arch.latent_dim))
 
@@ -146,7 +148,8 @@ class NumpyStep:
             return np.array([np.argmax(logits)], dtype=np.int64)
         mean_action = np.tanh(logits) if self.squash else logits
         low, high, scale, offset = self.action_map
-        return np.minimum(np.maximum(mean_action, low), high) * scale + offset
+        action = np.minimum(np.maximum(mean_action, low), high)
+        return action * scale + offset if self.normalised_actions else action
 
     def __call__(self, belief: tuple, obs: np.ndarray, prev_action: np.ndarray | None, reward: float,
                  is_transition: bool, new_task: bool) -> tuple[np.ndarray, ...]:
