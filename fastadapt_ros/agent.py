@@ -22,7 +22,8 @@ from fastadapt_ros.spaces import SpaceSpec
 
 
 class ActionMap(NamedTuple):
-    """Policy output to applied action: clipped to [low, high], then ``* scale + offset``."""
+    """Policy output to applied action: clipped to [low, high], then ``* scale + offset``
+    (NumPy arrays from ``for_space``; the agent keeps them as tensors, the NumPy step as arrays)."""
 
     low: np.ndarray
     high: np.ndarray
@@ -59,8 +60,8 @@ class Agent(nn.Module):
         self.state_decoder = None if arch.state_decoder is None else StateDecoder(
             arch.state_decoder, arch.encoder.latent_dim, obs_size, action_size)
         if not action_space.is_discrete:
-            self.action_map = ActionMap.for_space(action_space, arch.policy.normalised_actions)
-            self._action_map = ActionMap(*(torch.from_numpy(a) for a in self.action_map))
+            self.action_map = ActionMap(*(torch.from_numpy(a) for a in ActionMap.for_space(
+                action_space, arch.policy.normalised_actions)))
 
     def prior(self, batch_size: int) -> Belief:
         return self.encoder.prior(batch_size)
@@ -80,8 +81,9 @@ class Agent(nn.Module):
         """
         if self.action_space.is_discrete:
             return action
-        low, high, scale, offset = self._action_map
-        return torch.maximum(torch.minimum(action, high), low) * scale + offset
+        low, high, scale, offset = self.action_map
+        clipped = torch.maximum(torch.minimum(action, high), low)
+        return clipped * scale + offset if self.arch.policy.normalised_actions else clipped
 
     def encoder_action(self, action: torch.Tensor) -> torch.Tensor:
         """Actions as the encoder takes them: one-hot for discrete, else as they are."""

@@ -117,7 +117,7 @@ class NumpyStep:
         self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
         self.squash = not self.discrete and policy.arch.squash_action_mean
         if not self.discrete:
-            self.action_map = agent.action_map
+            self.action_map = tuple(a.numpy() for a in agent.action_map)
             # the affine map costs ~1 us a message; only normalised actions need it
             self.normalised_actions = policy.arch.normalised_actions
         self.prior = tuple(np.zeros(n, dtype=np.float32) for n in (self.gru.size, encoder.arch.latent_dim,
