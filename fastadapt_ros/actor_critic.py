@@ -1,7 +1,8 @@
 """The policy: an actor-critic on (normalised state, normalised belief features).
 
-Layout as in variBAD: tanh embeddings of the state and of the belief, a shared tanh trunk,
-then a Gaussian (continuous) or categorical (discrete) action head and a value head. Linear
+Layout as in variBAD: tanh embeddings of the state and of the belief, a tanh trunk, then a
+Gaussian (continuous) or categorical (discrete) action head; the value head sits on the same
+trunk or, with ``separate_critic``, on tanh layers of its own. Linear
 layers use the "normc" initialisation of the thesis (columns of unit norm, zero bias).
 """
 from __future__ import annotations
@@ -52,15 +53,20 @@ class ActorCritic(nn.Module):
         self.discrete = discrete
         self.state_embedding = self._embedding(obs_size, arch.state_embedding_dim)
         self.belief_embedding = self._embedding(belief_size, arch.belief_embedding_dim)
-        width = (arch.state_embedding_dim or obs_size) + (arch.belief_embedding_dim or belief_size)
-        trunk: list[nn.Module] = []
-        for hidden in arch.layers:
-            trunk += [normc_(nn.Linear(width, hidden)), nn.Tanh()]
-            width = hidden
-        self.trunk = nn.Sequential(*trunk)
+        inputs = (arch.state_embedding_dim or obs_size) + (arch.belief_embedding_dim or belief_size)
+        self.trunk, width = self._tanh_layers(inputs, arch.layers)
+        self.critic_trunk = self._tanh_layers(inputs, arch.layers)[0] if arch.separate_critic else None
         self.value_head = normc_(nn.Linear(width, 1))
         self.action_head = normc_(nn.Linear(width, action_size), gain=0.01)
         self.log_std = None if discrete else nn.Parameter(torch.full((action_size,), arch.initial_log_std))
+
+    @staticmethod
+    def _tanh_layers(width: int, sizes: tuple[int, ...]) -> tuple[nn.Sequential, int]:
+        layers: list[nn.Module] = []
+        for hidden in sizes:
+            layers += [normc_(nn.Linear(width, hidden)), nn.Tanh()]
+            width = hidden
+        return nn.Sequential(*layers), width
 
     @staticmethod
     def _embedding(size: int, dim: int) -> nn.Module:
@@ -68,9 +74,9 @@ class ActorCritic(nn.Module):
 
     def forward(self, obs: torch.Tensor, belief_features: torch.Tensor) -> tuple[Distribution, torch.Tensor]:
         x = torch.cat((self.state_embedding(obs), self.belief_embedding(belief_features)), dim=-1)
-        x = self.trunk(x)
-        value = self.value_head(x).squeeze(-1)
-        logits = self.action_head(x)
+        features = self.trunk(x)
+        value = self.value_head(features if self.critic_trunk is None else self.critic_trunk(x)).squeeze(-1)
+        logits = self.action_head(features)
         # The network's outputs are valid parameters by construction: checking them every call
         # costs a fifth of a deployed agent's step.
         if self.discrete:

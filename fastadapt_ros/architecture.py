@@ -39,6 +39,10 @@ class PolicyArchitecture:
     #: Treasure Mountain code steps by 0.1 x an action in [-1, 1]), so that its noise and its mean's
     #: updates are on the box's scale. Off, it acts in the box's own units, clipped to it.
     normalised_actions: bool = False
+    #: The value head has tanh layers of its own (``layers`` wide) instead of sharing the actor's,
+    #: as in the thesis's code, where actor and critic share only the embeddings: with one trunk
+    #: the value loss's gradients shape the features the actions are computed from.
+    separate_critic: bool = False
 
 
 @dataclass(frozen=True)

@@ -114,6 +114,21 @@ def test_policy_heads_deterministic_and_sampled():
         assert torch.all(out.log_prob <= 0)
 
 
+@pytest.mark.parametrize("separate", [False, True])
+def test_with_a_separate_critic_the_value_loss_leaves_the_actor_alone(separate):
+    arch = default_architecture("TreasureMountain")
+    agent, env = make_agent("TreasureMountain", policy=replace(arch.policy, separate_critic=separate))
+    obs, features = torch.randn(8, env.observation_spec.size), torch.randn(8, agent.arch.policy_condition_size)
+    _, value = agent.policy(obs, features)
+    value.pow(2).mean().backward()
+    actor_grads = [p.grad for p in agent.policy.trunk.parameters()]
+    if separate:  # the embeddings are shared, as in the thesis's code; the actor's layers are not
+        assert all(g is None for g in actor_grads)
+        assert all(p.grad.abs().sum() > 0 for p in agent.policy.critic_trunk.parameters())
+    else:
+        assert agent.policy.critic_trunk is None and all(g.abs().sum() > 0 for g in actor_grads)
+
+
 def test_running_normaliser_matches_numpy_statistics():
     norm = RunningNormaliser(3)
     data = np.random.default_rng(0).normal(loc=[1, -2, 5], scale=[0.5, 3, 1], size=(1000, 3))
@@ -151,11 +166,13 @@ def test_normalised_actions_map_minus_one_to_one_onto_the_action_box():
 
 @pytest.mark.parametrize("env_id, variant", [
     ("Gridworld", None), ("HalfCheetahDir", None), ("SparsePointRobot", None), ("MultiStageGridworld", None),
-    ("HalfCheetahDir", "vae_normalised_states"), ("SparsePointRobot", "normalised_actions")])
+    ("HalfCheetahDir", "vae_normalised_states"), ("SparsePointRobot", "normalised_actions"),
+    ("TreasureMountain", "separate_critic")])
 def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
     arch = default_architecture(env_id)
     options = {"vae_normalised_states": {"vae_normalised_states": True},
-               "normalised_actions": {"policy": replace(arch.policy, normalised_actions=True)}}.get(variant, {})
+               "normalised_actions": {"policy": replace(arch.policy, normalised_actions=True)},
+               "separate_critic": {"policy": replace(arch.policy, separate_critic=True)}}.get(variant, {})
     agent, _ = make_agent(env_id, seed=4, **options)
     with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
         agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)

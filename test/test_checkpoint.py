@@ -154,6 +154,27 @@ def test_the_architecture_round_trip_keeps_vae_normalised_states(cheetah, tmp_pa
         assert not torch.allclose(agent.update_belief(agent.prior(2), action, reward, obs).mean, expected)
 
 
+def test_the_architecture_round_trip_keeps_the_separate_critic(cheetah, tmp_path):
+    from dataclasses import replace
+
+    from fastadapt_ros.agent import Agent
+
+    agent, info = load_checkpoint(cheetah)
+    older = info.architecture.to_dict()
+    older["policy"] = {k: v for k, v in older["policy"].items() if k != "separate_critic"}
+    assert type(info.architecture).from_dict(older) == info.architecture  # written before the field: one trunk
+    arch = replace(info.architecture, policy=replace(info.architecture.policy, separate_critic=True))
+    separate = Agent(arch, info.observation_space, info.action_space)
+    path = ckpt.save_checkpoint(tmp_path / "separate.safetensors", separate, replace(info, architecture=arch))
+    loaded, loaded_info = load_checkpoint(path)
+    assert loaded_info.architecture.policy.separate_critic is True
+    obs, features = torch.randn(3, 20), torch.randn(3, arch.policy_condition_size)
+    with torch.no_grad():
+        (expected_dist, expected_value), (dist, value) = separate.policy(obs, features), loaded.policy(obs, features)
+    torch.testing.assert_close(dist.mean, expected_dist.mean)
+    torch.testing.assert_close(value, expected_value)
+
+
 def test_the_architecture_round_trip_keeps_normalised_actions(cheetah, tmp_path):
     from dataclasses import replace
 
