@@ -11,6 +11,10 @@ for the rest of the episode. Printed per checkpoint:
 - task R² before and after the top: the leave-one-task-out ridge R² of the treasure's x and y
   from the belief mean after step 8 (the hint not yet seen) and after step 10 (seen). High after
   means the belief holds the position, which the policy no longer sees in the state off the top;
+- the treasure's trace in the belief after the top: the spread of the belief mean across tasks
+  over the posterior's own std, for the latent dimension where it is largest. R² is blind to
+  scale; a trace well under 1 is a position the belief holds but a belief sample (what the
+  decoders see) mostly hides, and a small part of what the policy's first layer sees;
 - treasure reached from the top: the share of tasks on which the agent gets to the treasure after
   the climb, the median step it arrives at (a straight walk arrives at about 20) and the mean
   return of the episode, climb included.
@@ -45,8 +49,8 @@ def evenly_spaced_treasures(num_tasks: int) -> np.ndarray:
 def climb_then_act(agent: Agent, treasures: np.ndarray) -> dict[str, np.ndarray]:
     """Scripted climb, then the agent's own actions, through ``Agent.step`` as the node runs it.
 
-    Returns the belief means after every step [H + 1, N, L], the rewards [H, N] and the step at
-    which each task's treasure was first reached (0 where never).
+    Returns the belief means and log-variances after every step [H + 1, N, L], the rewards [H, N]
+    and the step at which each task's treasure was first reached (0 where never).
     """
     envs = []
     for treasure in treasures:
@@ -58,7 +62,7 @@ def climb_then_act(agent: Agent, treasures: np.ndarray) -> dict[str, np.ndarray]
     obs = torch.as_tensor(np.stack([env.reset()[0] for env in envs]))
     belief, out = agent.step(agent.prior(n), obs, agent.null_action(n), torch.zeros(n), no, yes, True)
     climb = torch.tensor([0.0, MAX_STEP]).expand(n, -1)
-    means, rewards = [belief.mean], []
+    means, logvars, rewards = [belief.mean], [belief.logvar], []
     for t in range(1, TreasureMountain.horizon + 1):
         action = climb if t <= CLIMB_STEPS else agent.applied_action(out.action)
         steps = [env.step(a) for env, a in zip(envs, action.numpy())]
@@ -66,11 +70,18 @@ def climb_then_act(agent: Agent, treasures: np.ndarray) -> dict[str, np.ndarray]
         reward = torch.tensor([s[1] for s in steps], dtype=torch.float32)
         belief, out = agent.step(belief, obs, action, reward, yes, no, True)
         means.append(belief.mean)
+        logvars.append(belief.logvar)
         rewards.append(reward.numpy())
     rewards = np.stack(rewards)
     found = rewards == TREASURE_REWARD
     first = np.where(found.any(0), found.argmax(0) + 1, 0)
-    return {"means": torch.stack(means).numpy(), "rewards": rewards, "first_treasure_step": first}
+    return {"means": torch.stack(means).numpy(), "logvars": torch.stack(logvars).numpy(), "rewards": rewards,
+            "first_treasure_step": first}
+
+
+def belief_trace(means: np.ndarray, logvars: np.ndarray) -> float:
+    """Largest over latent dimensions of (std of the mean across tasks) / (mean posterior std); [N, L] each."""
+    return float((means.std(0) / np.exp(0.5 * logvars).mean(0)).max())
 
 
 def main(argv=None) -> None:
@@ -82,7 +93,7 @@ def main(argv=None) -> None:
     treasures = evenly_spaced_treasures(args.tasks)
     print(f"{args.tasks} treasures evenly spaced on the circle; scripted climb of {CLIMB_STEPS} steps, then the agent")
     print(f"{'checkpoint':>48}  {'frames':>10}  {'R² x, y before top':>18}  {'after top':>10}  "
-          f"{'treasure reached':>16}  {'median step':>11}  {'return':>7}")
+          f"{'trace':>5}  {'treasure reached':>16}  {'median step':>11}  {'return':>7}")
     for path in args.checkpoints:
         agent, info = load_checkpoint(path)
         if info.env_id != TreasureMountain.env_id:
@@ -92,8 +103,9 @@ def main(argv=None) -> None:
         first = result["first_treasure_step"]
         median = f"{np.median(first[first > 0]):.0f}" if (first > 0).any() else "-"
         name = "/".join(Path(path).parts[-2:])
+        trace = belief_trace(result["means"][AFTER_HINT_STEP], result["logvars"][AFTER_HINT_STEP])
         print(f"{name:>48}  {info.frames:10d}  {before[0]:8.2f}, {before[1]:.2f}  "
-              f"{after[0]:5.2f}, {after[1]:.2f}  {(first > 0).mean():16.0%}  {median:>11}  "
+              f"{after[0]:5.2f}, {after[1]:.2f}  {trace:5.2f}  {(first > 0).mean():16.0%}  {median:>11}  "
               f"{result['rewards'].sum(0).mean():7.1f}")
 
 

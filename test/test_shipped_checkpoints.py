@@ -36,3 +36,15 @@ def test_the_shipped_treasure_mountain_belief_holds_the_treasure_once_the_top_is
     means = climb_then_act(agent, treasures)["means"]
     assert held_out_r2(means[BEFORE_HINT_STEP], treasures).max() < 0.2  # nothing tells it yet
     assert held_out_r2(means[AFTER_HINT_STEP], treasures).min() > 0.9  # the hint, read off the top
+
+
+def test_the_belief_trace_is_the_spread_across_tasks_over_the_posterior_std():
+    import numpy as np
+
+    from benchmarks.treasure_hint_probe import belief_trace
+
+    task = np.repeat([-1.0, 1.0], 200)  # std 1
+    means = np.stack([0.2 * task, np.full(400, 5.0), 0.05 * task], axis=1)  # spreads 0.2, 0, 0.05
+    logvars = np.log(np.array([0.5, 0.1, 0.1]) ** 2) * np.ones((400, 1))  # posterior stds 0.5, 0.1, 0.1
+    assert belief_trace(means, logvars) == pytest.approx(0.5)  # the third dimension: 0.05 / 0.1
+    assert belief_trace(means * 10, logvars + 2 * np.log(10)) == pytest.approx(0.5)  # scale-free
