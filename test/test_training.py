@@ -209,6 +209,34 @@ def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_
     assert rows[-1]["return/bamdp"] == whole_rows[-1]["return/bamdp"]
 
 
+def test_a_run_carried_without_its_buffers_resumes_from_the_same_models(tmp_path):
+    from training.carry_run import carry_run
+    from training.meta_train import TRAINING_STATE
+    from training.training_state import load_training_state
+
+    small = ["ppo.num_processes=2", "ppo.num_steps=100", "log_interval=1", "save_interval=1", "eval_interval=1000",
+             "vae.precollect_len=0", "ppo.epochs=1", "vae.batch_num_trajs=2", "num_threads=1"]
+    config = apply_overrides(default_config("TreasureMountain", "hyperx"), small + ["num_frames=400"])
+    quiet = dict(log=lambda line: None, plots=False)
+    first = train(apply_overrides(config, ["num_frames=200"]), tmp_path / "run", **quiet)
+    carry_run(tmp_path / "run", tmp_path / "carried")
+    original = load_training_state(tmp_path / "run" / TRAINING_STATE)
+    carried = load_training_state(tmp_path / "carried" / TRAINING_STATE)
+    assert original["buffer"]["size"] == 2 and len(original["exploration"]["buffer"]["data"]) == 200
+    assert carried["buffer"]["size"] == 0 and len(carried["exploration"]["buffer"]["data"]) == 0
+    assert carried["carried_at_frames"] == 200
+    for name, value in first.agent.state_dict().items():
+        assert torch.equal(carried["agent"][name], value), name
+    assert (tmp_path / "carried" / TRAINING_STATE).stat().st_size < (tmp_path / "run" / TRAINING_STATE).stat().st_size
+    notes = []
+    resumed = train(config, tmp_path / "carried", log=notes.append, plots=False, resume=True)
+    assert resumed.frames == 400 and resumed.buffer.size == 2 and len(resumed.exploration.buffer.data) == 200
+    assert any("carried without its buffers at 200 frames" in line for line in notes)
+    assert [int(r["frames"]) for r in csv.DictReader(open(tmp_path / "carried" / "progress.csv"))] == [200, 400]
+    with pytest.raises(ValueError, match="another directory"):
+        carry_run(tmp_path / "carried", tmp_path / "carried")
+
+
 def test_resume_refuses_a_damaged_training_state(tmp_path):
     config = apply_overrides(default_config("Gridworld"), ["ppo.num_processes=2", "num_frames=120", "log_interval=1",
                                                            "eval_interval=1000"])

@@ -271,6 +271,9 @@ class Trainer:
         self._pretrained = state["vae_pretrained"]
         if self.exploration is not None:
             self.exploration.load_state(state["exploration"])
+        if "carried_at_frames" in state:
+            log(f"note: carried without its buffers at {state['carried_at_frames']:,} frames; they refill from new "
+                "rollouts")
         if not state["at_task_boundary"]:
             log("note: the run was saved in the middle of its BAMDPs; they restart with new tasks")
 

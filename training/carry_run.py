@@ -1,0 +1,58 @@
+"""Copy a run's resumable core to another place (another machine), without its replay buffers.
+
+    python -m training.carry_run RUN_DIR OUT_DIR
+
+A training state is mostly its buffers: the VAE's recent trajectories and HyperX's recent
+hyper-states (50 MB of Treasure Mountain's 50, 380 MB of sparse HalfCheetahDir's). This writes
+OUT_DIR with the run's config, log and latest agent, and a training state that keeps everything
+else (models, optimisers, normalisers, bonus scalers, RNG states, frame count) and empties both
+buffers. ``--resume OUT_DIR`` then continues the run as it would have, except that the VAE and
+the novelty predictor train on buffers refilling from new rollouts (Treasure Mountain's VAE buffer,
+10,000 trajectories, is full again after 1e6 frames).
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+from training.meta_train import TRAINING_STATE
+from training.training_state import load_training_state, save_training_state
+
+COPIED = ("config.json", "progress.csv", "agent.safetensors")
+
+
+def without_buffers(state: dict) -> dict:
+    """The training state with empty trajectory and hyper-state buffers, marked as carried."""
+    buffer = state["buffer"]
+    carried = {**state, "buffer": {"data": {k: v[:, :0] for k, v in buffer["data"].items()}, "size": 0, "next": 0},
+               "carried_at_frames": state["frames"]}
+    exploration = state.get("exploration")
+    if exploration and "buffer" in exploration:
+        carried["exploration"] = {**exploration, "buffer": {"data": exploration["buffer"]["data"][:0], "next": 0}}
+    return carried
+
+
+def carry_run(run_dir: Path, out_dir: Path) -> Path:
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    if out_dir.resolve() == run_dir.resolve():
+        raise ValueError("carry the run to another directory: it would overwrite its own buffers")
+    state = load_training_state(run_dir / TRAINING_STATE)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in COPIED:
+        shutil.copy2(run_dir / name, out_dir / name)
+    return save_training_state(out_dir / TRAINING_STATE, without_buffers(state))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("out_dir", type=Path)
+    args = parser.parse_args(argv)
+    path = carry_run(args.run_dir, args.out_dir)
+    print(f"{path}: {path.stat().st_size / 1e6:.1f} MB (was "
+          f"{(args.run_dir / TRAINING_STATE).stat().st_size / 1e6:.1f} MB); --resume {args.out_dir} continues it")
+
+
+if __name__ == "__main__":
+    main()
