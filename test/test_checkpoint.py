@@ -154,21 +154,28 @@ def test_the_architecture_round_trip_keeps_vae_normalised_states(cheetah, tmp_pa
         assert not torch.allclose(agent.update_belief(agent.prior(2), action, reward, obs).mean, expected)
 
 
-def test_the_architecture_round_trip_keeps_the_separate_critic(cheetah, tmp_path):
+def _round_trip_with_policy_option(cheetah, tmp_path, option, action_space=None):
+    """The shipped cheetah agent's architecture read as if written before ``option`` existed (it
+    must read as off), then an agent with it on saved and loaded: (that agent, the loaded one, its info)."""
     from dataclasses import replace
 
     from fastadapt_ros.agent import Agent
 
-    agent, info = load_checkpoint(cheetah)
+    _, info = load_checkpoint(cheetah)
     older = info.architecture.to_dict()
-    older["policy"] = {k: v for k, v in older["policy"].items() if k != "separate_critic"}
-    assert type(info.architecture).from_dict(older) == info.architecture  # written before the field: one trunk
-    arch = replace(info.architecture, policy=replace(info.architecture.policy, separate_critic=True))
-    separate = Agent(arch, info.observation_space, info.action_space)
-    path = ckpt.save_checkpoint(tmp_path / "separate.safetensors", separate, replace(info, architecture=arch))
-    loaded, loaded_info = load_checkpoint(path)
-    assert loaded_info.architecture.policy.separate_critic is True
-    obs, features = torch.randn(3, 20), torch.randn(3, arch.policy_condition_size)
+    older["policy"] = {k: v for k, v in older["policy"].items() if k != option}
+    assert type(info.architecture).from_dict(older) == info.architecture
+    arch = replace(info.architecture, policy=replace(info.architecture.policy, **{option: True}))
+    info = replace(info, architecture=arch, action_space=action_space or info.action_space)
+    agent = Agent(arch, info.observation_space, info.action_space)
+    loaded, loaded_info = load_checkpoint(ckpt.save_checkpoint(tmp_path / f"{option}.safetensors", agent, info))
+    assert getattr(loaded_info.architecture.policy, option) is True
+    return agent, loaded, loaded_info
+
+
+def test_the_architecture_round_trip_keeps_the_separate_critic(cheetah, tmp_path):
+    separate, loaded, info = _round_trip_with_policy_option(cheetah, tmp_path, "separate_critic")
+    obs, features = torch.randn(3, 20), torch.randn(3, info.architecture.policy_condition_size)
     with torch.no_grad():
         (expected_dist, expected_value), (dist, value) = separate.policy(obs, features), loaded.policy(obs, features)
     torch.testing.assert_close(dist.mean, expected_dist.mean)
@@ -176,20 +183,8 @@ def test_the_architecture_round_trip_keeps_the_separate_critic(cheetah, tmp_path
 
 
 def test_the_architecture_round_trip_keeps_normalised_actions(cheetah, tmp_path):
-    from dataclasses import replace
-
-    from fastadapt_ros.agent import Agent
     from fastadapt_ros.spaces import SpaceSpec
 
-    agent, info = load_checkpoint(cheetah)
-    older = info.architecture.to_dict()
-    older["policy"] = {k: v for k, v in older["policy"].items() if k != "normalised_actions"}
-    assert type(info.architecture).from_dict(older) == info.architecture  # written before the field: box units
-    arch = replace(info.architecture, policy=replace(info.architecture.policy, normalised_actions=True))
-    half_box = SpaceSpec.box(info.action_space.names, -0.5, 0.5)
-    normalised = Agent(arch, info.observation_space, half_box)
-    path = ckpt.save_checkpoint(tmp_path / "normalised.safetensors", normalised,
-                                replace(info, architecture=arch, action_space=half_box))
-    loaded, loaded_info = load_checkpoint(path)
-    assert loaded_info.architecture.policy.normalised_actions is True
+    half_box = SpaceSpec.box(load_checkpoint(cheetah)[1].action_space.names, -0.5, 0.5)
+    _, loaded, _ = _round_trip_with_policy_option(cheetah, tmp_path, "normalised_actions", half_box)
     torch.testing.assert_close(loaded.applied_action(torch.full((1, 6), 0.8)), torch.full((1, 6), 0.4))
