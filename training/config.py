@@ -243,14 +243,15 @@ def _thesis_settings(base: TrainConfig) -> TrainConfig:
         )
     # The sparse task distributions of chapter 8, from the HyperX tables. Where the table reads
     # 150 rollout steps for Treasure Mountain's H = 100, 200 keeps whole BAMDPs per rollout. Its
-    # policy acts in [-1, 1], a tenth of which is the step, as in the thesis's code.
+    # policy acts in [-1, 1], a tenth of which is the step, and its critic has layers of its own,
+    # as in the thesis's code (with one trunk, s2 did not take hold: README).
     if env_id == "TreasureMountain":
         return replace(
             base, num_frames=80_000_000, episodes_per_task=1,
             architecture=replace(
                 arch, encoder=replace(arch.encoder, latent_dim=25),
                 policy=PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
-                                          squash_action_mean=False, normalised_actions=True),
+                                          squash_action_mean=False, normalised_actions=True, separate_critic=True),
                 reward_decoder=replace(arch.reward_decoder, normalise_targets=True),
                 state_decoder=StateDecoderArchitecture()),
             ppo=PPOConfig(num_steps=200, epochs=2, num_minibatch=8, clip=0.05, entropy_coef=0.001,
