@@ -2,8 +2,9 @@
 
     python -m training.carry_run RUN_DIR OUT_DIR
 
-A training state is mostly its buffers: the VAE's recent trajectories and HyperX's recent
-hyper-states (50 MB of Treasure Mountain's 50, 380 MB of sparse HalfCheetahDir's). This writes
+A training state is mostly its buffers, the VAE's recent trajectories and HyperX's recent
+hyper-states: without them Treasure Mountain's 50 MB is 3.6 MB (sparse HalfCheetahDir's is
+380 MB with them). This writes
 OUT_DIR with the run's config, log and latest agent, and a training state that keeps everything
 else (models, optimisers, normalisers, bonus scalers, RNG states, frame count) and empties both
 buffers. ``--resume OUT_DIR`` then continues the run as it would have, except that the VAE and
