@@ -28,9 +28,11 @@ def env_steps_per_second(env_id: str, steps: int) -> float:
     bamdp, rng = MultiEpisodeEnv(env, 1, seed=0), np.random.default_rng(0)
     bamdp.start_task()
     spec = env.action_spec
+    # Drawn before the clock starts: drawing one costs more than a cheap environment's step.
+    actions = (rng.integers(spec.n, size=steps) if spec.is_discrete
+               else rng.uniform(spec.low, spec.high, size=(steps, len(spec.low))))
     start = time.perf_counter()
-    for _ in range(steps):
-        action = rng.integers(spec.n) if spec.is_discrete else rng.uniform(spec.low, spec.high)
+    for action in actions:
         if bamdp.step(action).done:
             bamdp.next_episode()
     return steps / (time.perf_counter() - start)
