@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -261,3 +262,45 @@ def test_the_belief_oracle_acts_on_the_exact_belief_of_every_step(monkeypatch):
     with_bonus = apply_overrides(config, ["exploration.hyperstate_weight=1.0"])
     bonuses = Trainer(with_bonus).exploration
     assert bonuses.rnd.prior[0].in_features == 1 + 2
+
+
+def test_the_novelty_probes_walks_differ_only_in_finding_g2():
+    from benchmarks.multistage_novelty_probe import scripted_walks
+    from sim_bridge.multi_stage_gridworld import TASKS, MultiStageGridworld
+
+    for task in TASKS:
+        with_g2, without_g2, leg = scripted_walks(task)
+        walks = {}
+        for name, actions in (("with", with_g2), ("without", without_g2)):
+            env = MultiStageGridworld()
+            env.set_task(np.array(task, dtype=np.float64))
+            env.reset()
+            cells = [tuple(int(v) for v in env.step(a)[0]) for a in actions]
+            walks[name] = (cells, env.goals_reached)
+        assert walks["with"][1] == 3 and walks["without"][1] == 1, task
+        assert walks["with"][0][-leg:] == walks["without"][0][-leg:], task
+        assert walks["with"][0][-1] == tuple(task[4:6]) and tuple(task[2:4]) not in walks["without"][0]
+
+
+@pytest.mark.parametrize("trained_on", ["without", "with"])
+def test_the_novelty_probe_compares_the_same_cells_under_the_two_beliefs(trained_on):
+    from benchmarks.multistage_novelty_probe import hyperstates_along, probe, scripted_walks
+    from sim_bridge.multi_stage_gridworld import TASKS
+
+    from fastadapt_ros.belief_encoder import Belief
+
+    bonuses = bonuses_for("MultiStageGridworld", rnd_lr=1e-3)
+
+    def knows_g2(belief, action, reward, next_obs):  # a belief that moves once G2 paid (untrained ones barely do)
+        return Belief(belief.hidden, belief.mean + 3.0 * (reward.reshape(-1, 1) == 10.0), belief.logvar)
+
+    bonuses.agent.update_belief = knows_g2
+    tasks = TASKS[::12]
+    seen = torch.cat([hyperstates_along(bonuses.agent, bonuses, task, walk)[0] for task in tasks
+                      for walk in [scripted_walks(task)[0 if trained_on == "with" else 1]]])
+    for _ in range(300):  # the predictor learns the hyper-states of one walk only
+        bonuses.buffer.add(seen)
+        bonuses._new_hyperstates = [seen]
+        bonuses.update(frames=0, generator=torch.Generator().manual_seed(0))
+    ratio = probe(bonuses.agent, bonuses, tasks)["ratio"]
+    assert ((ratio > 2) if trained_on == "without" else (ratio < 0.5)).all(), ratio
