@@ -127,7 +127,7 @@ def test_ppo_loss_against_hand_computed_values():
                                               ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2"),
                                               ("TreasureMountain", "hyperx"), ("ML1Reach", "hyperx")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
-    small = ["ppo.num_processes=2", "log_interval=1", "save_interval=1", "vae.precollect_len=0",
+    small = ["ppo.num_processes=2", "log_interval=1", "save_period_s=0", "vae.precollect_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4", "snapshot_interval=2"]
     steps = {"Gridworld": 60, "ML1Reach": 1000}.get(env_id, 400)  # whole BAMDPs: every row logs their returns
     config = apply_overrides(default_config(env_id, algorithm),
@@ -177,7 +177,7 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
                                               ("TreasureMountain", "hyperx")])
 def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_id, algorithm):
     steps = {"Gridworld": 60, "ML1Reach": 1000}.get(env_id, 400)  # whole BAMDPs: every row logs their returns
-    small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_interval=1",
+    small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_period_s=0",
              "eval_interval=1000", "vae.precollect_len=0", "ppo.epochs=2", "vae.batch_num_trajs=2",
              "vae.buffer_size=3", "num_threads=1"]
     def config(iterations):
@@ -209,12 +209,29 @@ def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_
     assert rows[-1]["return/bamdp"] == whole_rows[-1]["return/bamdp"]
 
 
+@pytest.mark.parametrize("period,saves", [(0, 3), (1e9, 1)])
+def test_the_training_state_is_saved_by_wall_time_and_always_at_the_end(tmp_path, monkeypatch, period, saves):
+    import training.meta_train as meta_train
+
+    written, real_save = [], meta_train.save_training_state
+
+    def counted_save(path, state):
+        written.append(state["frames"])
+        return real_save(path, state)
+
+    monkeypatch.setattr(meta_train, "save_training_state", counted_save)
+    config = apply_overrides(default_config("Gridworld"), ["ppo.num_processes=2", "num_frames=360", "log_interval=1",
+                                                           "eval_interval=1000", f"save_period_s={period}"])
+    train(config, tmp_path, log=lambda line: None, plots=False)
+    assert written == [120, 240, 360][-saves:]
+    assert load_checkpoint(tmp_path / "agent.safetensors")[1].frames == 360
+
 def test_a_run_carried_without_its_buffers_resumes_from_the_same_models(tmp_path):
     from training.carry_run import carry_run
     from training.meta_train import TRAINING_STATE
     from training.training_state import load_training_state
 
-    small = ["ppo.num_processes=2", "ppo.num_steps=100", "log_interval=1", "save_interval=1", "eval_interval=1000",
+    small = ["ppo.num_processes=2", "ppo.num_steps=100", "log_interval=1", "save_period_s=0", "eval_interval=1000",
              "vae.precollect_len=0", "ppo.epochs=1", "vae.batch_num_trajs=2", "num_threads=1"]
     config = apply_overrides(default_config("TreasureMountain", "hyperx"), small + ["num_frames=400"])
     quiet = dict(log=lambda line: None, plots=False)

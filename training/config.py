@@ -123,11 +123,15 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
-    #: Iterations between log rows, evaluations (on held-out tasks) and checkpoints.
+    #: Iterations between log rows and evaluations (on held-out tasks).
     log_interval: int = 10
     eval_interval: int = 50
     eval_tasks: int = 32
-    save_interval: int = 100
+    #: Wall-clock seconds between saves of the training state and the agent, checked after every
+    #: iteration (and at the end): a killed run loses at most this much. Time, not iterations,
+    #: because a state with full replay buffers can take seconds to write (1 GB for the
+    #: multi-stage Gridworld); 0 saves after every iteration.
+    save_period_s: float = 120.0
     #: Iterations between kept copies of the agent, ``snapshots/agent-FRAMES.safetensors`` in the
     #: run directory, to look at what it did at each stage of training (0: none).
     snapshot_interval: int = 0

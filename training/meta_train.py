@@ -305,6 +305,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     logger = RunLogger(run_dir, columns, iterations * frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
     start, start_frames = time.monotonic(), trainer.frames
+    last_save = start
     try:
         while trainer.iteration < iterations:
             stats = trainer.iterate()
@@ -322,11 +323,12 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                     if rollout.successes is not None:
                         row.update({f"eval/success_{i + 1}": float(v) for i, v in enumerate(rollout.successes.mean(0))})
                 logger.log(row)
-            if trainer.iteration % config.save_interval == 0 or last:
+            if last or time.monotonic() - last_save >= config.save_period_s:
                 # The training state first: the deployable checkpoint never runs ahead of it.
                 save_training_state(run_dir / TRAINING_STATE,
                                     {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
                 trainer.save(run_dir / "agent.safetensors")
+                last_save = time.monotonic()
             if config.snapshot_interval and trainer.iteration % config.snapshot_interval == 0:
                 (run_dir / "snapshots").mkdir(exist_ok=True)
                 trainer.save(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors")
