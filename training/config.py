@@ -129,9 +129,9 @@ class TrainConfig:
     eval_tasks: int = 32
     #: Wall-clock seconds between saves of the training state and the agent, checked after every
     #: iteration (and at the end): a killed run loses at most this much. Time, not iterations,
-    #: because a state with full replay buffers can take seconds to write (1 GB for the
-    #: multi-stage Gridworld); 0 saves after every iteration.
-    save_period_s: float = 120.0
+    #: because a state with full replay buffers takes seconds to write (the multi-stage
+    #: Gridworld's 1 GB about 6 s, ML1's 2.2 GB more); 0 saves after every iteration.
+    save_period_s: float = 300.0
     #: Iterations between kept copies of the agent, ``snapshots/agent-FRAMES.safetensors`` in the
     #: run directory, to look at what it did at each stage of training (0: none).
     snapshot_interval: int = 0
