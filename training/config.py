@@ -130,7 +130,7 @@ class TrainConfig:
     #: Wall-clock seconds between saves of the training state and the agent, checked after every
     #: iteration (and at the end): a killed run loses at most this much. Time, not iterations,
     #: because a state with full replay buffers takes seconds to write (the multi-stage
-    #: Gridworld's 1 GB about 6 s, ML1's 2.2 GB more); 0 saves after every iteration.
+    #: Gridworld's 1 GB about 6 s, ML1's 2-3 GB about 8 s); 0 saves after every iteration.
     save_period_s: float = 300.0
     #: Iterations between kept copies of the agent, ``snapshots/agent-FRAMES.safetensors`` in the
     #: run directory, to look at what it did at each stage of training (0: none).
