@@ -4,7 +4,6 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
 
@@ -265,29 +264,24 @@ def test_the_belief_oracle_acts_on_the_exact_belief_of_every_step(monkeypatch):
 
 
 def test_the_novelty_probes_walks_differ_only_in_finding_g2():
-    from benchmarks.multistage_novelty_probe import scripted_walks
-    from sim_bridge.multi_stage_gridworld import TASKS, MultiStageGridworld
+    from benchmarks.multistage_novelty_probe import hyperstates_along, scripted_walks
+    from sim_bridge.multi_stage_gridworld import TASKS
 
+    bonuses = bonuses_for("MultiStageGridworld")
     for task in TASKS:
         with_g2, without_g2, leg = scripted_walks(task)
-        walks = {}
-        for name, actions in (("with", with_g2), ("without", without_g2)):
-            env = MultiStageGridworld()
-            env.set_task(np.array(task, dtype=np.float64))
-            env.reset()
-            cells = [tuple(int(v) for v in env.step(a)[0]) for a in actions]
-            walks[name] = (cells, env.goals_reached)
-        assert walks["with"][1] == 3 and walks["without"][1] == 1, task
-        assert walks["with"][0][-leg:] == walks["without"][0][-leg:], task
-        assert walks["with"][0][-1] == tuple(task[4:6]) and tuple(task[2:4]) not in walks["without"][0]
+        _, cells, reached = hyperstates_along(bonuses.agent, bonuses, task, with_g2)
+        _, unfound_cells, unfound_reached = hyperstates_along(bonuses.agent, bonuses, task, without_g2)
+        assert reached == 3 and unfound_reached == 1, task
+        assert cells[-leg:] == unfound_cells[-leg:], task
+        assert cells[-1] == tuple(task[4:6]) and tuple(task[2:4]) not in unfound_cells
 
 
 @pytest.mark.parametrize("trained_on", ["without", "with"])
 def test_the_novelty_probe_compares_the_same_cells_under_the_two_beliefs(trained_on):
     from benchmarks.multistage_novelty_probe import hyperstates_along, probe, scripted_walks
-    from sim_bridge.multi_stage_gridworld import TASKS
-
     from fastadapt_ros.belief_encoder import Belief
+    from sim_bridge.multi_stage_gridworld import TASKS
 
     bonuses = bonuses_for("MultiStageGridworld", rnd_lr=1e-3)
 

@@ -226,6 +226,7 @@ def test_the_training_state_is_saved_by_wall_time_and_always_at_the_end(tmp_path
     assert written == [120, 240, 360][-saves:]
     assert load_checkpoint(tmp_path / "agent.safetensors")[1].frames == 360
 
+
 def test_a_run_carried_without_its_buffers_resumes_from_the_same_models(tmp_path):
     from training.carry_run import carry_run
     from training.meta_train import TRAINING_STATE
