@@ -119,11 +119,13 @@ def test_the_arm_reports_its_joints_and_actions_move_the_hand():
     assert env.observation_spec.size == 39 and env.observation_spec.names[:3] == ("hand/x", "hand/y", "hand/z")
 
 
-def test_evaluation_reports_success_per_episode_on_test_goals(benchmarks, tmp_path):
+@pytest.mark.parametrize("train_tasks", [False, True])
+def test_evaluation_reports_success_per_episode_on_the_chosen_goal_set(benchmarks, tmp_path, train_tasks):
     agent, _ = load_checkpoint(make_untrained_checkpoint("ML1Reach", tmp_path / "reach.safetensors", seed=0))
-    rollout = evaluate.test_rollout(agent, "ML1Reach", 3, 2, seed=0, deterministic=True)
+    rollout = evaluate.test_rollout(agent, "ML1Reach", 3, 2, seed=0, deterministic=True, train_tasks=train_tasks)
+    benchmark = benchmarks["reach-v3"]
     assert {tuple(task) for task in rollout.tasks.astype(np.float64)} <= {
-        tuple(np.float32(goal)) for goal in goals(benchmarks["reach-v3"].test_tasks)}
+        tuple(np.float32(goal)) for goal in goals(benchmark.train_tasks if train_tasks else benchmark.test_tasks)}
     assert rollout.successes.shape == (3, 2) and rollout.successes.dtype == bool
 
 

@@ -1,12 +1,14 @@
 """Evaluate a checkpoint on held-out tasks, for more episodes per task than it was trained for.
 
-    python -m training.evaluate CHECKPOINT [--tasks 100] [--episodes K] [--seed 0] [--sample]
+    python -m training.evaluate CHECKPOINT [--tasks 100] [--episodes K] [--seed 0] [--sample] [--train-tasks]
 
 Prints the mean return of each episode k of the BAMDP with a 95% confidence interval, and for
 task distributions that report success (Meta-World) the success rate of each episode k: an
 episode succeeds if ``success`` is set at any of its steps. The trainer logs the same numbers
 (``eval/episode_k``, ``eval/success_k``) through the same function. Held-out tasks are the
-benchmark's test goals where it has them (Meta-World), else fresh draws.
+benchmark's test goals where it has them (Meta-World), else fresh draws. ``--train-tasks`` rolls
+out on the training set instead (Meta-World's train goals), to tell a failure to generalise from
+a failure to learn.
 """
 from __future__ import annotations
 
@@ -52,9 +54,9 @@ def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
 
 @torch.no_grad()
 def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
-                 deterministic: bool) -> TestRollout:
-    """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks."""
-    envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=True)
+                 deterministic: bool, train_tasks: bool = False) -> TestRollout:
+    """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks (or training tasks)."""
+    envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks)
     n = len(envs)
     yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     obs, new_task = envs.start_tasks()
@@ -108,14 +110,18 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, help="episodes per task (default: 1.5 x trained, at least +1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean/mode")
+    parser.add_argument("--train-tasks", action="store_true",
+                        help="roll out on the training task set (Meta-World's train goals) instead of the held-out one")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     agent, info = load_checkpoint(args.checkpoint)
     trained = int(info.extra.get("episodes_per_task", 1))
     episodes = args.episodes or default_eval_episodes(trained)
-    rollout = test_rollout(agent, info.env_id, args.tasks, episodes, args.seed, deterministic=not args.sample)
+    rollout = test_rollout(agent, info.env_id, args.tasks, episodes, args.seed, deterministic=not args.sample,
+                           train_tasks=args.train_tasks)
     returns = rollout.returns
-    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} held-out tasks, "
+    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} "
+          f"{'training' if args.train_tasks else 'held-out'} tasks, "
           f"{'sampled' if args.sample else 'deterministic'} actions; trained on {trained} episode(s) per task")
     for k in range(episodes):
         mean, low, high = confidence_interval(returns[:, k])
