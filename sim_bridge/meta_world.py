@@ -9,6 +9,11 @@ goal is hidden from the observation, as ML1 defines it; the episode length is th
 the step's ``success`` flag is set, else 0. Every step's info carries ``success``, and an
 episode counts as a success if it is set at any step.
 
+The ``FreshGoals`` variants leave the benchmark's protocol on one point, to measure what its
+50 train goals cost: they train on a new task vector at every draw, made as the benchmark made
+its own (uniform over the environment's reset space, the object at least 15 cm from the goal in
+x-y), and evaluate on the same 50 test goals.
+
 Meta-World keeps a task as a pickle of its own making (``metaworld.Task``), built here in this
 process: no file is ever unpickled.
 """
@@ -29,6 +34,8 @@ from sim_bridge.task_env import TaskEnv
 
 #: Seed of the benchmark's goal sets: fixed, so that training and evaluation agree on them.
 BENCHMARK_SEED = 0
+#: Reach, push and pick-place redraw a task whose object lies closer than this to the goal (x-y, m).
+MIN_OBJECT_GOAL_DISTANCE = 0.15
 TASK_NAMES = ("object/x", "object/y", "object/z", "goal/x", "goal/y", "goal/z")
 # One frame of the observation: hand, gripper opening and two objects' pose (padded with zeros).
 _FRAME = ("hand/x", "hand/y", "hand/z", "gripper/opening",
@@ -84,6 +91,8 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     #: Meta-World's "v2" reward (the v3 benchmark's own) or "v1", the reward of the Meta-World
     #: version the thesis used, which the v3 environments still compute on request.
     reward_function_version: str = "v2"
+    #: Train on fresh draws from the benchmark's goal distribution rather than its 50 train goals.
+    fresh_train_goals: bool = False
     default_episodes_per_task = 2
     task_names = TASK_NAMES
     reports_success = True
@@ -96,6 +105,7 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self._train_goals, self._test_goals = benchmark_goals(self.benchmark_name)
         self._goals = np.concatenate((self._train_goals, self._test_goals))
         self._sampled_goals = self._train_goals
+        self._held_out = False
         self.horizon = int(self._env.max_path_length)
         self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
         self.action_space = self._env.action_space
@@ -166,18 +176,36 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
 
     def use_held_out_tasks(self) -> None:
         self._sampled_goals = self._test_goals
+        self._held_out = True
 
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
+        if self.fresh_train_goals and not self._held_out:
+            return self._fresh_goal(rng)
         return self._sampled_goals[rng.integers(len(self._sampled_goals))].copy()
+
+    def _fresh_goal(self, rng: np.random.Generator) -> np.ndarray:
+        # The benchmark's own draw (its environments' reset_model): object and goal uniform over
+        # the reset space, redrawn while the object lies within 15 cm of the goal in x-y.
+        space = self._env._random_reset_space
+        while True:
+            task = rng.uniform(space.low, space.high)
+            if np.linalg.norm(task[:2] - task[3:5]) >= MIN_OBJECT_GOAL_DISTANCE:
+                return task
+
+    def _in_support(self, task: np.ndarray) -> bool:
+        space = self._env._random_reset_space
+        return bool(self.fresh_train_goals and np.all(task >= space.low) and np.all(task <= space.high)
+                    and np.linalg.norm(task[:2] - task[3:5]) >= MIN_OBJECT_GOAL_DISTANCE)
 
     def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, len(TASK_NAMES))
         matches = np.flatnonzero(np.all(np.isclose(self._goals, task, rtol=0, atol=1e-9), axis=1))
         if matches.size:
             mw_task = self._tasks[matches[0]]
-        elif check_support:
-            raise ValueError(f"{self.env_id} task {task} is not one of the benchmark's train or test goals")
-        else:  # a goal outside the benchmark's sets: the benchmark's task data with this vector
+        elif check_support and not self._in_support(task):
+            raise ValueError(f"{self.env_id} task {task} is not one of the benchmark's train or test goals"
+                             + (" nor in its goal distribution" if self.fresh_train_goals else ""))
+        else:  # a goal outside the benchmark's two sets: its task data with this vector
             data = pickle.loads(self._tasks[0].data)
             data["rand_vec"] = task
             mw_task = metaworld.Task(env_name=self.benchmark_name, data=pickle.dumps(data))
@@ -204,11 +232,15 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self._env.close()
 
 
-def _ml1(env_id: str, name: str, sparse: bool, reward_function_version: str = "v2") -> type[_MetaWorldML1]:
+def _ml1(env_id: str, name: str, sparse: bool, reward_function_version: str = "v2",
+         fresh_train_goals: bool = False) -> type[_MetaWorldML1]:
     what = ("sparse reward: 1 on success, else 0" if sparse else
             "the benchmark's dense reward" if reward_function_version == "v2" else "Meta-World v1's dense reward")
+    if fresh_train_goals:
+        what += "; trained on fresh goals from its distribution, tested on its test goals"
     return type(env_id, (_MetaWorldML1,), {"env_id": env_id, "benchmark_name": name, "sparse": sparse,
                                           "reward_function_version": reward_function_version,
+                                          "fresh_train_goals": fresh_train_goals,
                                           "__doc__": f"Meta-World ML1 {name} ({what}).",
                                           "__module__": __name__})
 
@@ -222,3 +254,5 @@ SparseML1PickPlace = _ml1("SparseML1PickPlace", "pick-place-v3", True)
 ML1ReachRewardV1 = _ml1("ML1ReachRewardV1", "reach-v3", False, "v1")
 ML1PushRewardV1 = _ml1("ML1PushRewardV1", "push-v3", False, "v1")
 ML1PickPlaceRewardV1 = _ml1("ML1PickPlaceRewardV1", "pick-place-v3", False, "v1")
+ML1ReachFreshGoals = _ml1("ML1ReachFreshGoals", "reach-v3", False, fresh_train_goals=True)
+ML1PushFreshGoals = _ml1("ML1PushFreshGoals", "push-v3", False, fresh_train_goals=True)

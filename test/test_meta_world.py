@@ -111,6 +111,40 @@ def test_a_goal_outside_the_benchmark_only_when_allowed_and_then_used():
         MultiEpisodeEnv(make_env("SparseML1Reach"), 1, fixed_task=goal)
 
 
+@pytest.mark.parametrize("env_id", ["ML1ReachFreshGoals", "ML1PushFreshGoals"])
+def test_fresh_goal_variants_train_on_new_draws_of_the_benchmarks_distribution(benchmarks, env_id):
+    env, rng = make_env(env_id), np.random.default_rng(0)
+    benchmark = benchmarks[BENCHMARKS[env_id.replace("FreshGoals", "")]]
+    train, test = goals(benchmark.train_tasks), goals(benchmark.test_tasks)
+    space = env._env._random_reset_space
+    # The rule the draws follow is the one the benchmark's own 100 goals were made by.
+    for vec in map(np.array, train | test):
+        assert np.all(vec >= space.low) and np.all(vec <= space.high)
+        assert np.linalg.norm(vec[:2] - vec[3:5]) >= 0.15
+    drawn = np.array([env.sample_task(rng) for _ in range(300)])
+    assert len({tuple(v) for v in drawn}) == 300 and not {tuple(v) for v in drawn} & (train | test)
+    assert np.all(drawn >= space.low) and np.all(drawn <= space.high)
+    assert np.all(np.linalg.norm(drawn[:, :2] - drawn[:, 3:5], axis=1) >= 0.15)
+    # They cover the space as the benchmark's goals do (uniform: the means within a few std errors).
+    mean, spread = np.mean(list(train | test), axis=0), np.std(list(train | test), axis=0)
+    assert np.all(np.abs(drawn.mean(0) - mean) <= 4 * spread / np.sqrt(100) + 1e-9)
+    env.set_task(drawn[0])
+    assert np.array_equal(env.get_task(), drawn[0])
+    too_close = drawn[0].copy()
+    too_close[:2] = too_close[3:5]
+    with pytest.raises(ValueError, match="nor in its goal distribution"):
+        env.set_task(too_close)
+    env.use_held_out_tasks()
+    assert {tuple(env.sample_task(rng)) for _ in range(100)} <= test
+
+
+def test_an_episode_on_a_fresh_goal_rewards_that_goal():
+    bamdp = MultiEpisodeEnv(make_env("ML1ReachFreshGoals"), 1, seed=5)
+    rewards, successes = scripted_reach(bamdp, 150)
+    assert tuple(bamdp.task) not in goals(metaworld.ML1("reach-v3", seed=BENCHMARK_SEED).train_tasks)
+    assert any(successes) and rewards[-1] > rewards[0]
+
+
 def test_the_arm_reports_its_joints_and_actions_move_the_hand():
     env = make_env("ML1Reach")
     names, positions, velocities = env.joint_state()
