@@ -105,7 +105,6 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self._train_goals, self._test_goals = benchmark_goals(self.benchmark_name)
         self._goals = np.concatenate((self._train_goals, self._test_goals))
         self._sampled_goals = self._train_goals
-        self._held_out = False
         self.horizon = int(self._env.max_path_length)
         self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
         self.action_space = self._env.action_space
@@ -176,25 +175,25 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
 
     def use_held_out_tasks(self) -> None:
         self._sampled_goals = self._test_goals
-        self._held_out = True
 
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
-        if self.fresh_train_goals and not self._held_out:
+        if self.fresh_train_goals and self._sampled_goals is self._train_goals:
             return self._fresh_goal(rng)
         return self._sampled_goals[rng.integers(len(self._sampled_goals))].copy()
 
     def _fresh_goal(self, rng: np.random.Generator) -> np.ndarray:
-        # The benchmark's own draw (its environments' reset_model): object and goal uniform over
-        # the reset space, redrawn while the object lies within 15 cm of the goal in x-y.
+        # The benchmark's own draw (its environments' reset_model): uniform over the reset space,
+        # redrawn until the rule holds.
         space = self._env._random_reset_space
         while True:
             task = rng.uniform(space.low, space.high)
-            if np.linalg.norm(task[:2] - task[3:5]) >= MIN_OBJECT_GOAL_DISTANCE:
+            if self._in_goal_distribution(task):
                 return task
 
-    def _in_support(self, task: np.ndarray) -> bool:
+    def _in_goal_distribution(self, task: np.ndarray) -> bool:
+        """In the reset space, the object at least 15 cm from the goal in x-y."""
         space = self._env._random_reset_space
-        return bool(self.fresh_train_goals and np.all(task >= space.low) and np.all(task <= space.high)
+        return bool(np.all(task >= space.low) and np.all(task <= space.high)
                     and np.linalg.norm(task[:2] - task[3:5]) >= MIN_OBJECT_GOAL_DISTANCE)
 
     def set_task(self, task, check_support: bool = True) -> None:
@@ -202,7 +201,7 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         matches = np.flatnonzero(np.all(np.isclose(self._goals, task, rtol=0, atol=1e-9), axis=1))
         if matches.size:
             mw_task = self._tasks[matches[0]]
-        elif check_support and not self._in_support(task):
+        elif check_support and not (self.fresh_train_goals and self._in_goal_distribution(task)):
             raise ValueError(f"{self.env_id} task {task} is not one of the benchmark's train or test goals"
                              + (" nor in its goal distribution" if self.fresh_train_goals else ""))
         else:  # a goal outside the benchmark's two sets: its task data with this vector
