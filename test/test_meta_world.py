@@ -138,10 +138,10 @@ def test_fresh_goal_variants_train_on_new_draws_of_the_benchmarks_distribution(b
     assert {tuple(env.sample_task(rng)) for _ in range(100)} <= test
 
 
-def test_an_episode_on_a_fresh_goal_rewards_that_goal():
+def test_an_episode_on_a_fresh_goal_rewards_that_goal(benchmarks):
     bamdp = MultiEpisodeEnv(make_env("ML1ReachFreshGoals"), 1, seed=5)
     rewards, successes = scripted_reach(bamdp, 150)
-    assert tuple(bamdp.task) not in goals(metaworld.ML1("reach-v3", seed=BENCHMARK_SEED).train_tasks)
+    assert tuple(bamdp.task) not in goals(benchmarks["reach-v3"].train_tasks)
     assert any(successes) and rewards[-1] > rewards[0]
 
 
