@@ -28,7 +28,8 @@ def _relu(x: np.ndarray) -> np.ndarray:
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-x))
+    # The tanh form: exp(-x) overflows (and warns) for the saturated gates large rewards give.
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
 
 
 class _Linear:

@@ -1,6 +1,7 @@
 """The agent runtime without ROS: belief filtering, policy heads, the step function."""
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -201,6 +202,23 @@ def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
                                       actions[t].numpy().reshape(-1), obs[t, 0].numpy())
         assert numpy_reward == pytest.approx(float(reward[0]), abs=1e-5)
 
+
+def test_the_numpy_step_saturates_its_gates_without_overflow():
+    agent, _ = make_agent("MultiStageGridworld", seed=4)
+    with torch.no_grad():
+        agent.encoder.gru.weight_ih_l0.mul_(1e3)  # every gate far into its flat ends
+    step = NumpyStep(agent)
+    obs, actions, rewards = random_transitions(agent, 1, 2, seed=3)
+    reward = torch.full((1,), 100.0)  # G3's reward
+    with torch.no_grad():
+        belief, _ = agent.step(agent.prior(1), obs[1], actions[1], reward, torch.tensor([True]),
+                               torch.tensor([False]), True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        *numpy_belief, _ = step(tuple(step.prior), obs[1, 0].numpy(), actions[1].numpy().reshape(-1), 100.0,
+                                True, False)
+    for torch_part, numpy_part in zip((belief.hidden, belief.mean, belief.logvar), numpy_belief):
+        np.testing.assert_allclose(numpy_part, torch_part[0].numpy(), rtol=0, atol=1e-5)
 
 def test_the_numpy_step_refuses_what_it_cannot_run():
     agent, env = make_agent("HalfCheetahDir")

@@ -38,6 +38,17 @@ def test_the_shipped_treasure_mountain_belief_holds_the_treasure_once_the_top_is
     assert held_out_r2(means[AFTER_HINT_STEP], treasures).min() > 0.9  # the hint, read off the top
 
 
+def test_the_shipped_multi_stage_agent_goes_back_for_g3_when_g2_is_on_the_right():
+    from sim_bridge.multi_stage_gridworld import side_of
+    from training.behaviour_report import MULTI_STAGE, multi_stage_stage
+    from training.evaluate import test_rollout
+
+    agent, info = load_checkpoint(Path(default_checkpoint()).with_name("MultiStageGridworld-hyperx.safetensors"))
+    rollout = test_rollout(agent, info.env_id, 48, 1, seed=0, deterministic=True)
+    right = [i for i, task in enumerate(rollout.tasks) if side_of(task[:2]) == "right"]
+    assert len(right) >= 12
+    assert {multi_stage_stage(rollout.rewards[:, i]) for i in right} == {MULTI_STAGE[0]}  # G1, G2, then G3
+
 def test_the_belief_trace_is_the_spread_across_tasks_over_the_posterior_std():
     import numpy as np
 
