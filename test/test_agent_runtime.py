@@ -208,7 +208,7 @@ def test_the_numpy_step_saturates_its_gates_without_overflow():
     with torch.no_grad():
         agent.encoder.gru.weight_ih_l0.mul_(1e3)  # every gate far into its flat ends
     step = NumpyStep(agent)
-    obs, actions, rewards = random_transitions(agent, 1, 2, seed=3)
+    obs, actions, _ = random_transitions(agent, 1, 2, seed=3)
     reward = torch.full((1,), 100.0)  # G3's reward
     with torch.no_grad():
         belief, _ = agent.step(agent.prior(1), obs[1], actions[1], reward, torch.tensor([True]),
@@ -219,6 +219,7 @@ def test_the_numpy_step_saturates_its_gates_without_overflow():
                                 True, False)
     for torch_part, numpy_part in zip((belief.hidden, belief.mean, belief.logvar), numpy_belief):
         np.testing.assert_allclose(numpy_part, torch_part[0].numpy(), rtol=0, atol=1e-5)
+
 
 def test_the_numpy_step_refuses_what_it_cannot_run():
     agent, env = make_agent("HalfCheetahDir")

@@ -49,6 +49,7 @@ def test_the_shipped_multi_stage_agent_goes_back_for_g3_when_g2_is_on_the_right(
     assert len(right) >= 12
     assert {multi_stage_stage(rollout.rewards[:, i]) for i in right} == {MULTI_STAGE[0]}  # G1, G2, then G3
 
+
 def test_the_belief_trace_is_the_spread_across_tasks_over_the_posterior_std():
     import numpy as np
 
