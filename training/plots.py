@@ -194,6 +194,31 @@ def plot_runs_compared(run_dirs: list[Path], path: Path, labels: list[str] | Non
     return _save(fig, path)
 
 
+def plot_snapshot_sweeps(sweeps: dict[str, list[dict]], path: Path) -> Path:
+    """Each run's snapshots evaluated on the same tasks (``training.snapshot_sweep``): the
+    episode-1 return with its 95% interval, and where every run has it the success rate per episode."""
+    with_success = all("success_1" in row for rows in sweeps.values() for row in rows)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4)) if with_success else plt.subplots(figsize=(7, 4))
+    return_ax, success_ax = (axes[0], axes[1]) if with_success else (axes, None)
+    for (label, rows), color in zip(sweeps.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        frames = [row["frames"] for row in rows]
+        return_ax.plot(frames, [row["return_1"] for row in rows], color=color, label=label)
+        return_ax.fill_between(frames, [row["return_1_low"] for row in rows], [row["return_1_high"] for row in rows],
+                               color=color, alpha=0.2)
+        if success_ax is not None:
+            success_ax.plot(frames, [row["success_1"] for row in rows], color=color, label=f"{label}, episode 1")
+            if all("success_2" in row for row in rows):
+                success_ax.plot(frames, [row["success_2"] for row in rows], color=color, linestyle=":",
+                                label=f"{label}, episode 2")
+    return_ax.set(xlabel="frames", ylabel="return, episode 1 (95% CI)")
+    if success_ax is not None:
+        success_ax.set(xlabel="frames", ylabel="success rate", ylim=(-0.02, 1.02))
+    for ax in np.atleast_1d(axes):
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -1,0 +1,54 @@
+"""Choosing among a run's snapshots: each evaluated once, as training.evaluate would, best by success."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from fastadapt_ros.checkpoint import load_checkpoint, save_checkpoint
+from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+from training import evaluate, snapshot_sweep
+
+
+def write_snapshot(run_dir, env_id, frames, seed, name=None):
+    """An untrained agent (its own seed) saved as the run's snapshot at ``frames``."""
+    path = run_dir / (name or f"snapshots/agent-{frames}.safetensors")
+    make_untrained_checkpoint(env_id, path, seed)
+    agent, info = load_checkpoint(path)
+    return save_checkpoint(path, agent, replace(info, frames=frames))
+
+
+def test_the_sweep_rolls_out_each_snapshot_as_evaluate_does_and_only_once(tmp_path, monkeypatch):
+    for frames, seed in ((200, 1), (100, 2)):
+        write_snapshot(tmp_path, "Gridworld", frames, seed)
+    write_snapshot(tmp_path, "Gridworld", 300, 3, name="agent.safetensors")  # the final agent counts too
+    rows = snapshot_sweep.sweep(tmp_path, tasks=6, seed=4, train_tasks=False, log=lambda _: None)
+
+    assert [row["frames"] for row in rows] == [100, 200, 300]
+    agent, _ = load_checkpoint(tmp_path / "snapshots" / "agent-200.safetensors")
+    returns = evaluate.test_rollout(agent, "Gridworld", 6, 4, 4, deterministic=True).returns[:, 0]  # trained on 4 episodes
+    assert np.isclose(rows[1]["return_1"], returns.mean())
+    assert "success_1" not in rows[1]  # the Gridworld reports no success
+    assert snapshot_sweep.read_rows(snapshot_sweep.sweep_file(tmp_path, 6, 4, False)) == rows
+
+    evaluated = []
+    monkeypatch.setattr(snapshot_sweep, "evaluate_checkpoint", lambda path, *args: evaluated.append(path) or
+                        {"frames": 400, "checkpoint": str(path), "return_1": 0.0, "return_1_low": 0.0,
+                         "return_1_high": 0.0})
+    write_snapshot(tmp_path, "Gridworld", 400, 4)
+    again = snapshot_sweep.sweep(tmp_path, tasks=6, seed=4, train_tasks=False, from_frames=200, log=lambda _: None)
+    assert evaluated == [tmp_path / "snapshots" / "agent-400.safetensors"]  # the rest came from the file
+    assert [row["frames"] for row in again] == [200, 300, 400] and again[:2] == rows[1:]
+    # Another task set is another sweep.
+    assert not snapshot_sweep.sweep_file(tmp_path, 6, 4, True).exists()
+
+
+def test_the_sweep_keeps_meta_world_success_per_episode_and_the_best_is_by_success(tmp_path):
+    write_snapshot(tmp_path, "ML1Reach", 100, 0)
+    (row,) = snapshot_sweep.sweep(tmp_path, tasks=2, seed=0, train_tasks=True, log=lambda _: None)
+    assert {"success_1", "success_2"} <= row.keys() and 0 <= row["success_1"] <= 1
+
+    rows = [{"frames": 1, "return_1": 9.0, "success_1": 0.2}, {"frames": 2, "return_1": 5.0, "success_1": 0.4},
+            {"frames": 3, "return_1": 7.0, "success_1": 0.4}]
+    assert snapshot_sweep.best_row(rows)["frames"] == 3  # success first, return among equals
+    assert snapshot_sweep.best_row([{"frames": 1, "return_1": 2.0}, {"frames": 2, "return_1": 3.0}])["frames"] == 2

@@ -1,0 +1,122 @@
+"""Evaluate every snapshot of a run, to choose the agent to ship on tasks apart from those reported.
+
+    python -m training.snapshot_sweep RUN_DIR [RUN_DIR ...] [--tasks 50] [--seed 0] [--train-tasks]
+        [--from-frames N] [--plot FILE]
+
+Runs can oscillate (a sparse-reward strategy found and lost again; Meta-World success swinging
+by tens of points from one snapshot to the next), which makes the last checkpoint a poor pick.
+Each snapshot in RUN_DIR/snapshots, and the run's final agent, is rolled out deterministically
+on ``--tasks`` held-out tasks (``--train-tasks``: the training set) for the episodes it was trained
+on. The rows go to RUN_DIR/snapshot_sweep-{held-out,train}-seedS-tasksN.csv as each is done, and a
+rerun evaluates only the snapshots not in it yet. The best is the one with the highest episode-1
+success rate where the environment reports success, else (and among equals) the highest
+episode-1 return. Choose on one set of tasks (``--seed 1`` or ``--train-tasks``) and report the
+chosen agent on another (``training.evaluate``): the best of many snapshots on the reported
+tasks overstates it.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+from pathlib import Path
+
+import torch
+
+from fastadapt_ros.checkpoint import load_checkpoint
+from training.evaluate import confidence_interval, test_rollout
+
+
+def sweep_file(run_dir: Path, tasks: int, seed: int, train_tasks: bool) -> Path:
+    """Where the sweep of ``run_dir`` on this task set keeps its rows."""
+    return run_dir / f"snapshot_sweep-{'train' if train_tasks else 'held-out'}-seed{seed}-tasks{tasks}.csv"
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a sweep file, numbers as numbers (``frames`` an int)."""
+    rows = []
+    for raw in csv.DictReader(open(path)):
+        row = {key: (value if key == "checkpoint" else float(value)) for key, value in raw.items() if value != ""}
+        row["frames"] = int(row["frames"])
+        rows.append(row)
+    return rows
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """All rows, by frames; written beside and renamed, so a killed sweep leaves the last whole file."""
+    fields = list(dict.fromkeys(key for row in rows for key in row))
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "w", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerows(sorted(rows, key=lambda row: row["frames"]))
+    os.replace(partial, path)
+
+
+def evaluate_checkpoint(path: Path, tasks: int, seed: int, train_tasks: bool) -> dict:
+    """One row: the checkpoint's frames, episode-1 return with its 95% interval, success per episode."""
+    agent, info = load_checkpoint(path)
+    episodes = int(info.extra.get("episodes_per_task", 1))
+    rollout = test_rollout(agent, info.env_id, tasks, episodes, seed, deterministic=True, train_tasks=train_tasks)
+    mean, low, high = confidence_interval(rollout.returns[:, 0])
+    row = {"frames": info.frames, "checkpoint": str(path), "return_1": mean, "return_1_low": low,
+           "return_1_high": high}
+    if rollout.successes is not None:
+        row.update({f"success_{k + 1}": float(rate) for k, rate in enumerate(rollout.successes.mean(0))})
+    return row
+
+
+def best_row(rows: list[dict]) -> dict:
+    """The highest episode-1 success rate (where there is one), then the highest episode-1 return."""
+    return max(rows, key=lambda row: (row.get("success_1", 0.0), row["return_1"]))
+
+
+def describe(row: dict) -> str:
+    successes = sorted(key for key in row if key.startswith("success_"))
+    text = f"{row['frames']:>12,}  return {row['return_1']:9.1f} [{row['return_1_low']:9.1f}, {row['return_1_high']:9.1f}]"
+    return text + "".join(f"  success ep{key.split('_')[1]} {row[key]:4.0%}" for key in successes)
+
+
+def sweep(run_dir: Path, tasks: int, seed: int, train_tasks: bool, from_frames: int = 0, log=print) -> list[dict]:
+    """The rows of every snapshot of ``run_dir`` from ``from_frames`` on, evaluating those not yet swept."""
+    path = sweep_file(run_dir, tasks, seed, train_tasks)
+    rows = {row["frames"]: row for row in read_rows(path)} if path.exists() else {}
+    checkpoints = [c for c in [*(run_dir / "snapshots").glob("agent-*.safetensors"), run_dir / "agent.safetensors"]
+                   if c.exists()]
+    frames = {c: load_checkpoint(c)[1].frames for c in checkpoints}
+    for checkpoint in sorted(checkpoints, key=frames.get):
+        if frames[checkpoint] < from_frames or frames[checkpoint] in rows:
+            continue
+        rows[frames[checkpoint]] = evaluate_checkpoint(checkpoint, tasks, seed, train_tasks)
+        write_rows(path, list(rows.values()))
+        log(describe(rows[frames[checkpoint]]))
+    return sorted((row for row in rows.values() if row["frames"] >= from_frames), key=lambda row: row["frames"])
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", type=Path, nargs="+")
+    parser.add_argument("--tasks", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--train-tasks", action="store_true",
+                        help="roll out on the training task set (Meta-World's train goals) instead of the held-out one")
+    parser.add_argument("--from-frames", type=int, default=0, help="leave out snapshots from before this many frames")
+    parser.add_argument("--plot", type=Path, help="draw the runs' episode-1 success (or return) over frames here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    sweeps = {}
+    for run_dir in args.run_dirs:
+        print(f"{run_dir}: {args.tasks} {'training' if args.train_tasks else 'held-out'} tasks, seed {args.seed}")
+        rows = sweep(run_dir, args.tasks, args.seed, args.train_tasks, args.from_frames)
+        if not rows:
+            raise SystemExit(f"{run_dir} has no snapshots from {args.from_frames:,} frames on")
+        print(f"  best: {describe(best_row(rows)).strip()}\n        {best_row(rows)['checkpoint']}")
+        sweeps[run_dir.name] = rows
+    if args.plot:
+        from training.plots import plot_snapshot_sweeps
+
+        print(plot_snapshot_sweeps(sweeps, args.plot))
+
+
+if __name__ == "__main__":
+    main()
