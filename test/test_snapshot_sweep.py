@@ -26,7 +26,8 @@ def test_the_sweep_rolls_out_each_snapshot_as_evaluate_does_and_only_once(tmp_pa
 
     assert [row["frames"] for row in rows] == [100, 200, 300]
     agent, _ = load_checkpoint(tmp_path / "snapshots" / "agent-200.safetensors")
-    returns = evaluate.test_rollout(agent, "Gridworld", 6, 4, 4, deterministic=True).returns[:, 0]  # trained on 4 episodes
+    # The Gridworld agent is trained on 4 episodes per task.
+    returns = evaluate.test_rollout(agent, "Gridworld", 6, 4, 4, deterministic=True).returns[:, 0]
     assert np.isclose(rows[1]["return_1"], returns.mean())
     assert "success_1" not in rows[1]  # the Gridworld reports no success
     assert snapshot_sweep.read_rows(snapshot_sweep.sweep_file(tmp_path, 6, 4, False)) == rows

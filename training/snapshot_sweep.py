@@ -73,7 +73,8 @@ def best_row(rows: list[dict]) -> dict:
 
 def describe(row: dict) -> str:
     successes = sorted(key for key in row if key.startswith("success_"))
-    text = f"{row['frames']:>12,}  return {row['return_1']:9.1f} [{row['return_1_low']:9.1f}, {row['return_1_high']:9.1f}]"
+    interval = f"[{row['return_1_low']:9.1f}, {row['return_1_high']:9.1f}]"
+    text = f"{row['frames']:>12,}  return {row['return_1']:9.1f} {interval}"
     return text + "".join(f"  success ep{key.split('_')[1]} {row[key]:4.0%}" for key in successes)
 
 
