@@ -83,6 +83,8 @@ class SimNode(Node):
 
         self.finished = threading.Event()
         self.episode_returns: list[float] = []
+        #: Whether each finished episode succeeded (``success`` at any step), where the env reports it.
+        self.episode_successes: list[bool] = []
         self.steps_published = 0
         self.actions_applied = 0
         self.actions_rejected = 0
@@ -91,6 +93,7 @@ class SimNode(Node):
         self._first_action_at: float | None = None
         self._restart_request: str | None = None
         self._episode_return = 0.0
+        self._episode_success = False
         self._sim_steps = 0
         self._pending: StepResult | None = None
         self._pending_msg: Float64MultiArray | None = None
@@ -158,13 +161,15 @@ class SimNode(Node):
             max_episodes = self.get_parameter("max_episodes").value
             if max_episodes and len(self.episode_returns) >= max_episodes:
                 self.finished.set()
-                self.get_logger().info(f"finished {max_episodes} episodes: {self.loop_summary()}")
+                succeeded = f" ({sum(self.episode_successes)} succeeded)" if self.env.reports_success else ""
+                self.get_logger().info(f"finished {max_episodes} episodes{succeeded}: {self.loop_summary()}")
                 return
             result = self.bamdp.next_episode()
         else:
             result = self.bamdp.step(action)
             self._sim_steps += 1
             self._episode_return += result.reward
+            self._episode_success |= bool(result.info.get("success", False))
         self._publish(result)
 
     def _parse_action(self, data) -> np.ndarray | None:
@@ -188,7 +193,7 @@ class SimNode(Node):
             task = self.bamdp.task
             self._task_pub.publish(ri.labelled_array(Float64MultiArray, task, ",".join(self.env.task_names)))
         if result.episode_start:
-            self._episode_return = 0.0
+            self._episode_return, self._episode_success = 0.0, False
         self._pending = result
         stamp = self._publish_sim_time()
         joints = self.env.joint_state()
@@ -215,10 +220,14 @@ class SimNode(Node):
         if result.episode_start:
             return  # nothing was done in this episode yet
         self.episode_returns.append(self._episode_return)
+        success = ""
+        if self.env.reports_success:
+            self.episode_successes.append(self._episode_success)
+            success = ", success" if self._episode_success else ", no success"
         task = ", ".join(f"{n}={v:+.3g}" for n, v in zip(self.env.task_names, self.bamdp.task))
         self.get_logger().info(
             f"task {result.task_index} ({task}) episode {result.episode + 1}/{self.bamdp.episodes_per_task}: "
-            f"return {self._episode_return:.2f} over {result.t} steps{note}"
+            f"return {self._episode_return:.2f} over {result.t} steps{success}{note}"
         )
 
     def _while_waiting(self) -> None:

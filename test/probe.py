@@ -11,7 +11,7 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
-    SAFE_ACTION_LABEL, Transition, answered_step, array_label, decode_transition, obs_names_from_label,
+    SAFE_ACTION_LABEL, Transition, answered_step, array_label, decode_transition, obs_names_from_label, step_label,
 )
 
 
@@ -96,3 +96,16 @@ class TransitionDriver(Probe):
 
     def send_raw(self, data, label: str) -> None:
         self.transition_pub.publish(ri.labelled_array(Float64MultiArray, data, label))
+
+
+class FakePolicy(Probe):
+    """Stands in for a policy node: records what the sim sends and publishes the actions it is given."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.destroy_subscription(self.action_sub)  # so action_pub's matched count is the sim alone
+        self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
+
+    def act(self, values, step=None, label=None):
+        label = label or (step_label(step) if step is not None else "action")
+        self.action_pub.publish(ri.labelled_array(Float64MultiArray, values, label))

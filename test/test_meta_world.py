@@ -174,6 +174,34 @@ def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks):
     assert tuple(sim.bamdp.task) in test
 
 
+def test_sim_node_reports_which_episodes_succeeded(ros):
+    """Over DDS: the hand driven to the goal in episode 1 succeeds, left still in episode 2 it does not."""
+    from rclpy.parameter import Parameter
+
+    from probe import FakePolicy
+    from ros_harness import wait_for
+    from sim_bridge.sim_node import SimNode
+
+    class ScriptedReach(FakePolicy):
+        def _on_transition(self, msg):
+            super()._on_transition(msg)
+            with self.lock:
+                if not self.task_msgs:
+                    return  # the goal comes on its own topic; act on the sim's re-send
+                step = max(self.transitions)
+                obs, episode, goal = self.transitions[step].obs, self.transitions[step].episode, self.task_msgs[-1][3:]
+            move = np.clip(20 * (goal - obs[:3]), -1, 1) if episode == 0 else np.zeros(3)
+            self.act(np.append(move, 0.0), step=step)
+
+    driver = ros.start(ScriptedReach)
+    sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value="ML1Reach"),
+                                                  Parameter("max_episodes", value=2),
+                                                  Parameter("min_subscribers", value=1)])
+    wait_for(sim.finished.is_set, 60, "two episodes")
+    assert sim.episode_successes == [True, False] and len(sim.episode_returns) == 2
+    assert driver.task_msgs
+
+
 @pytest.mark.parametrize("env_id", ["ML1Push", "ML1PickPlace"])
 def test_the_pad_contact_check_is_the_benchmarks_own(env_id):
     """Hand onto the object with the gripper closing, then pressed on the table beside it: our

@@ -3,26 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 from rclpy.parameter import Parameter
-from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.policy_node import PolicyNode
-from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, step_label
-from probe import Probe
+from fastadapt_ros.wire_format import SAFE_ACTION_LABEL
+from probe import FakePolicy
 from ros_harness import wait_for
 from sim_bridge.sim_node import SimNode
-
-
-class FakePolicy(Probe):
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.destroy_subscription(self.action_sub)  # so action_pub's matched count is the sim alone
-        self.action_pub = self.create_publisher(Float64MultiArray, ri.ACTION_TOPIC, ri.STREAM_QOS)
-
-    def act(self, values, step=None, label=None):
-        label = label or (step_label(step) if step is not None else "action")
-        self.action_pub.publish(ri.labelled_array(Float64MultiArray, values, label))
 
 
 def call(node, service, timeout=20):
