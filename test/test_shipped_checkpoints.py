@@ -60,3 +60,11 @@ def test_the_belief_trace_is_the_spread_across_tasks_over_the_posterior_std():
     logvars = np.log(np.array([0.5, 0.1, 0.1]) ** 2) * np.ones((400, 1))  # posterior stds 0.5, 0.1, 0.1
     assert belief_trace(means, logvars) == pytest.approx(0.5)  # the third dimension: 0.05 / 0.1
     assert belief_trace(means * 10, logvars + 2 * np.log(10)) == pytest.approx(0.5)  # scale-free
+
+
+def test_the_shipped_ml1_reach_agent_reaches_test_goals_in_its_first_episode():
+    from training.evaluate import test_rollout
+
+    agent, info = load_checkpoint(Path(default_checkpoint()).with_name("ML1ReachFreshGoals-varibad.safetensors"))
+    rollout = test_rollout(agent, info.env_id, 20, 1, seed=0, deterministic=True)  # the benchmark's test goals
+    assert rollout.successes[:, 0].mean() >= 0.35  # this agent: 0.5; the run's 3.264e7 snapshot: 0
