@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.checkpoint import load_checkpoint, read_checkpoint_info
 from training.evaluate import confidence_interval, test_rollout
 
 
@@ -34,11 +34,11 @@ def sweep_file(run_dir: Path, tasks: int, seed: int, train_tasks: bool) -> Path:
 
 def read_rows(path: Path) -> list[dict]:
     """The rows of a sweep file, numbers as numbers (``frames`` an int)."""
-    rows = []
-    for raw in csv.DictReader(open(path)):
-        row = {key: (value if key == "checkpoint" else float(value)) for key, value in raw.items() if value != ""}
+    with open(path, newline="") as f:
+        rows = [{key: (value if key == "checkpoint" else float(value)) for key, value in raw.items() if value != ""}
+                for raw in csv.DictReader(f)]
+    for row in rows:
         row["frames"] = int(row["frames"])
-        rows.append(row)
     return rows
 
 
@@ -84,7 +84,7 @@ def sweep(run_dir: Path, tasks: int, seed: int, train_tasks: bool, from_frames: 
     rows = {row["frames"]: row for row in read_rows(path)} if path.exists() else {}
     checkpoints = [c for c in [*(run_dir / "snapshots").glob("agent-*.safetensors"), run_dir / "agent.safetensors"]
                    if c.exists()]
-    frames = {c: load_checkpoint(c)[1].frames for c in checkpoints}
+    frames = {c: read_checkpoint_info(c).frames for c in checkpoints}
     for checkpoint in sorted(checkpoints, key=frames.get):
         if frames[checkpoint] < from_frames or frames[checkpoint] in rows:
             continue
@@ -111,7 +111,8 @@ def main(argv=None) -> None:
         rows = sweep(run_dir, args.tasks, args.seed, args.train_tasks, args.from_frames)
         if not rows:
             raise SystemExit(f"{run_dir} has no snapshots from {args.from_frames:,} frames on")
-        print(f"  best: {describe(best_row(rows)).strip()}\n        {best_row(rows)['checkpoint']}")
+        best = best_row(rows)
+        print(f"  best: {describe(best).strip()}\n        {best['checkpoint']}")
         sweeps[run_dir.name] = rows
     if args.plot:
         from training.plots import plot_snapshot_sweeps
