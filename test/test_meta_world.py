@@ -14,10 +14,12 @@ from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.meta_world import BENCHMARK_SEED, object_quaternion
 from sim_bridge.registry import make_env
 from training import evaluate
+from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND
 
 BENCHMARKS = {"ML1Reach": "reach-v3", "ML1Push": "push-v3", "ML1PickPlace": "pick-place-v3"}
 #: The same tasks with the reward of Meta-World v1 (the thesis's), as the v3 environments compute it.
-V1_REWARD = {"ML1ReachRewardV1": "reach-v3", "ML1PushRewardV1": "push-v3", "ML1PickPlaceRewardV1": "pick-place-v3"}
+V1_REWARD = {"ML1ReachRewardV1": "reach-v3", "ML1PushRewardV1": "push-v3", "ML1PickPlaceRewardV1": "pick-place-v3",
+             "ML1ReachRewardV1FreshGoals": "reach-v3"}
 
 
 @pytest.fixture(scope="module")
@@ -111,10 +113,10 @@ def test_a_goal_outside_the_benchmark_only_when_allowed_and_then_used():
         MultiEpisodeEnv(make_env("SparseML1Reach"), 1, fixed_task=goal)
 
 
-@pytest.mark.parametrize("env_id", ["ML1ReachFreshGoals", "ML1PushFreshGoals"])
+@pytest.mark.parametrize("env_id", ["ML1ReachFreshGoals", "ML1PushFreshGoals", "ML1ReachRewardV1FreshGoals"])
 def test_fresh_goal_variants_train_on_new_draws_of_the_benchmarks_distribution(benchmarks, env_id):
     env, rng = make_env(env_id), np.random.default_rng(0)
-    benchmark = benchmarks[BENCHMARKS[env_id.replace("FreshGoals", "")]]
+    benchmark = benchmarks[{**BENCHMARKS, **V1_REWARD}[env_id.replace("FreshGoals", "")]]
     train, test = goals(benchmark.train_tasks), goals(benchmark.test_tasks)
     space = env._env._random_reset_space
     # The rule the draws follow is the one the benchmark's own 100 goals were made by.
@@ -143,6 +145,21 @@ def test_an_episode_on_a_fresh_goal_rewards_that_goal(benchmarks):
     rewards, successes = scripted_reach(bamdp, 150)
     assert tuple(bamdp.task) not in goals(benchmarks["reach-v3"].train_tasks)
     assert any(successes) and rewards[-1] > rewards[0]
+
+
+def test_the_miss_report_measures_from_the_fingertip_that_success_is_judged_by():
+    env = make_env("ML1Reach")
+    env.use_held_out_tasks()
+    bamdp = MultiEpisodeEnv(env, 1, seed=2)
+    result, goal, rng = bamdp.start_task(), bamdp.task[3:], np.random.default_rng(0)
+    seen = set()
+    for _ in range(200):
+        toward = np.clip(20 * (goal - result.obs[:3] + FINGERTIP_BELOW_HAND), -1, 1)
+        result = bamdp.step(np.append(toward + rng.normal(0, 0.5, 3), rng.uniform(-1, 1)))
+        distance = np.linalg.norm(result.obs[:3] - FINGERTIP_BELOW_HAND - goal)
+        seen.add(result.info["success"])
+        assert result.info["success"] == (distance <= 0.05) or abs(distance - 0.05) < 1e-3
+    assert seen == {True, False}
 
 
 def test_the_arm_reports_its_joints_and_actions_move_the_hand():
