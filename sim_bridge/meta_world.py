@@ -12,7 +12,7 @@ episode counts as a success if it is set at any step.
 The ``FreshGoals`` variants leave the benchmark's protocol on one point, to measure what its
 50 train goals cost: they train on a new task vector at every draw, made as the benchmark made
 its own (uniform over the environment's reset space, the object at least 15 cm from the goal in
-x-y), and evaluate on the same 50 test goals.
+x-y), and evaluate on the same 50 test goals; ``ML1ReachRewardV1FreshGoals`` does so with v1's reward.
 
 Meta-World keeps a task as a pickle of its own making (``metaworld.Task``), built here in this
 process: no file is ever unpickled.
