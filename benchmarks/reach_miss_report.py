@@ -50,7 +50,7 @@ def main(argv=None) -> None:
         distance = np.linalg.norm(fingertip - goals[None], axis=-1)
         success = rollout.successes[:, k]
         end_error = np.abs(fingertip[-1] - goals)
-        closest = np.sort(distance.min(0)[~success]) * 100
+        closest = distance.min(0)[~success] * 100
         print(f"episode {k + 1}: success {success.mean():.0%}; failures' closest approach (cm): "
               + (f"median {np.median(closest):.1f}, range {closest.min():.1f}-{closest.max():.1f}"
                  if len(closest) else "none failed"))
