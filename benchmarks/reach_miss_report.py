@@ -41,7 +41,8 @@ def main(argv=None) -> None:
         parser.error(f"{args.checkpoint} was trained on {info.env_id}, not a Meta-World reach distribution")
     rollout = test_rollout(agent, info.env_id, args.tasks, args.episodes, args.seed, deterministic=True)
     goals, names = rollout.tasks[:, GOAL], TASK_NAMES[GOAL]
-    far = np.abs(goals - goals.mean(0)) > np.median(np.abs(goals - goals.mean(0)), axis=0)
+    off_centre = np.abs(goals - goals.mean(0))
+    far = off_centre > np.median(off_centre, axis=0)
     # Messages per episode: the start observation, then one per step.
     per_episode = env.horizon + 1
     print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} test goals, mean actions")

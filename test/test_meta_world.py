@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.meta_world import BENCHMARK_SEED, object_quaternion
 from sim_bridge.registry import make_env
 from training import evaluate
-from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND
 
 BENCHMARKS = {"ML1Reach": "reach-v3", "ML1Push": "push-v3", "ML1PickPlace": "pick-place-v3"}
 #: The same tasks with the reward of Meta-World v1 (the thesis's), as the v3 environments compute it.
