@@ -1,9 +1,10 @@
 """Where a Meta-World reach agent misses its goals: success by goal axis and how close failures came.
 
-    PYTHONPATH=. python benchmarks/reach_miss_report.py CHECKPOINT [--tasks 50] [--episodes 2] [--seed 0]
+    PYTHONPATH=. python benchmarks/reach_miss_report.py CHECKPOINT [--tasks 50] [--episodes 2] [--seed 0] [--sample]
 
-Rolls the agent out deterministically on the benchmark's test goals (``training.evaluate``'s
-rollout) and prints, per episode: the success rate; the closest approach of the failed episodes
+Rolls the agent out on the benchmark's test goals (``training.evaluate``'s rollout) with its
+mean action, or with sampled actions (``--sample``: what the policy's noise finds that its mean
+does not), and prints, per episode: the success rate; the closest approach of the failed episodes
 (success is a fingertip within 5 cm of the goal); per goal axis, the correlation of where the
 fingertip ended with where the goal is (1: the agent found that coordinate) and its mean
 absolute end error on successes and failures; and the success rate of goals near to and far
@@ -33,19 +34,22 @@ def main(argv=None) -> None:
     parser.add_argument("--tasks", type=int, default=50)
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sample", action="store_true", help="sample actions instead of taking the mean")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     agent, info = load_checkpoint(args.checkpoint)
     env = make_env(info.env_id)
     if not getattr(env, "benchmark_name", "").startswith("reach"):
         parser.error(f"{args.checkpoint} was trained on {info.env_id}, not a Meta-World reach distribution")
-    rollout = test_rollout(agent, info.env_id, args.tasks, args.episodes, args.seed, deterministic=True)
+    rollout = test_rollout(agent, info.env_id, args.tasks, args.episodes, args.seed,
+                           deterministic=not args.sample)
     goals, names = rollout.tasks[:, GOAL], TASK_NAMES[GOAL]
     off_centre = np.abs(goals - goals.mean(0))
     far = off_centre > np.median(off_centre, axis=0)
     # Messages per episode: the start observation, then one per step.
     per_episode = env.horizon + 1
-    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} test goals, mean actions")
+    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} test goals, "
+          f"{'sampled' if args.sample else 'mean'} actions")
     for k in range(args.episodes):
         fingertip = rollout.obs[k * per_episode:(k + 1) * per_episode, :, 0:3] - FINGERTIP_BELOW_HAND
         distance = np.linalg.norm(fingertip - goals[None], axis=-1)
