@@ -6,9 +6,10 @@ import pickle
 import metaworld
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
-from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND
+from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND, x_sweep
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.bamdp import MultiEpisodeEnv
@@ -160,6 +161,24 @@ def test_the_miss_report_measures_from_the_fingertip_that_success_is_judged_by()
         seen.add(result.info["success"])
         assert result.info["success"] == (distance <= 0.05) or abs(distance - 0.05) < 1e-3
     assert seen == {True, False}
+
+
+def test_a_forced_sweep_moves_the_hand_sideways_from_each_bamdps_own_step(tmp_path):
+    agent, _ = load_checkpoint(make_untrained_checkpoint("ML1Reach", tmp_path / "reach.safetensors", seed=0))
+    starts, quarter = np.array([5, 20]), 3
+    free = evaluate.test_rollout(agent, "ML1Reach", 2, 1, seed=0, deterministic=True)
+    sweep = x_sweep(starts, quarter)
+    swept = evaluate.test_rollout(agent, "ML1Reach", 2, 1, seed=0, deterministic=True, override=sweep)
+    pattern = np.repeat([1.0, -1.0, 1.0], [quarter, 2 * quarter, quarter])
+    for i, start in enumerate(starts):
+        # Message m + 1 holds the action applied at step m, as the agent was told it.
+        during = slice(start + 1, start + 1 + len(pattern))
+        np.testing.assert_array_equal(swept.actions[during, i, 0], pattern)
+        np.testing.assert_array_equal(swept.actions[:start + 1, i], free.actions[:start + 1, i])
+        assert swept.obs[start + 1 + quarter, i, 0] > swept.obs[start + 1, i, 0] + 0.005  # moved right
+        assert not np.allclose(swept.means[start + 2, i], free.means[start + 2, i])
+    own = torch.zeros(2, 4)
+    assert sweep(1, starts[0], own) is own  # episode 2 is the agent's own
 
 
 def test_the_arm_reports_its_joints_and_actions_move_the_hand():

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,8 +55,13 @@ def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
 
 @torch.no_grad()
 def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
-                 deterministic: bool, train_tasks: bool = False) -> TestRollout:
-    """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks (or training tasks)."""
+                 deterministic: bool, train_tasks: bool = False,
+                 override: Callable[[int, int, torch.Tensor], torch.Tensor] | None = None) -> TestRollout:
+    """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks (or training tasks).
+
+    ``override(episode, step, applied)``, where given, replaces the applied actions [N, A] at each
+    step (a scripted move, for diagnostics); the agent is told the action that was applied.
+    """
     envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks)
     n = len(envs)
     yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
@@ -67,8 +73,10 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed:
     trace, rewards, actions = [(obs, belief)], [np.zeros(n)], [agent.null_action(n)]
     returns, successes = np.zeros((n, episodes)), np.zeros((n, episodes), dtype=bool)
     for episode in range(episodes):
-        for _ in range(envs.horizon):
+        for step in range(envs.horizon):
             applied = agent.applied_action(out.action)
+            if override is not None:
+                applied = override(episode, step, applied)
             obs, reward, _ = envs.step(applied)
             returns[:, episode] += reward.numpy()
             if envs.reports_success:
