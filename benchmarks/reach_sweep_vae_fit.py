@@ -72,7 +72,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
     parser.add_argument("--trajectories", type=int, default=64, help="BAMDPs to train the VAE on")
-    parser.add_argument("--updates", type=int, default=400)
+    parser.add_argument("--updates", type=int, default=400, help="VAE updates; 0: report the checkpoint only")
     parser.add_argument("--no-sweep", action="store_true", help="train on the agent's own behaviour only")
     parser.add_argument("--tasks", type=int, default=50, help="test goals to report on")
     parser.add_argument("--seed", type=int, default=0)
@@ -92,6 +92,8 @@ def main(argv=None) -> None:
     print(f"{'':>28}  {'R² ' + '/'.join(names) + ' before':>17}  {'after the sweep':>17}  "
           f"{'at the end':>17}  {'reward RMSE':>12}")
     report("the checkpoint", agent, info.env_id, args.tasks, args.seed, names)
+    if args.updates == 0:  # only the checkpoint's own belief, e.g. to compare runs' snapshots
+        return
 
     rng = np.random.default_rng(args.seed)
     starts = rng.integers(0, env.horizon - 4 * QUARTER, args.trajectories)

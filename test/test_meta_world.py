@@ -10,6 +10,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND, x_sweep
+from benchmarks.reach_sweep_vae_fit import vae_batch
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.bamdp import MultiEpisodeEnv
@@ -179,6 +180,24 @@ def test_a_forced_sweep_moves_the_hand_sideways_from_each_bamdps_own_step(tmp_pa
         assert not np.allclose(swept.means[start + 2, i], free.means[start + 2, i])
     own = torch.zeros(2, 4)
     assert sweep(1, starts[0], own) is own  # episode 2 is the agent's own
+
+
+def test_the_sweep_fit_trains_the_vae_on_the_transitions_the_beliefs_were_computed_from(tmp_path):
+    """Fed back through the encoder, the batch reproduces every belief of the rollout it came from."""
+    agent, _ = load_checkpoint(make_untrained_checkpoint("SparsePointRobot", tmp_path / "point.safetensors"))
+    horizon, episodes = make_env("SparsePointRobot").horizon, 2
+    rollout = evaluate.test_rollout(agent, "SparsePointRobot", 3, episodes, seed=0, deterministic=False)
+    batch = vae_batch(agent, rollout, horizon, episodes)
+    assert batch["rewards"].shape == (episodes * horizon, 3)
+    with torch.no_grad():
+        beliefs = agent.encoder.sequence(agent.prior(3), batch["actions"], batch["rewards"][..., None],
+                                         agent.vae_states(batch["next_obs"]))
+    after_transition = np.r_[1:horizon + 1, horizon + 2:2 * horizon + 2]  # messages, less the episode starts
+    np.testing.assert_allclose(torch.stack([b.mean for b in beliefs]).numpy(), rollout.means[after_transition],
+                               atol=1e-5)
+    # Each episode's first transition starts from its start, not from where the last one ended.
+    np.testing.assert_array_equal(batch["prev_obs"][horizon].numpy(), rollout.obs[horizon + 1])
+    assert not np.allclose(batch["prev_obs"][horizon], batch["next_obs"][horizon - 1])
 
 
 def test_the_arm_reports_its_joints_and_actions_move_the_hand():
