@@ -55,7 +55,7 @@ def vae_batch(agent: Agent, rollout: TestRollout, horizon: int, episodes: int) -
             "rewards": as_tensor(rollout.rewards[nxt]), "next_obs": as_tensor(rollout.obs[nxt])}
 
 
-def report(label: str, agent: Agent, env_id: str, tasks: int, seed: int, names: list[str]) -> None:
+def report(label: str, agent: Agent, env_id: str, tasks: int, seed: int) -> None:
     rollout = test_rollout(agent, env_id, tasks, 1, seed, deterministic=True,
                            override=x_sweep(np.full(tasks, TEST_SWEEP_AT), QUARTER))
     goals = rollout.tasks[:, GOAL]
@@ -91,7 +91,7 @@ def main(argv=None) -> None:
           f"{args.tasks} test goals, sweep at step {TEST_SWEEP_AT}")
     print(f"{'':>28}  {'R² ' + '/'.join(names) + ' before':>17}  {'after the sweep':>17}  "
           f"{'at the end':>17}  {'reward RMSE':>12}")
-    report("the checkpoint", agent, info.env_id, args.tasks, args.seed, names)
+    report("the checkpoint", agent, info.env_id, args.tasks, args.seed)
     if args.updates == 0:  # only the checkpoint's own belief, e.g. to compare runs' snapshots
         return
 
@@ -115,7 +115,7 @@ def main(argv=None) -> None:
                 nn.utils.clip_grad_norm_(module.parameters(), limit)
         optimiser.step()
         if (update + 1) % max(1, args.updates // 4) == 0:
-            report(f"after {update + 1} updates", tuned, info.env_id, args.tasks, args.seed, names)
+            report(f"after {update + 1} updates", tuned, info.env_id, args.tasks, args.seed)
 
 
 if __name__ == "__main__":
