@@ -32,15 +32,27 @@ from sim_bridge.registry import make_env  # noqa: E402
 from training.evaluate import TestRollout, test_rollout  # noqa: E402
 
 
+def rollout_transitions(agent: Agent, rollout: TestRollout, episodes: int) -> dict[str, torch.Tensor]:
+    """The rollout's transitions as the trainer stores them for the VAE, [episodes x horizon, N, ...]:
+    prev_obs, actions (as the encoder takes them), rewards, next_obs (raw); episode starts are not
+    transitions."""
+    per_episode = len(rollout.obs) // episodes  # the start message, then one per step
+    prev = np.concatenate([np.arange(k * per_episode, (k + 1) * per_episode - 1) for k in range(episodes)])
+    following = prev + 1
+    as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
+    actions = agent.encoder_action(torch.as_tensor(rollout.actions[following]).flatten(0, 1)).reshape(
+        len(following), rollout.actions.shape[1], -1)
+    return {"prev_obs": as_tensor(rollout.obs[prev]), "actions": actions,
+            "rewards": as_tensor(rollout.rewards[following]), "next_obs": as_tensor(rollout.obs[following])}
+
+
 @torch.no_grad()
 def decoder_rmse(agent: Agent, rollout: TestRollout, means: np.ndarray) -> float:
-    """RMSE of the episode's rewards decoded from one belief mean per task, ``means`` [N, L]."""
+    """RMSE of a one-episode rollout's rewards decoded from one belief mean per task, ``means`` [N, L]."""
     decoder = agent.reward_decoder
-    prev_obs, next_obs = (agent.vae_states(torch.as_tensor(rollout.obs[s], dtype=torch.float32))
-                          for s in (slice(0, -1), slice(1, None)))
-    actions = agent.encoder_action(torch.as_tensor(rollout.actions[1:]).flatten(0, 1)).reshape(
-        *rollout.actions[1:].shape[:2], -1)
-    rewards = torch.as_tensor(rollout.rewards[1:], dtype=torch.float32)
+    batch = rollout_transitions(agent, rollout, 1)
+    prev_obs, next_obs = agent.vae_states(batch["prev_obs"]), agent.vae_states(batch["next_obs"])
+    actions, rewards = batch["actions"], batch["rewards"]
     latent = torch.as_tensor(means, dtype=torch.float32).expand(len(rewards), -1, -1)
     predicted = decoder.expected_reward_signal(decoder(latent, prev_obs, actions, next_obs))
     target = (rewards > 0).to(torch.float32) if decoder.arch.likelihood == "bernoulli" else rewards

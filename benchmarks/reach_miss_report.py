@@ -13,10 +13,10 @@ from the goal region's centre along each axis (median split).
 
 ``--probe STEP`` asks whether the agent could use the sideways move it does not make: from step
 STEP of episode 1 the hand's x action is overridden, full right for N steps, full left for 2N,
-full right for N (a sweep of about N cm each way and back; y, z and the gripper stay the agent's),
-and then the agent has control again. Episode 1 then counts as a success only where the fingertip
-comes within 5 cm after the sweep, which may pass the goal by itself. A figure-printing script,
-not a test.
+full right for N (at most N cm each way and back, about 7 cm for N = 10 as the hand lags; y, z
+and the gripper stay the agent's), and then the agent has control again. Episode 1 then counts as
+a success only where the fingertip comes within 5 cm after the sweep, which may pass the goal by
+itself. A figure-printing script, not a test.
 """
 from __future__ import annotations
 
@@ -36,6 +36,11 @@ from training.evaluate import test_rollout
 FINGERTIP_BELOW_HAND = np.array([0.0, 0.0, 0.045])
 SUCCESS_RADIUS = 0.05
 GOAL = slice(3, 6)
+
+
+def first_message_after_sweep(start: int, quarter: int) -> int:
+    """The first message of episode 1 after the agent has control back from a sweep at ``start``."""
+    return start + 4 * quarter + 1
 
 
 def x_sweep(starts: np.ndarray, quarter: int) -> Callable[[int, int, torch.Tensor], torch.Tensor]:
@@ -72,7 +77,7 @@ def main(argv=None) -> None:
     if not getattr(env, "benchmark_name", "").startswith("reach"):
         parser.error(f"{args.checkpoint} was trained on {info.env_id}, not a Meta-World reach distribution")
     probe = None if args.probe is None else x_sweep(np.full(args.tasks, args.probe), args.probe_steps)
-    after_sweep = None if args.probe is None else args.probe + 4 * args.probe_steps + 1  # its first message after
+    after_sweep = None if args.probe is None else first_message_after_sweep(args.probe, args.probe_steps)
     rollout = test_rollout(agent, info.env_id, args.tasks, args.episodes, args.seed,
                            deterministic=not args.sample, override=probe)
     goals, names = rollout.tasks[:, GOAL], TASK_NAMES[GOAL]

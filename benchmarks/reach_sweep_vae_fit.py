@@ -27,39 +27,24 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.belief_probe import decoder_rmse, held_out_r2  # noqa: E402
-from benchmarks.reach_miss_report import GOAL, x_sweep  # noqa: E402
+from benchmarks.belief_probe import decoder_rmse, held_out_r2, rollout_transitions  # noqa: E402
+from benchmarks.reach_miss_report import GOAL, first_message_after_sweep, x_sweep  # noqa: E402
 from fastadapt_ros.agent import Agent  # noqa: E402
 from fastadapt_ros.checkpoint import load_checkpoint  # noqa: E402
 from sim_bridge.registry import make_env  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
-from training.evaluate import TestRollout, test_rollout  # noqa: E402
+from training.evaluate import test_rollout  # noqa: E402
 from training.vae import elbo_loss  # noqa: E402
 
-QUARTER = 10  # steps per quarter of the sweep: about 10 cm each way
+QUARTER = 10  # steps per quarter of the sweep: about 7 cm each way as the hand lags
 TEST_SWEEP_AT = 50  # the hand has reached the goal region by then
-
-
-def vae_batch(agent: Agent, rollout: TestRollout, horizon: int, episodes: int) -> dict[str, torch.Tensor]:
-    """The rollout's transitions as the trainer stores them: [episodes x horizon, N, ...] per key."""
-    per_episode = horizon + 1  # the start message, then one per step
-    prev, nxt = [], []
-    for k in range(episodes):
-        prev.append(np.arange(k * per_episode, (k + 1) * per_episode - 1))
-        nxt.append(prev[-1] + 1)
-    prev, nxt = np.concatenate(prev), np.concatenate(nxt)
-    as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
-    actions = agent.encoder_action(as_tensor(rollout.actions[nxt]).flatten(0, 1)).reshape(len(nxt), -1,
-                                                                                         rollout.actions.shape[-1])
-    return {"prev_obs": as_tensor(rollout.obs[prev]), "actions": actions,
-            "rewards": as_tensor(rollout.rewards[nxt]), "next_obs": as_tensor(rollout.obs[nxt])}
 
 
 def report(label: str, agent: Agent, env_id: str, tasks: int, seed: int) -> None:
     rollout = test_rollout(agent, env_id, tasks, 1, seed, deterministic=True,
                            override=x_sweep(np.full(tasks, TEST_SWEEP_AT), QUARTER))
     goals = rollout.tasks[:, GOAL]
-    after = TEST_SWEEP_AT + 4 * QUARTER + 1
+    after = first_message_after_sweep(TEST_SWEEP_AT, QUARTER)
     cells = []
     for message in (TEST_SWEEP_AT, after, len(rollout.means) - 1):
         r2 = held_out_r2(rollout.means[message], goals)
@@ -99,7 +84,7 @@ def main(argv=None) -> None:
     starts = rng.integers(0, env.horizon - 4 * QUARTER, args.trajectories)
     rollout = test_rollout(agent, info.env_id, args.trajectories, episodes, args.seed, deterministic=False,
                            train_tasks=True, override=None if args.no_sweep else x_sweep(starts, QUARTER))
-    data = vae_batch(agent, rollout, env.horizon, episodes)
+    data = rollout_transitions(agent, rollout, episodes)
 
     tuned = copy.deepcopy(agent)
     modules = [tuned.encoder, tuned.reward_decoder]
@@ -107,7 +92,7 @@ def main(argv=None) -> None:
     generator = torch.Generator().manual_seed(args.seed)
     for update in range(args.updates):
         pick = torch.randint(args.trajectories, (vae.batch_num_trajs,), generator=generator)
-        loss, stats = elbo_loss(tuned, vae, {k: v[:, pick] for k, v in data.items()}, generator)
+        loss, _ = elbo_loss(tuned, vae, {k: v[:, pick] for k, v in data.items()}, generator)
         optimiser.zero_grad()
         loss.backward()
         for module, limit in zip(modules, (vae.encoder_max_grad_norm, vae.decoder_max_grad_norm)):

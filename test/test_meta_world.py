@@ -9,8 +9,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from benchmarks.belief_probe import rollout_transitions
 from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND, x_sweep
-from benchmarks.reach_sweep_vae_fit import vae_batch
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.bamdp import MultiEpisodeEnv
@@ -182,12 +182,12 @@ def test_a_forced_sweep_moves_the_hand_sideways_from_each_bamdps_own_step(tmp_pa
     assert sweep(1, starts[0], own) is own  # episode 2 is the agent's own
 
 
-def test_the_sweep_fit_trains_the_vae_on_the_transitions_the_beliefs_were_computed_from(tmp_path):
+def test_a_rollouts_transitions_for_the_vae_are_those_its_beliefs_were_computed_from(tmp_path):
     """Fed back through the encoder, the batch reproduces every belief of the rollout it came from."""
     agent, _ = load_checkpoint(make_untrained_checkpoint("SparsePointRobot", tmp_path / "point.safetensors"))
     horizon, episodes = make_env("SparsePointRobot").horizon, 2
     rollout = evaluate.test_rollout(agent, "SparsePointRobot", 3, episodes, seed=0, deterministic=False)
-    batch = vae_batch(agent, rollout, horizon, episodes)
+    batch = rollout_transitions(agent, rollout, episodes)
     assert batch["rewards"].shape == (episodes * horizon, 3)
     with torch.no_grad():
         beliefs = agent.encoder.sequence(agent.prior(3), batch["actions"], batch["rewards"][..., None],
