@@ -255,6 +255,39 @@ def test_a_run_carried_without_its_buffers_resumes_from_the_same_models(tmp_path
         carry_run(tmp_path / "carried", tmp_path / "carried")
 
 
+def test_a_run_started_from_a_snapshot_takes_its_agent_and_nothing_else(tmp_path):
+    small = ["ppo.num_processes=2", "ppo.num_steps=60", "log_interval=1", "eval_interval=1000",
+             "vae.precollect_len=0", "ppo.epochs=1", "vae.batch_num_trajs=2", "num_threads=1", "snapshot_interval=1"]
+    quiet = dict(log=lambda line: None, plots=False)
+    hyperx = apply_overrides(default_config("Gridworld", "hyperx"), small + ["num_frames=240"])
+    train(hyperx, tmp_path / "hyperx", **quiet)
+    snapshot = tmp_path / "hyperx" / "snapshots" / "agent-120.safetensors"
+    # Go on from the snapshot's stage as variBAD, without the bonuses, through the command line.
+    from training.meta_train import main
+
+    main(["--env", "Gridworld", "--init-from", str(snapshot), "--out", str(tmp_path / "varibad"),
+          *[arg for item in small + ["num_frames=120"] for arg in ("--set", item)]])
+    config = TrainConfig.from_dict(json.loads((tmp_path / "varibad" / "config.json").read_text()))
+    assert config.init_from == str(snapshot) and config.algorithm == "varibad"
+    started = Trainer(config)
+    started.start_from(snapshot)
+    taken = load_checkpoint(snapshot)[0].state_dict()
+    assert all(torch.equal(value, taken[name]) for name, value in started.agent.state_dict().items())
+    assert started.frames == 0 and started.buffer.size == 0 and started.exploration is None
+    # One iteration later it has trained on from there, its normaliser counting the snapshot's
+    # observations and its own; its checkpoint counts the run's own frames.
+    agent, info = load_checkpoint(tmp_path / "varibad" / "agent.safetensors")
+    assert info.frames == 120 and info.algorithm == "varibad"
+    assert agent.obs_normaliser.count.item() == pytest.approx(2 * taken["obs_normaliser.count"].item())
+    assert any(not torch.equal(value, taken[f"policy.{name}"]) for name, value in agent.policy.state_dict().items())
+    with pytest.raises(ValueError, match="architecture differs"):
+        Trainer(apply_overrides(config, ["architecture.policy.separate_critic=true"])).start_from(snapshot)
+    with pytest.raises(ValueError, match="other observations or actions"):
+        Trainer(replace(config, env_id="TreasureMountain")).start_from(snapshot)
+    with pytest.raises(CheckpointError):
+        Trainer(config).start_from(tmp_path / "hyperx" / "config.json")
+
+
 def test_resume_refuses_a_damaged_training_state(tmp_path):
     config = apply_overrides(default_config("Gridworld"), ["ppo.num_processes=2", "num_frames=120", "log_interval=1",
                                                            "eval_interval=1000"])

@@ -140,6 +140,10 @@ class TrainConfig:
     rl_loss_through_encoder: bool = False
     #: Torch threads for training (the machine has 2 cores).
     num_threads: int = 2
+    #: A checkpoint whose agent (networks and normalisers) the run starts from instead of a new
+    #: one, e.g. a snapshot, to go on from one stage of a run under other settings; the
+    #: optimisers, buffers, bonuses and frame count start afresh. Empty: a new agent.
+    init_from: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -16,6 +16,7 @@ import json
 import math
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ import torch
 from torch import nn
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
+from fastadapt_ros.checkpoint import CheckpointInfo, load_checkpoint, save_checkpoint
 from training.config import ALGORITHMS, TrainConfig, apply_overrides, default_config
 from training import exploration, ppo, vae
 from training.allocator import keep_freed_memory
@@ -277,6 +278,15 @@ class Trainer:
         if not state["at_task_boundary"]:
             log("note: the run was saved in the middle of its BAMDPs; they restart with new tasks")
 
+    def start_from(self, path: Path) -> None:
+        """Take the agent of the checkpoint at ``path``: it must have this run's architecture and spaces."""
+        agent, info = load_checkpoint(path)
+        if info.architecture != self.config.architecture:
+            raise ValueError(f"{path}: its agent's architecture differs from the run's")
+        if (info.observation_space, info.action_space) != (self.envs.observation_spec, self.envs.action_spec):
+            raise ValueError(f"{path}: its agent acts on other observations or actions than {self.config.env_id}'s")
+        self.agent.load_state_dict(agent.state_dict())  # in place: the optimisers keep their parameters
+
     def save(self, path: Path) -> Path:
         info = CheckpointInfo(self.config.env_id, self.config.algorithm, self.config.architecture,
                               self.envs.observation_spec, self.envs.action_spec, self.frames,
@@ -294,6 +304,9 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
         trainer.load_training_state(state, log)
         previous_wall = state.get("wall_s", 0.0)
         log(f"resuming {run_dir} at iteration {trainer.iteration}, {trainer.frames:,} frames")
+    elif config.init_from:
+        trainer.start_from(Path(config.init_from))
+        log(f"starting from the agent in {config.init_from}")
     (run_dir / "config.json").write_text(config.to_json())
     frames_per_iteration = config.ppo.num_steps * config.ppo.num_processes
     iterations = math.ceil(config.num_frames / frames_per_iteration)
@@ -348,6 +361,8 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=Path, help="run directory (default runs/ENV-ALGORITHM-seedN)")
     parser.add_argument("--resume", type=Path, metavar="RUN_DIR",
                         help="continue the run in RUN_DIR from its last save (--set num_frames=N extends it)")
+    parser.add_argument("--init-from", type=Path, metavar="CHECKPOINT",
+                        help="start a new run from this checkpoint's agent (sets init_from)")
     args = parser.parse_args(argv)
     if args.resume:
         config = TrainConfig.from_dict(json.loads((args.resume / "config.json").read_text()))
@@ -358,6 +373,10 @@ def main(argv=None) -> None:
     else:
         parser.error("give --env to start a run or --resume RUN_DIR to continue one")
     config = apply_overrides(config, args.overrides)
+    if args.init_from:
+        if args.resume:
+            parser.error("--init-from starts a new run; --resume continues one")
+        config = replace(config, init_from=str(args.init_from))
     run_dir = run_dir or args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
     train(config, run_dir, resume=bool(args.resume))
     print(f"checkpoint: {run_dir / 'agent.safetensors'}")
