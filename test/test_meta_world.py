@@ -14,7 +14,7 @@ from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND, x_sweep
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.bamdp import MultiEpisodeEnv
-from sim_bridge.meta_world import BENCHMARK_SEED, object_quaternion
+from sim_bridge.meta_world import BENCHMARK_SEED, benchmark_goals, object_quaternion
 from sim_bridge.registry import make_env
 from training import evaluate
 
@@ -180,6 +180,24 @@ def test_a_forced_sweep_moves_the_hand_sideways_from_each_bamdps_own_step(tmp_pa
         assert not np.allclose(swept.means[start + 2, i], free.means[start + 2, i])
     own = torch.zeros(2, 4)
     assert sweep(1, starts[0], own) is own  # episode 2 is the agent's own
+
+
+def test_scripted_hands_that_know_the_goal_reach_it_and_one_blind_in_x_misses_a_goal_off_centre():
+    """The plans that reach_search_value prices: the search finds what the blind approach misses."""
+    from benchmarks.reach_search_value import run_episode, waypoints
+
+    env = make_env("ML1Reach")
+    train, test = benchmark_goals("reach-v3")
+    centre = train[:, 3].mean()
+    task = test[np.argmax(np.abs(test[:, 3] - centre))]  # the test goal farthest from the centre in x
+    env.set_task(task)
+    runs = {plan: run_episode(env, waypoints(plan, task[3:6], centre, 0.1, 0))
+            for plan in ("x unknown", "search", "goal known")}
+    assert [runs[plan][1] for plan in runs] == [False, True, True]  # success
+    assert runs["x unknown"][0].sum() < runs["search"][0].sum() < runs["goal known"][0].sum()
+    assert runs["x unknown"][2] == runs["search"][2] < 100  # both arrive in the goal region together
+    np.testing.assert_array_equal(waypoints("search", task[3:6], centre, 0.1, 1),  # episode 2: straight there
+                                  waypoints("goal known", task[3:6], centre, 0.1, 1))
 
 
 def test_a_rollouts_transitions_for_the_vae_are_those_its_beliefs_were_computed_from(tmp_path):
