@@ -81,10 +81,12 @@ def main(argv=None) -> None:
     for i, task in enumerate(goals):
         env.set_task(task)
         goal = task[3:6]
-        # Where the approach without x arrives, the plans part ways: the rest of the BAMDP is valued from there.
-        start = starts[i] = run_episode(env, waypoints("x unknown", goal, centre_x, 0.0, 0))[2] or 0
-        for p, (plan, sweep) in enumerate(plans):
-            episodes = [run_episode(env, waypoints(plan, goal, centre_x, sweep, k)) for k in range(2)]
+        runs = [[run_episode(env, waypoints(plan, goal, centre_x, sweep, k)) for k in range(2)]
+                for plan, sweep in plans]
+        # Where the approach without x (plans[0]) arrives, the plans part ways: the rest of the BAMDP
+        # is valued from there.
+        start = starts[i] = runs[0][0][2] or 0
+        for p, episodes in enumerate(runs):
             rest = np.concatenate([episodes[0][0][start:], episodes[1][0]])
             returns[p, i] = [rewards.sum() for rewards, _, _ in episodes]
             successes[p, i] = [success for _, success, _ in episodes]
