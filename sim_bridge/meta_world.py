@@ -13,6 +13,8 @@ The ``FreshGoals`` variants leave the benchmark's protocol on one point, to meas
 50 train goals cost: they train on a new task vector at every draw, made as the benchmark made
 its own (uniform over the environment's reset space, the object at least 15 cm from the goal in
 x-y), and evaluate on the same 50 test goals; ``ML1ReachRewardV1FreshGoals`` does so with v1's reward.
+The ``Horizon150`` variants cut episodes to the 150 steps of Meta-World v1, which the thesis ran
+(appendix D.2); ``ML1ReachRewardV1Horizon150`` is the thesis's protocol as far as v3 can give it.
 
 Meta-World keeps a task as a pickle of its own making (``metaworld.Task``), built here in this
 process: no file is ever unpickled.
@@ -93,6 +95,8 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     reward_function_version: str = "v2"
     #: Train on fresh draws from the benchmark's goal distribution rather than its 50 train goals.
     fresh_train_goals: bool = False
+    #: Steps per episode; 0: the benchmark's (500). Meta-World v1, which the thesis ran, had 150.
+    episode_length: int = 0
     default_episodes_per_task = 2
     task_names = TASK_NAMES
     reports_success = True
@@ -101,6 +105,8 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         super().__init__()
         benchmark = _benchmark(self.benchmark_name)
         self._env = benchmark.train_classes[self.benchmark_name](reward_function_version=self.reward_function_version)
+        if self.episode_length:
+            self._env.max_path_length = self.episode_length  # the v3 environment truncates there
         self._tasks = list(benchmark.train_tasks) + list(benchmark.test_tasks)
         self._train_goals, self._test_goals = benchmark_goals(self.benchmark_name)
         self._goals = np.concatenate((self._train_goals, self._test_goals))
@@ -232,14 +238,16 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
 
 
 def _ml1(env_id: str, name: str, sparse: bool, reward_function_version: str = "v2",
-         fresh_train_goals: bool = False) -> type[_MetaWorldML1]:
+         fresh_train_goals: bool = False, episode_length: int = 0) -> type[_MetaWorldML1]:
     what = ("sparse reward: 1 on success, else 0" if sparse else
             "the benchmark's dense reward" if reward_function_version == "v2" else "Meta-World v1's dense reward")
+    if episode_length:
+        what += f"; {episode_length}-step episodes"
     if fresh_train_goals:
         what += "; trained on fresh goals from its distribution, tested on its test goals"
     return type(env_id, (_MetaWorldML1,), {"env_id": env_id, "benchmark_name": name, "sparse": sparse,
                                           "reward_function_version": reward_function_version,
-                                          "fresh_train_goals": fresh_train_goals,
+                                          "fresh_train_goals": fresh_train_goals, "episode_length": episode_length,
                                           "__doc__": f"Meta-World ML1 {name} ({what}).",
                                           "__module__": __name__})
 
@@ -256,3 +264,6 @@ ML1PickPlaceRewardV1 = _ml1("ML1PickPlaceRewardV1", "pick-place-v3", False, "v1"
 ML1ReachFreshGoals = _ml1("ML1ReachFreshGoals", "reach-v3", False, fresh_train_goals=True)
 ML1PushFreshGoals = _ml1("ML1PushFreshGoals", "push-v3", False, fresh_train_goals=True)
 ML1ReachRewardV1FreshGoals = _ml1("ML1ReachRewardV1FreshGoals", "reach-v3", False, "v1", fresh_train_goals=True)
+ML1ReachHorizon150FreshGoals = _ml1("ML1ReachHorizon150FreshGoals", "reach-v3", False, fresh_train_goals=True,
+                                    episode_length=150)
+ML1ReachRewardV1Horizon150 = _ml1("ML1ReachRewardV1Horizon150", "reach-v3", False, "v1", episode_length=150)

@@ -100,6 +100,35 @@ def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
         assert not terminated and truncated == expected_truncated == (t == ours.horizon - 1)
 
 
+@pytest.mark.parametrize("env_id, reward_version", [("ML1ReachRewardV1Horizon150", "v1"),
+                                                     ("ML1ReachHorizon150FreshGoals", "v2")])
+def test_horizon_150_variants_are_the_benchmarks_episode_cut_at_v1s_150_steps(benchmarks, env_id, reward_version):
+    task = benchmarks["reach-v3"].test_tasks[3]
+    reference = benchmarks["reach-v3"].test_classes["reach-v3"](reward_function_version=reward_version)
+    reference.set_task(task)
+    ours = make_env(env_id)
+    ours.set_task(pickle.loads(task.data)["rand_vec"])
+    assert ours.horizon == 150
+    np.testing.assert_array_equal(ours.reset()[0], reference.reset()[0])
+    rng = np.random.default_rng(2)
+    for t in range(150):
+        action = rng.uniform(-1, 1, 4).astype(np.float32)
+        expected, expected_reward, *_ = reference.step(action)
+        obs, reward, _, truncated, _ = ours.step(action)
+        np.testing.assert_array_equal(obs, expected)
+        assert reward == expected_reward and truncated == (t == 149)
+    # A BAMDP of two such episodes starts the second after 150 steps, on the same goal.
+    bamdp = MultiEpisodeEnv(make_env(env_id), 2, seed=0)
+    result = bamdp.start_task()
+    task = bamdp.task
+    for _ in range(150):
+        result = bamdp.step(np.zeros(4))
+    assert result.truncated and result.t == 150
+    result = bamdp.next_episode()
+    assert result.episode_start and not result.new_task and result.episode == 1
+    np.testing.assert_array_equal(bamdp.task, task)
+
+
 def test_sparse_reward_is_the_success_flag():
     rewards, successes = scripted_reach(MultiEpisodeEnv(make_env("SparseML1Reach"), 1, seed=3), 150)
     assert rewards == [float(s) for s in successes]
