@@ -21,7 +21,9 @@ from training import evaluate
 BENCHMARKS = {"ML1Reach": "reach-v3", "ML1Push": "push-v3", "ML1PickPlace": "pick-place-v3"}
 #: The same tasks with the reward of Meta-World v1 (the thesis's), as the v3 environments compute it.
 V1_REWARD = {"ML1ReachRewardV1": "reach-v3", "ML1PushRewardV1": "push-v3", "ML1PickPlaceRewardV1": "pick-place-v3",
-             "ML1ReachRewardV1FreshGoals": "reach-v3"}
+             "ML1ReachRewardV1FreshGoals": "reach-v3", "ML1ReachRewardV1Horizon150": "reach-v3"}
+#: Variants cut to the 150-step episodes of Meta-World v1 (the benchmark's are 500).
+HORIZON_150 = {"ML1ReachRewardV1Horizon150": "reach-v3", "ML1ReachHorizon150FreshGoals": "reach-v3"}
 
 
 @pytest.fixture(scope="module")
@@ -74,18 +76,18 @@ def test_the_object_quaternion_is_scipys_bit_for_bit():
     assert [obs[names.index(f"object/{q}")] for q in ("qx", "qy", "qz", "qw")] == pytest.approx([0, 0, 0, 1], abs=1e-3)
 
 
-@pytest.mark.parametrize("env_id", list(BENCHMARKS) + list(V1_REWARD))
+@pytest.mark.parametrize("env_id", list(BENCHMARKS) + list({**V1_REWARD, **HORIZON_150}))
 def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
     """Same task, same actions: the same observations, dense rewards and success flags as the
-    benchmark's own environment, for the whole 500-step episode."""
-    name = {**BENCHMARKS, **V1_REWARD}[env_id]
+    benchmark's own environment, for the whole episode (its 500 steps, or v1's 150 where cut)."""
+    name = {**BENCHMARKS, **V1_REWARD, **HORIZON_150}[env_id]
     benchmark = benchmarks[name]
     task = benchmark.test_tasks[7]
     reference = benchmark.test_classes[name](reward_function_version="v1" if env_id in V1_REWARD else "v2")
     reference.set_task(task)
     ours = make_env(env_id)
     ours.set_task(pickle.loads(task.data)["rand_vec"])
-    assert ours.horizon == reference.max_path_length == 500
+    assert reference.max_path_length == 500 and ours.horizon == (150 if env_id in HORIZON_150 else 500)
     expected, _ = reference.reset()
     obs, _ = ours.reset()
     np.testing.assert_array_equal(obs, expected)
@@ -97,29 +99,13 @@ def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
         obs, reward, terminated, truncated, info = ours.step(action)
         np.testing.assert_array_equal(obs, expected)
         assert reward == expected_reward and info["success"] == bool(expected_info["success"])
-        assert not terminated and truncated == expected_truncated == (t == ours.horizon - 1)
+        assert not terminated and truncated == (t == ours.horizon - 1) and expected_truncated == (t == 499)
 
 
-@pytest.mark.parametrize("env_id, reward_version", [("ML1ReachRewardV1Horizon150", "v1"),
-                                                     ("ML1ReachHorizon150FreshGoals", "v2")])
-def test_horizon_150_variants_are_the_benchmarks_episode_cut_at_v1s_150_steps(benchmarks, env_id, reward_version):
-    task = benchmarks["reach-v3"].test_tasks[3]
-    reference = benchmarks["reach-v3"].test_classes["reach-v3"](reward_function_version=reward_version)
-    reference.set_task(task)
-    ours = make_env(env_id)
-    ours.set_task(pickle.loads(task.data)["rand_vec"])
-    assert ours.horizon == 150
-    np.testing.assert_array_equal(ours.reset()[0], reference.reset()[0])
-    rng = np.random.default_rng(2)
-    for t in range(150):
-        action = rng.uniform(-1, 1, 4).astype(np.float32)
-        expected, expected_reward, *_ = reference.step(action)
-        obs, reward, _, truncated, _ = ours.step(action)
-        np.testing.assert_array_equal(obs, expected)
-        assert reward == expected_reward and truncated == (t == 149)
-    # A BAMDP of two such episodes starts the second after 150 steps, on the same goal.
+@pytest.mark.parametrize("env_id", list(HORIZON_150))
+def test_a_bamdp_of_150_step_episodes_starts_its_second_after_150_steps_on_the_same_goal(env_id):
     bamdp = MultiEpisodeEnv(make_env(env_id), 2, seed=0)
-    result = bamdp.start_task()
+    bamdp.start_task()
     task = bamdp.task
     for _ in range(150):
         result = bamdp.step(np.zeros(4))
