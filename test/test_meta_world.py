@@ -1,6 +1,7 @@
 """Meta-World ML1 through the benchmark's own API: its goal sets, its episodes, its success flag."""
 from __future__ import annotations
 
+import json
 import pickle
 
 import metaworld
@@ -332,3 +333,35 @@ def test_the_v1_reward_is_meta_world_v1s_and_peaks_at_the_goal():
     d = np.linalg.norm(fingers - env._target_pos)
     expected = 1000 * (env.maxReachDist - d) + 1000 * (np.exp(-d**2 / 0.01) + np.exp(-d**2 / 0.001))
     assert v1_rewards[-1] == pytest.approx(max(expected, 0.0))
+
+
+def test_table_b4_gives_variBADs_own_ml1_settings_and_a_run_trains_on_them(tmp_path):
+    from training.config import default_config
+    from training.meta_train import main
+
+    b4, hyperx_table = default_config("ML1Reach", table="b4"), default_config("ML1Reach")
+    point_robot = default_config("SparsePointRobot")  # table B.4's ML1-Push column is its PointRobot column
+    assert b4.ppo == point_robot.ppo and b4.episodes_per_task == point_robot.episodes_per_task == 3
+    assert (b4.ppo.num_processes, b4.ppo.num_steps, b4.ppo.gamma) == (16, 200, 0.99)
+    assert (b4.vae.num_updates, b4.vae.batch_num_trajs, b4.vae.encoder_max_grad_norm) == (3, 15, 0.0)
+    assert b4.architecture.policy == point_robot.architecture.policy and b4.architecture.policy.layers == (128,) * 3
+    decoder = b4.architecture.reward_decoder
+    assert not decoder.input_prev_state and not decoder.input_action and decoder.normalise_targets
+    # The default stays the HyperX table's ML1 column.
+    assert (hyperx_table.episodes_per_task, hyperx_table.ppo.num_processes, hyperx_table.ppo.num_steps) == (2, 8, 600)
+    for env_id in ("ML1PickPlace", "HalfCheetahDir"):  # no B.4 column, or no second table
+        with pytest.raises(ValueError):
+            default_config(env_id, table="b4")
+
+    bamdp = 3 * 150
+    main(["--env", "ML1ReachRewardV1Horizon150", "--table", "b4", "--out", str(tmp_path)]
+         + [f"--set={item}" for item in (f"num_frames={bamdp}", "ppo.num_processes=1", f"ppo.num_steps={bamdp}",
+                                         "vae.precollect_len=0", "vae.batch_num_trajs=1", "eval_tasks=1",
+                                         "save_period_s=0", "log_interval=1")])
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["episodes_per_task"] == 3 and saved["vae"]["num_updates"] == 3
+    assert saved["architecture"]["reward_decoder"]["input_prev_state"] is False
+    agent, info = load_checkpoint(tmp_path / "agent.safetensors")
+    assert info.frames == bamdp and agent.reward_decoder is not None
+    with pytest.raises(SystemExit):  # a resumed run keeps its own settings
+        main(["--resume", str(tmp_path), "--table", "b4"])

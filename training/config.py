@@ -26,6 +26,11 @@ from sim_bridge.registry import ENV_IDS
 #: hyper-state bonus (exploration.hyperstate_weight). All share the PPO settings.
 ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle", "belief_oracle")
 
+#: The thesis gives Meta-World ML1 settings twice: the HyperX table's ML1 columns (appendix D.3,
+#: reach, push and pick-place; the default) and variBAD's table B.4 (its ML1-Push column, which
+#: is its PointRobot column). Elsewhere there is one table per environment.
+TABLES = ("hyperx", "b4")
+
 
 @dataclass(frozen=True)
 class PPOConfig:
@@ -174,13 +179,18 @@ def _from_dict(cls, data):
     return cls(**kwargs)
 
 
-def default_config(env_id: str, algorithm: str = "varibad") -> TrainConfig:
+def default_config(env_id: str, algorithm: str = "varibad", table: str = "hyperx") -> TrainConfig:
     """The thesis's hyperparameters for ``env_id``: table B.4 (variBAD), the HyperX tables of
-    appendix D.3 for the sparse task distributions of chapter 8 (all algorithms there)."""
+    appendix D.3 for the sparse task distributions of chapter 8 (all algorithms there). For
+    Meta-World ML1, ``table`` picks which of the two tables that list it (``TABLES``)."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
+    if table not in TABLES:
+        raise ValueError(f"unknown table {table!r}; choose one of {', '.join(TABLES)}")
+    if table != "hyperx" and not _is_meta_world(env_id):
+        raise ValueError(f"only Meta-World ML1 has a choice of table; {env_id} has one set of settings")
     base = _thesis_settings(TrainConfig(env_id=env_id, algorithm=algorithm,
-                                        architecture=default_architecture(env_id)))
+                                        architecture=default_architecture(env_id)), table)
     architecture = base.architecture
     if algorithm in ("oracle", "belief_oracle"):
         from sim_bridge.registry import make_env
@@ -231,7 +241,13 @@ _HYPERX_BONUSES = {
 }
 
 
-def _thesis_settings(base: TrainConfig) -> TrainConfig:
+#: Table B.4's PointRobot column, which is also its ML1-Push column.
+_B4_POINT_ROBOT_PPO = PPOConfig(num_steps=200, epochs=2, num_minibatch=8, entropy_coef=0.001, gamma=0.99)
+_B4_POINT_ROBOT_VAE = VAEConfig(batch_num_trajs=15, num_updates=3, kl_weight=1.0, subsample_elbos=0,
+                                subsample_decodes=0, encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0)
+
+
+def _thesis_settings(base: TrainConfig, table: str) -> TrainConfig:
     env_id, arch = base.env_id, base.architecture
     if env_id == "Gridworld":
         return replace(
@@ -243,12 +259,7 @@ def _thesis_settings(base: TrainConfig) -> TrainConfig:
                           decoder_max_grad_norm=0.0),
         )
     if env_id == "SparsePointRobot":
-        return replace(
-            base, episodes_per_task=3,
-            ppo=PPOConfig(num_steps=200, epochs=2, num_minibatch=8, entropy_coef=0.001, gamma=0.99),
-            vae=VAEConfig(batch_num_trajs=15, num_updates=3, kl_weight=1.0, subsample_elbos=0, subsample_decodes=0,
-                          encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0),
-        )
+        return replace(base, episodes_per_task=3, ppo=_B4_POINT_ROBOT_PPO, vae=_B4_POINT_ROBOT_VAE)
     # The sparse task distributions of chapter 8, from the HyperX tables. Where the table reads
     # 150 rollout steps for Treasure Mountain's H = 100, 200 keeps whole BAMDPs per rollout. Its
     # policy acts in [-1, 1], a tenth of which is the step, and its critic has layers of its own,
@@ -302,7 +313,7 @@ def _thesis_settings(base: TrainConfig) -> TrainConfig:
                           subsample_decodes=0),
         )
     if _is_meta_world(env_id):
-        return _meta_world_settings(base)
+        return _table_b4_meta_world_settings(base) if table == "b4" else _meta_world_settings(base)
     return base  # MuJoCo locomotion: the CheetahDir column of table B.4
 
 
@@ -324,6 +335,26 @@ def _meta_world_settings(base: TrainConfig) -> TrainConfig:
             state_decoder=StateDecoderArchitecture(layers=decoder_layers) if pick_place else None),
         ppo=PPOConfig(num_processes=8, num_steps=600, epochs=2, num_minibatch=8, entropy_coef=1e-3),
         vae=VAEConfig(num_updates=3 if pick_place else 1, kl_weight=1.0),
+    )
+
+
+def _table_b4_meta_world_settings(base: TrainConfig) -> TrainConfig:
+    """Meta-World ML1 from table B.4's ML1-Push column (variBAD's own, that of table 6.1): its
+    PointRobot settings, 3 episodes, 16 processes x 200 steps, policy [128, 128, 128], gamma 0.99,
+    three VAE updates of 15 trajectories per iteration, a reward decoder of the next state alone,
+    no gradient clipping; with the HyperX table's 5e7 frames and normalised reward targets. Where
+    the table decodes every ELBO term, 50 sampled terms and decodes keep an iteration about as
+    long as its rollout on a CPU (all of them: a quarter of the frames per second).
+    """
+    if "PickPlace" in base.env_id:
+        raise ValueError("table B.4 has no pick-place column; its ML1 settings are the HyperX table's")
+    point_robot = default_architecture("SparsePointRobot")
+    return replace(
+        base, num_frames=50_000_000, episodes_per_task=3,
+        architecture=replace(base.architecture, policy=point_robot.policy,
+                             reward_decoder=replace(point_robot.reward_decoder, normalise_targets=True)),
+        ppo=_B4_POINT_ROBOT_PPO,
+        vae=replace(_B4_POINT_ROBOT_VAE, subsample_elbos=50, subsample_decodes=50),
     )
 
 

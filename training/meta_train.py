@@ -25,7 +25,7 @@ from torch import nn
 
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointInfo, load_checkpoint, save_checkpoint
-from training.config import ALGORITHMS, TrainConfig, apply_overrides, default_config
+from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides, default_config
 from training import exploration, ppo, vae
 from training.allocator import keep_freed_memory
 from training.exploration import ExplorationBonuses
@@ -356,6 +356,9 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", help="task distribution, e.g. Gridworld or HalfCheetahDir")
     parser.add_argument("--algorithm", default="varibad", choices=ALGORITHMS)
+    parser.add_argument("--table", choices=TABLES,
+                        help="for Meta-World ML1, which thesis table a new run's defaults come from: the HyperX "
+                             f"table's ML1 columns or variBAD's table B.4 (default: {TABLES[0]})")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. ppo.lr=3e-4 (repeatable)")
     parser.add_argument("--out", type=Path, help="run directory (default runs/ENV-ALGORITHM-seedN)")
@@ -364,11 +367,16 @@ def main(argv=None) -> None:
     parser.add_argument("--init-from", type=Path, metavar="CHECKPOINT",
                         help="start a new run from this checkpoint's agent (sets init_from)")
     args = parser.parse_args(argv)
+    if args.resume and args.table:
+        parser.error("--table chooses a new run's defaults; a resumed run keeps those in its config.json")
     if args.resume:
         config = TrainConfig.from_dict(json.loads((args.resume / "config.json").read_text()))
         run_dir = args.resume
     elif args.env:
-        config = default_config(args.env, args.algorithm)
+        try:
+            config = default_config(args.env, args.algorithm, args.table or TABLES[0])
+        except ValueError as error:
+            parser.error(str(error))
         run_dir = None
     else:
         parser.error("give --env to start a run or --resume RUN_DIR to continue one")
