@@ -179,7 +179,7 @@ def _from_dict(cls, data):
     return cls(**kwargs)
 
 
-def default_config(env_id: str, algorithm: str = "varibad", table: str = "hyperx") -> TrainConfig:
+def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[0]) -> TrainConfig:
     """The thesis's hyperparameters for ``env_id``: table B.4 (variBAD), the HyperX tables of
     appendix D.3 for the sparse task distributions of chapter 8 (all algorithms there). For
     Meta-World ML1, ``table`` picks which of the two tables that list it (``TABLES``)."""
@@ -187,7 +187,7 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = "hyperx
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
     if table not in TABLES:
         raise ValueError(f"unknown table {table!r}; choose one of {', '.join(TABLES)}")
-    if table != "hyperx" and not _is_meta_world(env_id):
+    if table != TABLES[0] and not _is_meta_world(env_id):
         raise ValueError(f"only Meta-World ML1 has a choice of table; {env_id} has one set of settings")
     base = _thesis_settings(TrainConfig(env_id=env_id, algorithm=algorithm,
                                         architecture=default_architecture(env_id)), table)
@@ -342,17 +342,18 @@ def _table_b4_meta_world_settings(base: TrainConfig) -> TrainConfig:
     """Meta-World ML1 from table B.4's ML1-Push column (variBAD's own, that of table 6.1): its
     PointRobot settings, 3 episodes, 16 processes x 200 steps, policy [128, 128, 128], gamma 0.99,
     three VAE updates of 15 trajectories per iteration, a reward decoder of the next state alone,
-    no gradient clipping; with the HyperX table's 5e7 frames and normalised reward targets. Where
+    no gradient clipping; the rest (5e7 frames, normalised reward targets) as the HyperX table. Where
     the table decodes every ELBO term, 50 sampled terms and decodes keep an iteration about as
     long as its rollout on a CPU (all of them: a quarter of the frames per second).
     """
     if "PickPlace" in base.env_id:
         raise ValueError("table B.4 has no pick-place column; its ML1 settings are the HyperX table's")
-    point_robot = default_architecture("SparsePointRobot")
+    hyperx_table = _meta_world_settings(base)
+    arch = hyperx_table.architecture
     return replace(
-        base, num_frames=50_000_000, episodes_per_task=3,
-        architecture=replace(base.architecture, policy=point_robot.policy,
-                             reward_decoder=replace(point_robot.reward_decoder, normalise_targets=True)),
+        hyperx_table, episodes_per_task=3,
+        architecture=replace(arch, policy=default_architecture("SparsePointRobot").policy,
+                             reward_decoder=replace(arch.reward_decoder, input_prev_state=False, input_action=False)),
         ppo=_B4_POINT_ROBOT_PPO,
         vae=replace(_B4_POINT_ROBOT_VAE, subsample_elbos=50, subsample_decodes=50),
     )
