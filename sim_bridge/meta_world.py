@@ -14,7 +14,13 @@ The ``FreshGoals`` variants leave the benchmark's protocol on one point, to meas
 its own (uniform over the environment's reset space, the object at least 15 cm from the goal in
 x-y), and evaluate on the same 50 test goals; ``ML1ReachRewardV1FreshGoals`` does so with v1's reward.
 The ``Horizon150`` variants cut episodes to the 150 steps of Meta-World v1, which the thesis ran
-(appendix D.2); ``ML1ReachRewardV1Horizon150`` is the thesis's protocol as far as v3 can give it.
+(appendix D.2). The ``FixedObject`` variants also hold the object at the environment's start
+position in every task and keep the benchmark's goals, as v1's ML1 did (it built its environments
+with ``random_init`` off and varied the goal alone): ``ML1ReachRewardV1Horizon150FixedObject`` is
+the thesis's protocol as far as v3 can give it. v3 draws the object too, and for reach, whose
+reward ignores the object, its position tells the 50 train goals apart: an agent can learn which goal
+goes with which object position instead of inferring the goal from its rewards, and that says
+nothing about a test goal.
 
 Meta-World keeps a task as a pickle of its own making (``metaworld.Task``), built here in this
 process: no file is ever unpickled.
@@ -97,6 +103,9 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     fresh_train_goals: bool = False
     #: Steps per episode; 0: the benchmark's (500). Meta-World v1, which the thesis ran, had 150.
     episode_length: int = 0
+    #: Hold the object at the environment's start position in every task (v1's ML1) and keep the
+    #: benchmark's goals, rather than the benchmark's object positions.
+    fixed_object: bool = False
     default_episodes_per_task = 2
     task_names = TASK_NAMES
     reports_success = True
@@ -108,7 +117,7 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         if self.episode_length:
             self._env.max_path_length = self.episode_length  # the v3 environment truncates there
         self._tasks = list(benchmark.train_tasks) + list(benchmark.test_tasks)
-        self._train_goals, self._test_goals = benchmark_goals(self.benchmark_name)
+        self._train_goals, self._test_goals = map(self._with_object_held, benchmark_goals(self.benchmark_name))
         self._goals = np.concatenate((self._train_goals, self._test_goals))
         self._sampled_goals = self._train_goals
         self.horizon = int(self._env.max_path_length)
@@ -119,6 +128,13 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
                            for name in ("leftpad_geom", "rightpad_geom"))
         self._env.touching_object = self._pads_touch
         self.set_task(self._train_goals[0])
+
+    def _with_object_held(self, tasks: np.ndarray) -> np.ndarray:
+        if not self.fixed_object:
+            return tasks
+        held = tasks.copy()
+        held[..., :3] = self._env.init_config["obj_init_pos"]
+        return held
 
     def _one_object_frame(self):
         """The benchmark's ``_get_curr_obs_combined_no_goal`` for reach, push and pick-place (one
@@ -179,6 +195,10 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         # The hand is moved by a mocap body, so the actions are not the model's actuators.
         return SpaceSpec.box(ACTION_NAMES, self._env.action_space.low, self._env.action_space.high)
 
+    def goal_sets(self) -> tuple[np.ndarray, np.ndarray]:
+        """This distribution's (train, test) task vectors, [50, 6] each: the benchmark's, objects held where asked."""
+        return self._train_goals.copy(), self._test_goals.copy()
+
     def use_held_out_tasks(self) -> None:
         self._sampled_goals = self._test_goals
 
@@ -192,7 +212,7 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         # redrawn until the rule holds.
         space = self._env._random_reset_space
         while True:
-            task = rng.uniform(space.low, space.high)
+            task = self._with_object_held(rng.uniform(space.low, space.high))
             if self._in_goal_distribution(task):
                 return task
 
@@ -205,13 +225,14 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
     def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, len(TASK_NAMES))
         matches = np.flatnonzero(np.all(np.isclose(self._goals, task, rtol=0, atol=1e-9), axis=1))
-        if matches.size:
-            mw_task = self._tasks[matches[0]]
-        elif check_support and not (self.fresh_train_goals and self._in_goal_distribution(task)):
+        known = matches.size > 0
+        if not known and check_support and not (self.fresh_train_goals and self._in_goal_distribution(task)):
             raise ValueError(f"{self.env_id} task {task} is not one of the benchmark's train or test goals"
                              + (" nor in its goal distribution" if self.fresh_train_goals else ""))
-        else:  # a goal outside the benchmark's two sets: its task data with this vector
-            data = pickle.loads(self._tasks[0].data)
+        if known and not self.fixed_object:
+            mw_task = self._tasks[matches[0]]
+        else:  # a goal outside the benchmark's two sets, or one with its object held: task data with this vector
+            data = pickle.loads(self._tasks[matches[0] if known else 0].data)
             data["rand_vec"] = task
             mw_task = metaworld.Task(env_name=self.benchmark_name, data=pickle.dumps(data))
         self._env.set_task(mw_task)
@@ -238,16 +259,19 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
 
 
 def _ml1(env_id: str, name: str, sparse: bool, reward_function_version: str = "v2",
-         fresh_train_goals: bool = False, episode_length: int = 0) -> type[_MetaWorldML1]:
+         fresh_train_goals: bool = False, episode_length: int = 0, fixed_object: bool = False) -> type[_MetaWorldML1]:
     what = ("sparse reward: 1 on success, else 0" if sparse else
             "the benchmark's dense reward" if reward_function_version == "v2" else "Meta-World v1's dense reward")
     if episode_length:
         what += f"; {episode_length}-step episodes"
     if fresh_train_goals:
         what += "; trained on fresh goals from its distribution, tested on its test goals"
+    if fixed_object:
+        what += "; the object held at its start position, as in v1"
     return type(env_id, (_MetaWorldML1,), {"env_id": env_id, "benchmark_name": name, "sparse": sparse,
                                           "reward_function_version": reward_function_version,
                                           "fresh_train_goals": fresh_train_goals, "episode_length": episode_length,
+                                          "fixed_object": fixed_object,
                                           "__doc__": f"Meta-World ML1 {name} ({what}).",
                                           "__module__": __name__})
 
@@ -267,3 +291,7 @@ ML1ReachRewardV1FreshGoals = _ml1("ML1ReachRewardV1FreshGoals", "reach-v3", Fals
 ML1ReachHorizon150FreshGoals = _ml1("ML1ReachHorizon150FreshGoals", "reach-v3", False, fresh_train_goals=True,
                                     episode_length=150)
 ML1ReachRewardV1Horizon150 = _ml1("ML1ReachRewardV1Horizon150", "reach-v3", False, "v1", episode_length=150)
+ML1ReachRewardV1Horizon150FixedObject = _ml1("ML1ReachRewardV1Horizon150FixedObject", "reach-v3", False, "v1",
+                                             episode_length=150, fixed_object=True)
+ML1PushRewardV1Horizon150FixedObject = _ml1("ML1PushRewardV1Horizon150FixedObject", "push-v3", False, "v1",
+                                            episode_length=150, fixed_object=True)

@@ -16,6 +16,7 @@ _MODULES = {
     "ML1ReachRewardV1": "meta_world", "ML1PushRewardV1": "meta_world", "ML1PickPlaceRewardV1": "meta_world",
     "ML1ReachFreshGoals": "meta_world", "ML1PushFreshGoals": "meta_world", "ML1ReachRewardV1FreshGoals": "meta_world",
     "ML1ReachHorizon150FreshGoals": "meta_world", "ML1ReachRewardV1Horizon150": "meta_world",
+    "ML1ReachRewardV1Horizon150FixedObject": "meta_world", "ML1PushRewardV1Horizon150FixedObject": "meta_world",
 }
 ENV_IDS = tuple(_MODULES)
 

@@ -11,6 +11,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from benchmarks.belief_probe import rollout_transitions
+from benchmarks.object_position_probe import objects_swapped
 from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND, x_sweep
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
@@ -22,9 +23,13 @@ from training import evaluate
 BENCHMARKS = {"ML1Reach": "reach-v3", "ML1Push": "push-v3", "ML1PickPlace": "pick-place-v3"}
 #: The same tasks with the reward of Meta-World v1 (the thesis's), as the v3 environments compute it.
 V1_REWARD = {"ML1ReachRewardV1": "reach-v3", "ML1PushRewardV1": "push-v3", "ML1PickPlaceRewardV1": "pick-place-v3",
-             "ML1ReachRewardV1FreshGoals": "reach-v3", "ML1ReachRewardV1Horizon150": "reach-v3"}
+             "ML1ReachRewardV1FreshGoals": "reach-v3", "ML1ReachRewardV1Horizon150": "reach-v3",
+             "ML1ReachRewardV1Horizon150FixedObject": "reach-v3", "ML1PushRewardV1Horizon150FixedObject": "push-v3"}
 #: Variants cut to the 150-step episodes of Meta-World v1 (the benchmark's are 500).
-HORIZON_150 = {"ML1ReachRewardV1Horizon150": "reach-v3", "ML1ReachHorizon150FreshGoals": "reach-v3"}
+HORIZON_150 = {"ML1ReachRewardV1Horizon150": "reach-v3", "ML1ReachHorizon150FreshGoals": "reach-v3",
+               "ML1ReachRewardV1Horizon150FixedObject": "reach-v3", "ML1PushRewardV1Horizon150FixedObject": "push-v3"}
+#: Variants that hold the object at the environment's start position, as v1's ML1 did.
+FIXED_OBJECT = {"ML1ReachRewardV1Horizon150FixedObject": "reach-v3", "ML1PushRewardV1Horizon150FixedObject": "push-v3"}
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +40,13 @@ def benchmarks():
 def goals(tasks) -> set[tuple]:
     # Meta-World's tasks are pickles it made in this process.
     return {tuple(pickle.loads(task.data)["rand_vec"]) for task in tasks}
+
+
+def with_object_at(task, position):
+    """A benchmark task with its object moved (its data is a pickle Meta-World made in this process)."""
+    data = pickle.loads(task.data)
+    data["rand_vec"] = np.concatenate((position, data["rand_vec"][3:]))
+    return metaworld.Task(env_name=task.env_name, data=pickle.dumps(data))
 
 
 def scripted_reach(bamdp, steps):
@@ -85,6 +97,8 @@ def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
     benchmark = benchmarks[name]
     task = benchmark.test_tasks[7]
     reference = benchmark.test_classes[name](reward_function_version="v1" if env_id in V1_REWARD else "v2")
+    if env_id in FIXED_OBJECT:
+        task = with_object_at(task, reference.init_config["obj_init_pos"])
     reference.set_task(task)
     ours = make_env(env_id)
     ours.set_task(pickle.loads(task.data)["rand_vec"])
@@ -114,6 +128,42 @@ def test_a_bamdp_of_150_step_episodes_starts_its_second_after_150_steps_on_the_s
     result = bamdp.next_episode()
     assert result.episode_start and not result.new_task and result.episode == 1
     np.testing.assert_array_equal(bamdp.task, task)
+
+
+@pytest.mark.parametrize("env_id", list(FIXED_OBJECT))
+def test_fixed_object_variants_keep_the_benchmarks_goals_and_start_every_object_in_one_place(benchmarks, env_id):
+    env, rng = make_env(env_id), np.random.default_rng(0)
+    benchmark = benchmarks[FIXED_OBJECT[env_id]]
+    start = env._env.init_config["obj_init_pos"]
+    for held_out, tasks in ((False, benchmark.train_tasks), (True, benchmark.test_tasks)):
+        if held_out:
+            env.use_held_out_tasks()
+        sampled = np.array([env.sample_task(rng) for _ in range(200)])
+        assert np.all(sampled[:, :3] == start)
+        assert {tuple(t) for t in sampled[:, 3:]} <= {g[3:] for g in goals(tasks)}
+        assert len({tuple(t) for t in sampled}) > 40
+        env.set_task(sampled[0])
+        obs, _ = env.reset()
+        np.testing.assert_allclose(obs[4:6], start[:2], atol=1e-3)  # the object is where the task says
+    with pytest.raises(ValueError, match="not one of the benchmark's"):
+        env.set_task(np.array(next(iter(goals(benchmark.train_tasks)))))  # the benchmark's own object position
+
+
+def test_the_object_probe_moves_each_object_to_another_goals_and_rolls_out_those_tasks(tmp_path):
+    train, _ = make_env("ML1Reach").goal_sets()
+    swapped = objects_swapped(train)
+    np.testing.assert_array_equal(swapped[:, 3:], train[:, 3:])
+    assert all(not np.array_equal(s[:3], t[:3]) and any(np.array_equal(s[:3], o) for o in train[:, :3])
+               for s, t in zip(swapped, train))
+    assert np.all(np.linalg.norm(swapped[:, :2] - swapped[:, 3:5], axis=1) >= 0.15)
+    agent, _ = load_checkpoint(make_untrained_checkpoint("ML1Reach", tmp_path / "reach.safetensors", seed=0))
+    rollout = evaluate.test_rollout(agent, "ML1Reach", 3, 1, seed=0, deterministic=True, train_tasks=True,
+                                    fixed_tasks=swapped[:3])
+    np.testing.assert_allclose(rollout.tasks, swapped[:3], rtol=1e-6)
+    # Each BAMDP started with its own task's object where the swap put it.
+    np.testing.assert_allclose(rollout.obs[0, :, 4:6], swapped[:3, :2], atol=1e-3)
+    with pytest.raises(ValueError, match="2 fixed tasks for 3"):
+        evaluate.test_rollout(agent, "ML1Reach", 3, 1, seed=0, deterministic=True, fixed_tasks=swapped[:2])
 
 
 def test_sparse_reward_is_the_success_flag():

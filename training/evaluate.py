@@ -56,13 +56,16 @@ def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
 @torch.no_grad()
 def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
                  deterministic: bool, train_tasks: bool = False,
-                 override: Callable[[int, int, torch.Tensor], torch.Tensor] | None = None) -> TestRollout:
+                 override: Callable[[int, int, torch.Tensor], torch.Tensor] | None = None,
+                 fixed_tasks: np.ndarray | None = None) -> TestRollout:
     """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks (or training tasks).
 
     ``override(episode, step, applied)``, where given, replaces the applied actions [N, A] at each
     step (a scripted move, for diagnostics); the agent is told the action that was applied.
+    ``fixed_tasks`` [num_tasks, task size], where given, are the tasks to run instead of draws.
     """
-    envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks)
+    envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks,
+                    fixed_tasks=fixed_tasks)
     n = len(envs)
     yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     obs, new_task = envs.start_tasks()

@@ -13,14 +13,21 @@ from sim_bridge.registry import make_env
 
 
 class VecBAMDP:
-    def __init__(self, env_id: str, num_envs: int, episodes_per_task: int, seed: int, held_out: bool = False):
-        """``held_out``: draw tasks from the distribution's held-out test set, where it has one."""
+    def __init__(self, env_id: str, num_envs: int, episodes_per_task: int, seed: int, held_out: bool = False,
+                 fixed_tasks: np.ndarray | None = None):
+        """``held_out``: draw tasks from the distribution's held-out test set, where it has one.
+        ``fixed_tasks`` [num_envs, task size]: env i runs task i throughout, in the support or not
+        (for probes that move a task off the distribution)."""
+        if fixed_tasks is not None and len(fixed_tasks) != num_envs:
+            raise ValueError(f"{len(fixed_tasks)} fixed tasks for {num_envs} environments")
         self.envs = []
         for i in range(num_envs):
             env = make_env(env_id)
             if held_out:
                 env.use_held_out_tasks()
-            self.envs.append(MultiEpisodeEnv(env, episodes_per_task, seed=seed * 10_000 + i))
+            fixed = None if fixed_tasks is None else fixed_tasks[i]
+            self.envs.append(MultiEpisodeEnv(env, episodes_per_task, seed=seed * 10_000 + i, fixed_task=fixed,
+                                             outside_support=fixed is not None))
         first = self.envs[0].env
         self.observation_spec, self.action_spec = first.observation_spec, first.action_spec
         self.horizon = first.horizon
