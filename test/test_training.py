@@ -3,7 +3,12 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
@@ -286,6 +291,49 @@ def test_a_run_started_from_a_snapshot_takes_its_agent_and_nothing_else(tmp_path
         Trainer(replace(config, env_id="TreasureMountain")).start_from(snapshot)
     with pytest.raises(CheckpointError):
         Trainer(config).start_from(tmp_path / "hyperx" / "config.json")
+
+
+def test_sigterm_stops_a_run_after_its_iteration_saved_and_resume_goes_on_from_there(tmp_path):
+    from training.meta_train import TRAINING_STATE, main
+    from training.training_state import load_training_state
+
+    run = tmp_path / "run"
+    small = ["ppo.num_processes=2", "log_interval=1", "eval_interval=100000", "num_threads=1",
+             "save_period_s=1e9"]  # no periodic save: a state on disk is the stop's
+    command = [sys.executable, "-m", "training.meta_train", "--env", "Gridworld", "--out", str(run),
+               *[arg for item in small + ["num_frames=100000000"] for arg in ("--set", item)]]
+    process = subprocess.Popen(command, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    progress, deadline = run / "progress.csv", time.monotonic() + 120
+    while not (progress.exists() and len(progress.read_text().splitlines()) >= 3):  # header and two rows
+        assert process.poll() is None and time.monotonic() < deadline, "the run did not get going"
+        time.sleep(0.05)
+    assert not (run / TRAINING_STATE).exists()
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=120)
+    assert process.returncode == 128 + signal.SIGTERM, output
+    assert "stopped by SIGTERM" in output and f"--resume {run}" in output
+    rows = list(csv.DictReader(open(progress)))
+    frames = int(rows[-1]["frames"])
+    assert load_training_state(run / TRAINING_STATE)["frames"] == frames  # saved after the iteration it finished
+    assert load_checkpoint(run / "agent.safetensors")[1].frames == frames
+    main(["--resume", str(run), "--set", f"num_frames={frames + 240}"])
+    assert [int(r["frames"]) for r in csv.DictReader(open(progress))][-3:] == [frames, frames + 120, frames + 240]
+
+
+def test_a_signal_the_process_ignores_stays_ignored_and_handlers_come_back_after_training(tmp_path):
+    config = apply_overrides(default_config("Gridworld"), ["ppo.num_processes=2", "num_frames=240", "log_interval=1",
+                                                           "eval_interval=1000"])
+    seen = []
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        term = signal.getsignal(signal.SIGTERM)
+        train(config, tmp_path, log=lambda line: seen.append((signal.getsignal(signal.SIGINT),
+                                                              signal.getsignal(signal.SIGTERM))), plots=False)
+        assert seen and all(sigint is signal.SIG_IGN and sigterm is not term for sigint, sigterm in seen)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is term
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def test_resume_refuses_a_damaged_training_state(tmp_path):

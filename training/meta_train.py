@@ -7,13 +7,16 @@ function the policy node runs), adds the finished trajectories to the VAE buffer
 VAE (encoder + reward decoder) on its own optimiser, then the policy with PPO on detached
 beliefs; HyperX adds its exploration bonuses to the rewards (``training.exploration``). The run
 directory gets ``config.json``, ``progress.csv`` and checkpoints that
-``policy_node`` loads.
+``policy_node`` loads. Ctrl-C or SIGTERM stops a run after its current iteration, saved
+(``--resume`` goes on from there); a second one stops it at once, from its last periodic save.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import signal
+import threading
 import time
 from collections import defaultdict
 from dataclasses import replace
@@ -294,8 +297,47 @@ class Trainer:
         return save_checkpoint(path, self.agent, info)
 
 
+class TrainingStopped(Exception):
+    """A signal stopped the run after an iteration; its state was saved there."""
+
+    def __init__(self, signum: int, frames: int):
+        super().__init__(f"stopped by {signal.Signals(signum).name} at {frames:,} frames, saved")
+        self.signum, self.frames = signum, frames
+
+
+class _StopOnSignal:
+    """While active, SIGINT and SIGTERM ask the training loop to stop after its current iteration;
+    a second signal gets the handler that was there before (Ctrl-C's KeyboardInterrupt). A signal
+    the process ignores (SIGINT in a shell's background job) stays ignored."""
+
+    def __init__(self, log):
+        self.signum, self._log, self._previous = None, log, {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # only there can Python take signals
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                if signal.getsignal(signum) is not signal.SIG_IGN:
+                    self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            self.__exit__()
+            signal.raise_signal(signum)
+            return
+        self.signum = signum
+        self._log(f"{signal.Signals(signum).name}: stopping after this iteration, with a save "
+                  "(again to stop at once, from the last save)")
+
+    def __exit__(self, *exc_info):
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+
 def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, resume: bool = False) -> Trainer:
-    """Train into ``run_dir``; with ``resume``, continue the run saved there."""
+    """Train into ``run_dir``; with ``resume``, continue the run saved there. Raises
+    ``TrainingStopped`` when SIGINT or SIGTERM stopped it early (saved, to be resumed)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(config)
     previous_wall = 0.0
@@ -319,34 +361,45 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                        resume_after=trainer.iteration if resume else None, echo=log)
     start, start_frames = time.monotonic(), trainer.frames
     last_save = start
-    try:
-        while trainer.iteration < iterations:
-            stats = trainer.iterate()
-            last = trainer.iteration == iterations
-            if trainer.iteration % config.log_interval == 0 or last:
-                elapsed = time.monotonic() - start
-                row = {"iteration": trainer.iteration, "frames": trainer.frames,
-                       "fps": round((trainer.frames - start_frames) / elapsed, 1),
-                       "wall_s": round(previous_wall + elapsed, 1),
-                       **trainer.pop_episode_returns(), **stats}
-                if trainer.iteration % config.eval_interval == 0 or last:
-                    rollout = test_rollout(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
-                                           config.seed, deterministic=True)
-                    row.update({f"eval/episode_{i + 1}": float(v) for i, v in enumerate(rollout.returns.mean(0))})
-                    if rollout.successes is not None:
-                        row.update({f"eval/success_{i + 1}": float(v) for i, v in enumerate(rollout.successes.mean(0))})
-                logger.log(row)
-            if last or time.monotonic() - last_save >= config.save_period_s:
-                # The training state first: the deployable checkpoint never runs ahead of it.
-                save_training_state(run_dir / TRAINING_STATE,
-                                    {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
-                trainer.save(run_dir / "agent.safetensors")
-                last_save = time.monotonic()
-            if config.snapshot_interval and trainer.iteration % config.snapshot_interval == 0:
-                (run_dir / "snapshots").mkdir(exist_ok=True)
-                trainer.save(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors")
-    finally:
-        logger.close()
+
+    def save() -> None:
+        # The training state first: the deployable checkpoint never runs ahead of it.
+        save_training_state(run_dir / TRAINING_STATE,
+                            {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
+        trainer.save(run_dir / "agent.safetensors")
+
+    with _StopOnSignal(log) as stop:
+        try:
+            while trainer.iteration < iterations:
+                stats = trainer.iterate()
+                last = trainer.iteration == iterations
+                if trainer.iteration % config.log_interval == 0 or last:
+                    elapsed = time.monotonic() - start
+                    row = {"iteration": trainer.iteration, "frames": trainer.frames,
+                           "fps": round((trainer.frames - start_frames) / elapsed, 1),
+                           "wall_s": round(previous_wall + elapsed, 1),
+                           **trainer.pop_episode_returns(), **stats}
+                    if trainer.iteration % config.eval_interval == 0 or last:
+                        rollout = test_rollout(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
+                                               config.seed, deterministic=True)
+                        row.update({f"eval/episode_{i + 1}": float(v)
+                                    for i, v in enumerate(rollout.returns.mean(0))})
+                        if rollout.successes is not None:
+                            row.update({f"eval/success_{i + 1}": float(v)
+                                        for i, v in enumerate(rollout.successes.mean(0))})
+                    logger.log(row)
+                if last or stop.signum is not None or time.monotonic() - last_save >= config.save_period_s:
+                    save()
+                    last_save = time.monotonic()
+                if config.snapshot_interval and trainer.iteration % config.snapshot_interval == 0:
+                    (run_dir / "snapshots").mkdir(exist_ok=True)
+                    trainer.save(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors")
+                if stop.signum is not None:
+                    break
+        finally:
+            logger.close()
+    if stop.signum is not None:
+        raise TrainingStopped(stop.signum, trainer.frames)
     if plots:
         write_run_plots(run_dir, tasks=config.eval_tasks, seed=config.seed)
     return trainer
@@ -386,7 +439,11 @@ def main(argv=None) -> None:
             parser.error("--init-from starts a new run; --resume continues one")
         config = replace(config, init_from=str(args.init_from))
     run_dir = run_dir or args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
-    train(config, run_dir, resume=bool(args.resume))
+    try:
+        train(config, run_dir, resume=bool(args.resume))
+    except TrainingStopped as stopped:
+        print(f"{stopped}; continue with --resume {run_dir}")
+        raise SystemExit(128 + stopped.signum) from None  # the shell's code for a run ended by that signal
     print(f"checkpoint: {run_dir / 'agent.safetensors'}")
 
 
