@@ -54,9 +54,12 @@ def main(argv=None) -> None:
         train, test = env.goal_sets()
         episodes = args.episodes or int(info.extra.get("episodes_per_task", 1))
         print(f"{path}: {info.env_id}, {info.algorithm}, {info.frames} frames; success per episode, mean actions")
-        for label, fixed, train_tasks in (("train goals", train, True),
-                                          ("train goals, another goal's object", objects_swapped(train), True),
-                                          ("test goals", test, False)):
+        # Where every task's object starts in one place (the FixedObject variants) there is nothing to swap.
+        one_place = bool(np.all(train[:, OBJECT] == train[0, OBJECT]))
+        conditions = [("train goals", train, True),
+                      *([] if one_place else [("train goals, another goal's object", objects_swapped(train), True)]),
+                      ("test goals", test, False)]
+        for label, fixed, train_tasks in conditions:
             rollout = test_rollout(agent, info.env_id, len(train), episodes, args.seed, deterministic=True,
                                    train_tasks=train_tasks, fixed_tasks=fixed)
             print(f"  {label:36s}", "  ".join(f"{s:6.1%}" for s in rollout.successes.mean(0)))
