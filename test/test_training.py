@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -303,14 +303,18 @@ def test_sigterm_stops_a_run_after_its_iteration_saved_and_resume_goes_on_from_t
     command = [sys.executable, "-m", "training.meta_train", "--env", "Gridworld", "--out", str(run),
                *[arg for item in small + ["num_frames=100000000"] for arg in ("--set", item)]]
     process = subprocess.Popen(command, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
-    progress, deadline = run / "progress.csv", time.monotonic() + 120
-    while not (progress.exists() and len(progress.read_text().splitlines()) >= 3):  # header and two rows
-        assert process.poll() is None and time.monotonic() < deadline, "the run did not get going"
-        time.sleep(0.05)
+                               stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    seen = []
+    for line in process.stdout:  # wait for the second logged iteration
+        seen.append(line)
+        if sum("frames/s" in line for line in seen) == 2:
+            break
+    assert process.poll() is None, "".join(seen)
+    progress = run / "progress.csv"
     assert not (run / TRAINING_STATE).exists()
     process.send_signal(signal.SIGTERM)
     output, _ = process.communicate(timeout=120)
+    output = "".join(seen) + output
     assert process.returncode == 128 + signal.SIGTERM, output
     assert "stopped by SIGTERM" in output and f"--resume {run}" in output
     rows = list(csv.DictReader(open(progress)))
