@@ -305,15 +305,20 @@ def test_sigterm_stops_a_run_after_its_iteration_saved_and_resume_goes_on_from_t
     process = subprocess.Popen(command, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     seen = []
-    for line in process.stdout:  # wait for the second logged iteration
-        seen.append(line)
-        if sum("frames/s" in line for line in seen) == 2:
-            break
-    assert process.poll() is None, "".join(seen)
-    progress = run / "progress.csv"
-    assert not (run / TRAINING_STATE).exists()
-    process.send_signal(signal.SIGTERM)
-    output, _ = process.communicate(timeout=120)
+    try:
+        for line in process.stdout:  # wait for the second logged iteration
+            seen.append(line)
+            if sum("frames/s" in line for line in seen) == 2:
+                break
+        assert process.poll() is None, "".join(seen)
+        progress = run / "progress.csv"
+        assert not (run / TRAINING_STATE).exists()
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:  # a failed check leaves no 1e8-frame run behind
+            process.kill()
+            process.wait()
     output = "".join(seen) + output
     assert process.returncode == 128 + signal.SIGTERM, output
     assert "stopped by SIGTERM" in output and f"--resume {run}" in output
