@@ -19,8 +19,7 @@ import torch
 
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.meta_world import MIN_OBJECT_GOAL_DISTANCE
-from sim_bridge.registry import make_env
-from training.evaluate import test_rollout
+from training.evaluate import NoTaskSet, task_set, test_rollout
 
 OBJECT, GOAL = slice(0, 3), slice(3, 6)
 
@@ -48,19 +47,19 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     for path in args.checkpoints:
         agent, info = load_checkpoint(path)
-        env = make_env(info.env_id)
-        if not hasattr(env, "goal_sets"):
+        try:
+            train = task_set(info.env_id, train_tasks=True)
+        except NoTaskSet:
             parser.error(f"{path} is for {info.env_id}, not a Meta-World ML1 distribution")
-        train, test = env.goal_sets()
         episodes = args.episodes or int(info.extra.get("episodes_per_task", 1))
         print(f"{path}: {info.env_id}, {info.algorithm}, {info.frames} frames; success per episode, mean actions")
         # Where every task's object starts in one place (the FixedObject variants) there is nothing to swap.
         one_place = bool(np.all(train[:, OBJECT] == train[0, OBJECT]))
         conditions = [("train goals", train, True),
                       *([] if one_place else [("train goals, another goal's object", objects_swapped(train), True)]),
-                      ("test goals", test, False)]
+                      ("test goals", task_set(info.env_id, train_tasks=False), False)]
         for label, fixed, train_tasks in conditions:
-            rollout = test_rollout(agent, info.env_id, len(train), episodes, args.seed, deterministic=True,
+            rollout = test_rollout(agent, info.env_id, len(fixed), episodes, args.seed, deterministic=True,
                                    train_tasks=train_tasks, fixed_tasks=fixed)
             print(f"  {label:36s}", "  ".join(f"{s:6.1%}" for s in rollout.successes.mean(0)))
 

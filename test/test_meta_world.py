@@ -302,6 +302,34 @@ def test_evaluation_reports_success_per_episode_on_the_chosen_goal_set(benchmark
     assert rollout.successes.shape == (3, 2) and rollout.successes.dtype == bool
 
 
+@pytest.mark.parametrize("train_tasks", [False, True])
+def test_each_task_evaluation_runs_every_goal_of_the_set_once_in_its_order(benchmarks, tmp_path, monkeypatch,
+                                                                           train_tasks):
+    benchmark = benchmarks["reach-v3"]
+    full = evaluate.task_set("ML1Reach", train_tasks)
+    assert len(full) == 50 and {tuple(task) for task in full} == goals(
+        benchmark.train_tasks if train_tasks else benchmark.test_tasks)
+    # Fifty Meta-World BAMDPs take half a minute; three of the set show the same wiring.
+    asked = []
+    monkeypatch.setattr(evaluate, "task_set", lambda env_id, train: asked.append(train) or full[[7, 3, 41]])
+    agent, _ = load_checkpoint(make_untrained_checkpoint("ML1Reach", tmp_path / "reach.safetensors", seed=0))
+    rollout = evaluate.test_rollout(agent, "ML1Reach", None, 1, seed=0, deterministic=True, train_tasks=train_tasks)
+    assert asked == [train_tasks]
+    np.testing.assert_array_equal(rollout.tasks, full[[7, 3, 41]].astype(np.float32))
+    np.testing.assert_allclose(rollout.obs[0, :, 4:6], full[[7, 3, 41], :2], atol=1e-3)  # each object where asked
+    with pytest.raises(ValueError, match="leave num_tasks"):
+        evaluate.test_rollout(agent, "ML1Reach", None, 1, seed=0, deterministic=True, fixed_tasks=full[:3])
+
+
+def test_each_task_evaluation_without_a_benchmark_task_set_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(evaluate.NoTaskSet, match="SparsePointRobot has no benchmark task set"):
+        evaluate.task_set("SparsePointRobot", train_tasks=False)
+    path = make_untrained_checkpoint("SparsePointRobot", tmp_path / "point.safetensors", seed=0)
+    with pytest.raises(SystemExit):
+        evaluate.main([str(path), "--each-task"])
+    assert "no benchmark task set" in capsys.readouterr().err
+
+
 def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks):
     from rclpy.parameter import Parameter
 

@@ -53,3 +53,16 @@ def test_the_sweep_keeps_meta_world_success_per_episode_and_the_best_is_by_succe
             {"frames": 3, "return_1": 7.0, "success_1": 0.4}]
     assert snapshot_sweep.best_row(rows)["frames"] == 3  # success first, return among equals
     assert snapshot_sweep.best_row([{"frames": 1, "return_1": 2.0}, {"frames": 2, "return_1": 3.0}])["frames"] == 2
+
+
+def test_an_each_task_sweep_runs_the_benchmarks_set_and_keeps_its_own_file(tmp_path, monkeypatch):
+    write_snapshot(tmp_path, "ML1Reach", 100, 0)
+    held_out = evaluate.task_set("ML1Reach", train_tasks=False)
+    # Three of the 50 test goals: fifty Meta-World BAMDPs take half a minute.
+    monkeypatch.setattr(evaluate, "task_set", lambda env_id, train_tasks: held_out[:3])
+    (row,) = snapshot_sweep.sweep(tmp_path, tasks=None, seed=0, train_tasks=False, log=lambda _: None)
+    agent, _ = load_checkpoint(tmp_path / "snapshots" / "agent-100.safetensors")
+    rollout = evaluate.test_rollout(agent, "ML1Reach", 3, 2, 0, deterministic=True, fixed_tasks=held_out[:3])
+    assert np.isclose(row["return_1"], rollout.returns[:, 0].mean())
+    assert snapshot_sweep.read_rows(tmp_path / "snapshot_sweep-held-out-seed0-each-task.csv") == [row]
+    assert not snapshot_sweep.sweep_file(tmp_path, 50, 0, False).exists()

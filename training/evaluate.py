@@ -1,6 +1,7 @@
 """Evaluate a checkpoint on held-out tasks, for more episodes per task than it was trained for.
 
-    python -m training.evaluate CHECKPOINT [--tasks 100] [--episodes K] [--seed 0] [--sample] [--train-tasks]
+    python -m training.evaluate CHECKPOINT [--tasks 100 | --each-task] [--episodes K] [--seed 0] [--sample]
+        [--train-tasks]
 
 Prints the mean return of each episode k of the BAMDP with a 95% confidence interval, and for
 task distributions that report success (Meta-World) the success rate of each episode k: an
@@ -8,7 +9,8 @@ episode succeeds if ``success`` is set at any of its steps. The trainer logs the
 (``eval/episode_k``, ``eval/success_k``) through the same function. Held-out tasks are the
 benchmark's test goals where it has them (Meta-World), else fresh draws. ``--train-tasks`` rolls
 out on the training set instead (Meta-World's train goals), to tell a failure to generalise from
-a failure to learn.
+a failure to learn. ``--each-task`` rolls out once on each task of the benchmark's set (Meta-World's 50
+goals) instead of drawing ``--tasks`` from it with replacement, which leaves about a third out.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import torch
 
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import load_checkpoint
+from sim_bridge.registry import make_env
 from training.vec_env import VecBAMDP
 
 #: Offsets the task seed so evaluation tasks are fresh draws, not the training tasks' stream.
@@ -53,17 +56,36 @@ def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
     return envs.exact_beliefs() if agent.arch.oracle_input == "exact_belief" else envs.tasks()
 
 
+class NoTaskSet(ValueError):
+    """The distribution has no benchmark task set to run each task of once (only Meta-World's ML1 has)."""
+
+
+def task_set(env_id: str, train_tasks: bool) -> np.ndarray:
+    """The distribution's finite held-out (or training) task set, [tasks, task size]: Meta-World's goals."""
+    env = make_env(env_id)
+    if not hasattr(env, "goal_sets"):
+        raise NoTaskSet(f"{env_id} has no benchmark task set to run each task of once; only Meta-World's ML1 has")
+    train, test = env.goal_sets()
+    return train if train_tasks else test
+
+
 @torch.no_grad()
-def test_rollout(agent: Agent, env_id: str, num_tasks: int, episodes: int, seed: int,
+def test_rollout(agent: Agent, env_id: str, num_tasks: int | None, episodes: int, seed: int,
                  deterministic: bool, train_tasks: bool = False,
                  override: Callable[[int, int, torch.Tensor], torch.Tensor] | None = None,
                  fixed_tasks: np.ndarray | None = None) -> TestRollout:
-    """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks (or training tasks).
+    """The agent rolled out through ``Agent.step`` on ``num_tasks`` held-out tasks (or training tasks);
+    ``num_tasks`` None: once on each task of the benchmark's set (``task_set``).
 
     ``override(episode, step, applied)``, where given, replaces the applied actions [N, A] at each
     step (a scripted move, for diagnostics); the agent is told the action that was applied.
     ``fixed_tasks`` [num_tasks, task size], where given, are the tasks to run instead of draws.
     """
+    if num_tasks is None:
+        if fixed_tasks is not None:
+            raise ValueError("fixed_tasks are the tasks to run; leave num_tasks at their number")
+        fixed_tasks = task_set(env_id, train_tasks)
+        num_tasks = len(fixed_tasks)
     envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks,
                     fixed_tasks=fixed_tasks)
     n = len(envs)
@@ -114,25 +136,42 @@ def confidence_interval(values: np.ndarray) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
+def add_task_arguments(parser: argparse.ArgumentParser, default_tasks: int) -> None:
+    """Which tasks to roll out: ``--tasks N`` draws or ``--each-task``, held-out or ``--train-tasks``, ``--seed``."""
+    count = parser.add_mutually_exclusive_group()
+    count.add_argument("--tasks", type=int, default=default_tasks, help="tasks to draw and roll out")
+    count.add_argument("--each-task", action="store_true",
+                       help="roll out once on each of the benchmark's tasks (Meta-World's 50 goals), not draws")
+    parser.add_argument("--train-tasks", action="store_true",
+                        help="roll out on the training task set (Meta-World's train goals) instead of the held-out one")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def describe_tasks(tasks: int | None, train_tasks: bool) -> str:
+    """``tasks`` None: each task of the set once."""
+    kind = "training" if train_tasks else "held-out"
+    return f"each {kind} task once" if tasks is None else f"{tasks} {kind} tasks"
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
-    parser.add_argument("--tasks", type=int, default=100, help="held-out tasks to roll out")
+    add_task_arguments(parser, default_tasks=100)
     parser.add_argument("--episodes", type=int, help="episodes per task (default: 1.5 x trained, at least +1)")
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean/mode")
-    parser.add_argument("--train-tasks", action="store_true",
-                        help="roll out on the training task set (Meta-World's train goals) instead of the held-out one")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     agent, info = load_checkpoint(args.checkpoint)
     trained = int(info.extra.get("episodes_per_task", 1))
     episodes = args.episodes or default_eval_episodes(trained)
-    rollout = test_rollout(agent, info.env_id, args.tasks, episodes, args.seed, deterministic=not args.sample,
-                           train_tasks=args.train_tasks)
+    tasks = None if args.each_task else args.tasks
+    try:
+        rollout = test_rollout(agent, info.env_id, tasks, episodes, args.seed, deterministic=not args.sample,
+                               train_tasks=args.train_tasks)
+    except NoTaskSet as error:
+        parser.error(str(error))
     returns = rollout.returns
-    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {args.tasks} "
-          f"{'training' if args.train_tasks else 'held-out'} tasks, "
+    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {describe_tasks(tasks, args.train_tasks)}, "
           f"{'sampled' if args.sample else 'deterministic'} actions; trained on {trained} episode(s) per task")
     for k in range(episodes):
         mean, low, high = confidence_interval(returns[:, k])

@@ -1,13 +1,14 @@
 """Evaluate every snapshot of a run, to choose the agent to ship on tasks apart from those reported.
 
-    python -m training.snapshot_sweep RUN_DIR [RUN_DIR ...] [--tasks 50] [--seed 0] [--train-tasks]
+    python -m training.snapshot_sweep RUN_DIR [RUN_DIR ...] [--tasks 50 | --each-task] [--seed 0] [--train-tasks]
         [--from-frames N] [--plot FILE]
 
 Runs can oscillate (a sparse-reward strategy found and lost again; Meta-World success swinging
 by tens of points from one snapshot to the next), which makes the last checkpoint a poor pick.
 Each snapshot in RUN_DIR/snapshots, and the run's final agent, is rolled out deterministically
-on ``--tasks`` held-out tasks (``--train-tasks``: the training set) for the episodes it was trained
-on. The rows go to RUN_DIR/snapshot_sweep-{held-out,train}-seedS-tasksN.csv as each is done, and a
+on ``--tasks`` held-out tasks (``--train-tasks``: the training set; ``--each-task``: each task of
+Meta-World's 50 goals once) for the episodes it was trained on. The rows go to
+RUN_DIR/snapshot_sweep-{held-out,train}-seedS-{tasksN,each-task}.csv as each is done, and a
 rerun evaluates only the snapshots not in it yet. The best is the one with the highest episode-1
 success rate where the environment reports success, else (and among equals) the highest
 episode-1 return. Choose on one set of tasks (``--seed 1`` or ``--train-tasks``) and report the
@@ -24,12 +25,13 @@ from pathlib import Path
 import torch
 
 from fastadapt_ros.checkpoint import load_checkpoint, read_checkpoint_info
-from training.evaluate import confidence_interval, test_rollout
+from training.evaluate import NoTaskSet, add_task_arguments, confidence_interval, describe_tasks, test_rollout
 
 
-def sweep_file(run_dir: Path, tasks: int, seed: int, train_tasks: bool) -> Path:
-    """Where the sweep of ``run_dir`` on this task set keeps its rows."""
-    return run_dir / f"snapshot_sweep-{'train' if train_tasks else 'held-out'}-seed{seed}-tasks{tasks}.csv"
+def sweep_file(run_dir: Path, tasks: int | None, seed: int, train_tasks: bool) -> Path:
+    """Where the sweep of ``run_dir`` on this task set (``tasks`` None: each task once) keeps its rows."""
+    count = "each-task" if tasks is None else f"tasks{tasks}"
+    return run_dir / f"snapshot_sweep-{'train' if train_tasks else 'held-out'}-seed{seed}-{count}.csv"
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -53,7 +55,7 @@ def write_rows(path: Path, rows: list[dict]) -> None:
     os.replace(partial, path)
 
 
-def evaluate_checkpoint(path: Path, tasks: int, seed: int, train_tasks: bool) -> dict:
+def evaluate_checkpoint(path: Path, tasks: int | None, seed: int, train_tasks: bool) -> dict:
     """One row: the checkpoint's frames, episode-1 return with its 95% interval, success per episode."""
     agent, info = load_checkpoint(path)
     episodes = int(info.extra.get("episodes_per_task", 1))
@@ -78,7 +80,8 @@ def describe(row: dict) -> str:
     return text + "".join(f"  success ep{key.split('_')[1]} {row[key]:4.0%}" for key in successes)
 
 
-def sweep(run_dir: Path, tasks: int, seed: int, train_tasks: bool, from_frames: int = 0, log=print) -> list[dict]:
+def sweep(run_dir: Path, tasks: int | None, seed: int, train_tasks: bool, from_frames: int = 0,
+          log=print) -> list[dict]:
     """The rows of every snapshot of ``run_dir`` from ``from_frames`` on, evaluating those not yet swept."""
     path = sweep_file(run_dir, tasks, seed, train_tasks)
     rows = {row["frames"]: row for row in read_rows(path)} if path.exists() else {}
@@ -97,18 +100,19 @@ def sweep(run_dir: Path, tasks: int, seed: int, train_tasks: bool, from_frames: 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", type=Path, nargs="+")
-    parser.add_argument("--tasks", type=int, default=50)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--train-tasks", action="store_true",
-                        help="roll out on the training task set (Meta-World's train goals) instead of the held-out one")
+    add_task_arguments(parser, default_tasks=50)
     parser.add_argument("--from-frames", type=int, default=0, help="leave out snapshots from before this many frames")
     parser.add_argument("--plot", type=Path, help="draw the runs' episode-1 success (or return) over frames here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    tasks = None if args.each_task else args.tasks
     sweeps = {}
     for run_dir in args.run_dirs:
-        print(f"{run_dir}: {args.tasks} {'training' if args.train_tasks else 'held-out'} tasks, seed {args.seed}")
-        rows = sweep(run_dir, args.tasks, args.seed, args.train_tasks, args.from_frames)
+        print(f"{run_dir}: {describe_tasks(tasks, args.train_tasks)}, seed {args.seed}")
+        try:
+            rows = sweep(run_dir, tasks, args.seed, args.train_tasks, args.from_frames)
+        except NoTaskSet as error:
+            parser.error(str(error))
         if not rows:
             raise SystemExit(f"{run_dir} has no snapshots from {args.from_frames:,} frames on")
         best = best_row(rows)
