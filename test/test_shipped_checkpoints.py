@@ -68,3 +68,13 @@ def test_the_shipped_ml1_reach_agent_reaches_test_goals_in_its_first_episode():
     agent, info = load_checkpoint(Path(default_checkpoint()).with_name("ML1ReachFreshGoals-varibad.safetensors"))
     rollout = test_rollout(agent, info.env_id, 20, 1, seed=0, deterministic=True)  # the benchmark's test goals
     assert rollout.successes[:, 0].mean() >= 0.35  # this agent: 0.5; the run's 3.264e7 snapshot: 0
+
+
+def test_the_shipped_fixed_object_reach_agent_reaches_test_goals_in_its_first_episode():
+    from training.evaluate import task_set, test_rollout
+
+    agent, info = load_checkpoint(Path(default_checkpoint()).with_name(
+        "ML1ReachRewardV1Horizon150FixedObject-varibad.safetensors"))
+    held_out = task_set(info.env_id, train_tasks=False)[:20]
+    rollout = test_rollout(agent, info.env_id, 20, 1, seed=0, deterministic=True, fixed_tasks=held_out)
+    assert rollout.successes[:, 0].mean() >= 0.7  # this agent: 0.85 on these 20 of the 50
