@@ -11,9 +11,9 @@ Meta-World's 50 goals once) for the episodes it was trained on. The rows go to
 RUN_DIR/snapshot_sweep-{held-out,train}-seedS-{tasksN,each-task}.csv as each is done, and a
 rerun evaluates only the snapshots not in it yet. The best is the one with the highest episode-1
 success rate where the environment reports success, else (and among equals) the highest
-episode-1 return. Choose on one set of tasks (``--seed 1`` or ``--train-tasks``) and report the
-chosen agent on another (``training.evaluate``): the best of many snapshots on the reported
-tasks overstates it.
+episode-1 return. Choose on one set of tasks (``--seed 1`` or ``--train-tasks``; with
+``--each-task`` only ``--train-tasks`` gives other goals) and report the chosen agent on another
+(``training.evaluate``): the best of many snapshots on the reported tasks overstates it.
 """
 from __future__ import annotations
 
