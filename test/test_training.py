@@ -214,6 +214,29 @@ def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_
     assert rows[-1]["return/bamdp"] == whole_rows[-1]["return/bamdp"]
 
 
+def test_a_resumed_run_takes_its_learning_rates_from_the_config_and_its_optimiser_moments_from_the_save(tmp_path):
+    small = ["ppo.num_processes=2", "ppo.num_steps=60", "log_interval=1", "save_period_s=0", "eval_interval=1000",
+             "vae.precollect_len=0", "ppo.epochs=1", "vae.batch_num_trajs=2", "num_threads=1",
+             "exploration.rnd_batch_size=8"]
+    config = apply_overrides(default_config("Gridworld", "hyperx"), small + ["num_frames=120"])
+    quiet = dict(log=lambda line: None, plots=False)
+    first = train(config, tmp_path, **quiet)
+
+    def optimisers(trainer):
+        return {"ppo": trainer.ppo.optimiser, "vae": trainer.vae_optimiser, "rnd": trainer.exploration.optimiser}
+
+    saved_steps = {name: next(iter(o.state.values()))["step"].item() for name, o in optimisers(first).items()}
+    assert all(steps > 0 for steps in saved_steps.values())
+    lowered = apply_overrides(config, ["num_frames=240", "ppo.lr=1e-4", "vae.lr=2e-4", "exploration.rnd_lr=3e-5",
+                                       "ppo.eps=1e-6"])
+    resumed = train(lowered, tmp_path, resume=True, **quiet)
+    wanted = {"ppo": (1e-4, 1e-6), "vae": (2e-4, 1e-8), "rnd": (3e-5, 1e-8)}
+    for name, optimiser in optimisers(resumed).items():
+        assert [(g["lr"], g["eps"]) for g in optimiser.param_groups] == [wanted[name]], name
+        # The moments went on from the saved ones: one more iteration's steps, not a fresh start.
+        assert next(iter(optimiser.state.values()))["step"].item() == 2 * saved_steps[name], name
+
+
 @pytest.mark.parametrize("period,saves", [(0, 3), (1e9, 1)])
 def test_the_training_state_is_saved_by_wall_time_and_always_at_the_end(tmp_path, monkeypatch, period, saves):
     import training.meta_train as meta_train

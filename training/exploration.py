@@ -26,6 +26,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.spaces import SpaceSpec
 from training.config import ExplorationConfig
 from training.return_scaler import ReturnScaler
+from training.training_state import load_optimiser_state
 
 #: What ``ExplorationBonuses`` reports per iteration, in this order.
 STATS = ("bonus/hyperstate", "bonus/vae_error", "bonus/hyperstate_weight", "bonus/vae_error_weight",
@@ -233,5 +234,5 @@ class ExplorationBonuses:
         self._updates = state["updates"]
         if self.rnd is not None:
             self.rnd.load_state_dict(state["rnd"])
-            self.optimiser.load_state_dict(state["optimiser"])
+            load_optimiser_state(self.optimiser, state["optimiser"])
             self.buffer.load_state(state["buffer"])

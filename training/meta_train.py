@@ -37,7 +37,7 @@ from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
 from training.run_logger import RunLogger
-from training.training_state import load_training_state, save_training_state
+from training.training_state import load_optimiser_state, load_training_state, save_training_state
 from training.vae import TrajectoryBuffer, elbo_loss
 from training.vec_env import VecBAMDP
 
@@ -260,9 +260,9 @@ class Trainer:
             raise ValueError("the run's saved architecture differs from the config's")
         self.frames, self.iteration = state["frames"], state["iteration"]
         self.agent.load_state_dict(state["agent"])
-        self.ppo.optimiser.load_state_dict(state["ppo_optimiser"])
+        load_optimiser_state(self.ppo.optimiser, state["ppo_optimiser"])
         if self.vae_optimiser is not None:
-            self.vae_optimiser.load_state_dict(state["vae_optimiser"])
+            load_optimiser_state(self.vae_optimiser, state["vae_optimiser"])
         self.return_scaler.load_state(state["return_scaler"])
         self.buffer.load_state(state["buffer"])
         torch.set_rng_state(state["rng"]["torch"])

@@ -56,6 +56,16 @@ def _restore(skeleton, tensors: dict[str, torch.Tensor]):
     return skeleton
 
 
+def load_optimiser_state(optimiser: torch.optim.Optimizer, state: dict) -> None:
+    """Load an optimiser's moments and step counts but keep its hyperparameters (lr, eps, ...):
+    they come from the run's config, so that ``--resume --set ppo.lr=...`` takes effect, where
+    torch's ``load_state_dict`` would put the saved ones back."""
+    hyperparameters = [{k: v for k, v in group.items() if k != "params"} for group in optimiser.param_groups]
+    optimiser.load_state_dict(state)
+    for group, kept in zip(optimiser.param_groups, hyperparameters):
+        group.update(kept)
+
+
 def save_training_state(path, state: dict[str, Any]) -> Path:
     tensors: dict[str, torch.Tensor] = {}
     skeleton = _flatten(state, "s", tensors)
