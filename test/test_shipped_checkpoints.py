@@ -77,4 +77,4 @@ def test_the_shipped_fixed_object_reach_agent_reaches_test_goals_in_its_first_ep
         "ML1ReachRewardV1Horizon150FixedObject-varibad.safetensors"))
     held_out = task_set(info.env_id, train_tasks=False)[:20]
     rollout = test_rollout(agent, info.env_id, 20, 1, seed=0, deterministic=True, fixed_tasks=held_out)
-    assert rollout.successes[:, 0].mean() >= 0.7  # this agent: 0.85 on these 20 of the 50
+    assert rollout.successes[:, 0].mean() >= 0.85  # this agent: 0.95 on these 20 of the 50
