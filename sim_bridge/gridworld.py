@@ -46,6 +46,9 @@ class Gridworld(TaskEnv):
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
         return np.array(GOAL_CELLS[rng.integers(len(GOAL_CELLS))], dtype=np.float64)
 
+    def finite_task_set(self, held_out: bool) -> np.ndarray:
+        return np.array(GOAL_CELLS, dtype=np.float64)  # one set: held-out tasks are fresh draws of it
+
     def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, 2)
         if check_support and (tuple(int(v) for v in task) not in GOAL_CELLS or not np.all(task == np.round(task))):

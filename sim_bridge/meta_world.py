@@ -199,6 +199,10 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         """This distribution's (train, test) task vectors, [50, 6] each: the benchmark's, objects held where asked."""
         return self._train_goals.copy(), self._test_goals.copy()
 
+    def finite_task_set(self, held_out: bool) -> np.ndarray:
+        train, test = self.goal_sets()
+        return test if held_out else train
+
     def use_held_out_tasks(self) -> None:
         self._sampled_goals = self._test_goals
 

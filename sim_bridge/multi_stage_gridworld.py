@@ -76,6 +76,9 @@ class MultiStageGridworld(TaskEnv):
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
         return np.array(TASKS[rng.integers(len(TASKS))], dtype=np.float64)
 
+    def finite_task_set(self, held_out: bool) -> np.ndarray:
+        return np.array(TASKS, dtype=np.float64)
+
     def set_task(self, task, check_support: bool = True) -> None:
         task = self._check_task(task, 6)
         cells = tuple(int(v) for v in task)

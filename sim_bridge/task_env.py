@@ -60,6 +60,16 @@ class TaskEnv(gym.Env, abc.ABC):
         distribution (a separate seed), and this changes nothing.
         """
 
+    def finite_task_set(self, held_out: bool) -> np.ndarray | None:
+        """Every task of the held-out (or training) set, [tasks, task size] in a fixed order, where
+        the distribution is a finite set of tasks whose episodes depend on nothing but the task and
+        the actions; None otherwise.
+
+        On such a set, a deterministic policy rolled out once on each task has its exact expected
+        return (``training.evaluate``), where draws with replacement only estimate it.
+        """
+        return None
+
     def exact_belief(self) -> np.ndarray:
         """The exact posterior over the tasks given this task's history so far (for the belief oracle).
 

@@ -264,7 +264,7 @@ def test_the_belief_oracle_acts_on_the_exact_belief_of_every_step(monkeypatch):
 
 
 def test_the_novelty_probes_walks_differ_only_in_finding_g2():
-    from benchmarks.multistage_novelty_probe import hyperstates_along, scripted_walks
+    from experiments.multistage_gridworld.multistage_novelty_probe import hyperstates_along, scripted_walks
     from sim_bridge.multi_stage_gridworld import TASKS
 
     bonuses = bonuses_for("MultiStageGridworld")
@@ -279,7 +279,7 @@ def test_the_novelty_probes_walks_differ_only_in_finding_g2():
 
 @pytest.mark.parametrize("trained_on", ["without", "with"])
 def test_the_novelty_probe_compares_the_same_cells_under_the_two_beliefs(trained_on):
-    from benchmarks.multistage_novelty_probe import hyperstates_along, probe, scripted_walks
+    from experiments.multistage_gridworld.multistage_novelty_probe import hyperstates_along, probe, scripted_walks
     from fastadapt_ros.belief_encoder import Belief
     from sim_bridge.multi_stage_gridworld import TASKS
 

@@ -10,9 +10,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from benchmarks.belief_probe import rollout_transitions
-from benchmarks.object_position_probe import objects_swapped
-from benchmarks.reach_miss_report import FINGERTIP_BELOW_HAND, x_sweep
+from experiments.belief_probe import rollout_transitions
+from experiments.ml1_reach.object_position_probe import objects_swapped
+from experiments.ml1_reach.reach_miss_report import FINGERTIP_BELOW_HAND, x_sweep
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from fastadapt_ros.checkpoint import load_checkpoint
 from sim_bridge.bamdp import MultiEpisodeEnv
@@ -250,7 +250,7 @@ def test_a_forced_sweep_moves_the_hand_sideways_from_each_bamdps_own_step(tmp_pa
 
 def test_scripted_hands_that_know_the_goal_reach_it_and_one_blind_in_x_misses_a_goal_off_centre():
     """The plans that reach_search_value prices: the search finds what the blind approach misses."""
-    from benchmarks.reach_search_value import run_episode, waypoints
+    from experiments.ml1_reach.reach_search_value import run_episode, waypoints
 
     env = make_env("ML1Reach")
     train, test = benchmark_goals("reach-v3")
@@ -322,12 +322,12 @@ def test_each_task_evaluation_runs_every_goal_of_the_set_once_in_its_order(bench
 
 
 def test_each_task_evaluation_without_a_benchmark_task_set_is_a_clear_error(tmp_path, capsys):
-    with pytest.raises(evaluate.NoTaskSet, match="SparsePointRobot has no benchmark task set"):
+    with pytest.raises(evaluate.NoTaskSet, match="SparsePointRobot has no finite task set"):
         evaluate.task_set("SparsePointRobot", train_tasks=False)
     path = make_untrained_checkpoint("SparsePointRobot", tmp_path / "point.safetensors", seed=0)
     with pytest.raises(SystemExit):
         evaluate.main([str(path), "--each-task"])
-    assert "no benchmark task set" in capsys.readouterr().err
+    assert "no finite task set" in capsys.readouterr().err
 
 
 def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks):

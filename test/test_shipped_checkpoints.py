@@ -27,9 +27,9 @@ def test_shipped_checkpoint_loads_fits_its_env_and_deploys(path):
 
 
 def test_the_shipped_treasure_mountain_belief_holds_the_treasure_once_the_top_is_seen():
-    from benchmarks.belief_probe import held_out_r2
-    from benchmarks.treasure_hint_probe import (AFTER_HINT_STEP, BEFORE_HINT_STEP, climb_then_act,
-                                                evenly_spaced_treasures)
+    from experiments.belief_probe import held_out_r2
+    from experiments.treasure_mountain.treasure_hint_probe import (AFTER_HINT_STEP, BEFORE_HINT_STEP,
+                                                                   climb_then_act, evenly_spaced_treasures)
 
     agent, _ = load_checkpoint(Path(default_checkpoint()).with_name("TreasureMountain-hyperx.safetensors"))
     treasures = evenly_spaced_treasures(24)
@@ -53,7 +53,7 @@ def test_the_shipped_multi_stage_agent_goes_back_for_g3_when_g2_is_on_the_right(
 def test_the_belief_trace_is_the_spread_across_tasks_over_the_posterior_std():
     import numpy as np
 
-    from benchmarks.treasure_hint_probe import belief_trace
+    from experiments.treasure_mountain.treasure_hint_probe import belief_trace
 
     task = np.repeat([-1.0, 1.0], 200)  # std 1
     means = np.stack([0.2 * task, np.full(400, 5.0), 0.05 * task], axis=1)  # spreads 0.2, 0, 0.05

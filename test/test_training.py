@@ -16,7 +16,7 @@ from torch.distributions import Normal, kl_divergence
 
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
-from training.meta_train import Trainer, train
+from training.meta_train import RunSetupError, Trainer, train
 from training.ppo import compute_gae, ppo_loss
 from training.vae import elbo_loss, gaussian_kl
 
@@ -374,7 +374,7 @@ def test_resume_refuses_a_damaged_training_state(tmp_path):
     train(config, tmp_path, log=lambda line: None, plots=False)
     state = tmp_path / "training_state.safetensors"
     state.write_bytes(state.read_bytes()[:1000])
-    with pytest.raises(CheckpointError, match="not a readable training state"):
+    with pytest.raises(RunSetupError, match="not a readable training state"):
         train(config, tmp_path, log=lambda line: None, plots=False, resume=True)
 
 

@@ -131,6 +131,8 @@ class TrainConfig:
     #: Iterations between log rows and evaluations (on held-out tasks).
     log_interval: int = 10
     eval_interval: int = 50
+    #: Tasks drawn for each evaluation; a finite task set of at most this many (Gridworld's 21
+    #: goals) is rolled out once per task instead, which is exact.
     eval_tasks: int = 32
     #: Wall-clock seconds between saves of the training state and the agent, checked after every
     #: iteration (and at the end): a killed run loses at most this much. Time, not iterations,
@@ -183,6 +185,8 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[
     """The thesis's hyperparameters for ``env_id``: table B.4 (variBAD), the HyperX tables of
     appendix D.3 for the sparse task distributions of chapter 8 (all algorithms there). For
     Meta-World ML1, ``table`` picks which of the two tables that list it (``TABLES``)."""
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown env {env_id!r}; choose one of {', '.join(ENV_IDS)}")
     if algorithm not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
     if table not in TABLES:
@@ -384,6 +388,6 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
         optional = old is None or value is None  # e.g. architecture.state_decoder, set from JSON
         if not optional and type(old) is not type(value) and not (isinstance(old, (list, tuple))
                                                                  and isinstance(value, list)):
-            raise ValueError(f"{key} must be a {type(old).__name__}, got {value!r}")
+            raise ValueError(f"{key} must be of type {type(old).__name__}, got {value!r}")
         node[last] = value
     return TrainConfig.from_dict(data)

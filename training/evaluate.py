@@ -1,16 +1,20 @@
 """Evaluate a checkpoint on held-out tasks, for more episodes per task than it was trained for.
 
-    python -m training.evaluate CHECKPOINT [--tasks 100 | --each-task] [--episodes K] [--seed 0] [--sample]
+    python -m training.evaluate CHECKPOINT [--tasks N | --each-task] [--episodes K] [--seed 0] [--sample]
         [--train-tasks]
 
-Prints the mean return of each episode k of the BAMDP with a 95% confidence interval, and for
-task distributions that report success (Meta-World) the success rate of each episode k: an
-episode succeeds if ``success`` is set at any of its steps. The trainer logs the same numbers
+Where the task set is finite and its episodes depend only on the task (Gridworld's 21 goals, the
+multi-stage Gridworld's 48 tasks, Meta-World's 50 test goals) and actions are deterministic, it
+rolls out each task once and prints the exact mean return of each episode k of the BAMDP and each
+task's returns: there is nothing to sample, so no confidence interval. Otherwise (sampled actions,
+or infinite distributions) it draws ``--tasks`` tasks (100) and prints means with 95% confidence
+intervals; ``--tasks N`` asks for draws, ``--each-task`` for each task once, whatever the default.
+Task distributions that report success (Meta-World) also get the success rate of each episode k:
+an episode succeeds if ``success`` is set at any of its steps. The trainer logs the same numbers
 (``eval/episode_k``, ``eval/success_k``) through the same function. Held-out tasks are the
 benchmark's test goals where it has them (Meta-World), else fresh draws. ``--train-tasks`` rolls
 out on the training set instead (Meta-World's train goals), to tell a failure to generalise from
-a failure to learn. ``--each-task`` rolls out once on each task of the benchmark's set (Meta-World's 50
-goals) instead of drawing ``--tasks`` from it with replacement, which leaves about a third out.
+a failure to learn.
 """
 from __future__ import annotations
 
@@ -23,7 +27,7 @@ import numpy as np
 import torch
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
 from sim_bridge.registry import make_env
 from training.vec_env import VecBAMDP
 
@@ -57,16 +61,22 @@ def oracle_input(agent: Agent, envs: VecBAMDP) -> torch.Tensor | None:
 
 
 class NoTaskSet(ValueError):
-    """The distribution has no benchmark task set to run each task of once (only Meta-World's ML1 has)."""
+    """The distribution is no finite set of tasks to run each of once (``TaskEnv.finite_task_set``)."""
 
 
 def task_set(env_id: str, train_tasks: bool) -> np.ndarray:
-    """The distribution's finite held-out (or training) task set, [tasks, task size]: Meta-World's goals."""
-    env = make_env(env_id)
-    if not hasattr(env, "goal_sets"):
-        raise NoTaskSet(f"{env_id} has no benchmark task set to run each task of once; only Meta-World's ML1 has")
-    train, test = env.goal_sets()
-    return train if train_tasks else test
+    """The distribution's finite held-out (or training) task set, [tasks, task size]."""
+    tasks = make_env(env_id).finite_task_set(held_out=not train_tasks)
+    if tasks is None:
+        raise NoTaskSet(f"{env_id} has no finite task set to run each task of once (Gridworld, "
+                        "MultiStageGridworld and Meta-World's ML1 have); draw tasks with --tasks N")
+    return tasks
+
+
+def task_set_size(env_id: str, train_tasks: bool = False) -> int | None:
+    """How many tasks ``task_set`` has; None where the distribution has no finite set."""
+    tasks = make_env(env_id).finite_task_set(held_out=not train_tasks)
+    return None if tasks is None else len(tasks)
 
 
 @torch.no_grad()
@@ -136,15 +146,39 @@ def confidence_interval(values: np.ndarray) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def add_task_arguments(parser: argparse.ArgumentParser, default_tasks: int) -> None:
-    """Which tasks to roll out: ``--tasks N`` draws or ``--each-task``, held-out or ``--train-tasks``, ``--seed``."""
+    """Which tasks to roll out: ``--tasks N`` draws or ``--each-task``, held-out or ``--train-tasks``, ``--seed``.
+
+    Neither given: each task once where the task set is finite, else ``default_tasks`` draws (``resolve_tasks``).
+    """
     count = parser.add_mutually_exclusive_group()
-    count.add_argument("--tasks", type=int, default=default_tasks, help="tasks to draw and roll out")
+    count.add_argument("--tasks", type=positive_int, default=None,
+                       help=f"draw this many tasks (with replacement) and roll out each (default: each task once "
+                            f"where the task set is finite, else {default_tasks})")
     count.add_argument("--each-task", action="store_true",
-                       help="roll out once on each of the benchmark's tasks (Meta-World's 50 goals), not draws")
+                       help="roll out once on each task of the finite task set (Gridworld's 21 goals, "
+                            "Meta-World's 50 test goals, ...)")
+    parser.set_defaults(default_tasks=default_tasks)
     parser.add_argument("--train-tasks", action="store_true",
                         help="roll out on the training task set (Meta-World's train goals) instead of the held-out one")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seeds the task draws and resets")
+
+
+def resolve_tasks(args: argparse.Namespace, env_id: str, deterministic: bool = True) -> int | None:
+    """The ``num_tasks`` for ``test_rollout`` that the arguments ask for: None for each task once."""
+    if args.each_task:
+        return None
+    if args.tasks is not None:
+        return args.tasks
+    finite = task_set_size(env_id, args.train_tasks) is not None
+    return None if deterministic and finite else args.default_tasks
 
 
 def describe_tasks(tasks: int | None, train_tasks: bool) -> str:
@@ -153,32 +187,54 @@ def describe_tasks(tasks: int | None, train_tasks: bool) -> str:
     return f"each {kind} task once" if tasks is None else f"{tasks} {kind} tasks"
 
 
+def report(rollout: TestRollout, trained: int, exact: bool, task_names: tuple[str, ...], echo=print) -> None:
+    """Per-episode means (exact, or with 95% CIs over tasks), and for an exact evaluation each task's returns."""
+    returns = rollout.returns
+    for k in range(returns.shape[1]):
+        success = "" if rollout.successes is None else f"  success {rollout.successes[:, k].mean():6.1%}"
+        if exact:
+            echo(f"  episode {k + 1}: return {returns[:, k].mean():9.3f}{success}")
+        else:
+            mean, low, high = confidence_interval(returns[:, k])
+            echo(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]{success}")
+    together = returns[:, :trained].sum(1)
+    if exact:
+        echo(f"  first {trained} episode(s) together: {together.mean():.3f} (exact: each task once, "
+             "deterministic actions)")
+        echo(f"  per task ({', '.join(task_names)}): return of each episode; first {trained} together")
+        for task, task_returns, total in zip(rollout.tasks, returns, together):
+            cells = " ".join(f"{v:8.2f}" for v in task_returns)
+            echo(f"    ({', '.join(f'{v:.4g}' for v in task)}): {cells}  | {total:8.2f}")
+    else:
+        mean, low, high = confidence_interval(together)
+        echo(f"  first {trained} episode(s) together: {mean:.2f}  95% CI [{low:.2f}, {high:.2f}]")
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint")
+    parser = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", help="an agent's .safetensors checkpoint (a run's agent.safetensors)")
     add_task_arguments(parser, default_tasks=100)
-    parser.add_argument("--episodes", type=int, help="episodes per task (default: 1.5 x trained, at least +1)")
+    parser.add_argument("--episodes", type=positive_int,
+                        help="episodes per task (default: 1.5 x trained, at least +1)")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean/mode")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    agent, info = load_checkpoint(args.checkpoint)
+    try:
+        agent, info = load_checkpoint(args.checkpoint)
+    except CheckpointError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
     trained = int(info.extra.get("episodes_per_task", 1))
     episodes = args.episodes or default_eval_episodes(trained)
-    tasks = None if args.each_task else args.tasks
+    deterministic = not args.sample
     try:
-        rollout = test_rollout(agent, info.env_id, tasks, episodes, args.seed, deterministic=not args.sample,
+        tasks = resolve_tasks(args, info.env_id, deterministic)
+        rollout = test_rollout(agent, info.env_id, tasks, episodes, args.seed, deterministic,
                                train_tasks=args.train_tasks)
     except NoTaskSet as error:
         parser.error(str(error))
-    returns = rollout.returns
     print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {describe_tasks(tasks, args.train_tasks)}, "
-          f"{'sampled' if args.sample else 'deterministic'} actions; trained on {trained} episode(s) per task")
-    for k in range(episodes):
-        mean, low, high = confidence_interval(returns[:, k])
-        success = "" if rollout.successes is None else f"  success {rollout.successes[:, k].mean():6.1%}"
-        print(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]{success}")
-    mean, low, high = confidence_interval(returns[:, :trained].sum(1))
-    print(f"  first {trained} episode(s) together: {mean:.2f}  95% CI [{low:.2f}, {high:.2f}]")
+          f"{'deterministic' if deterministic else 'sampled'} actions; trained on {trained} episode(s) per task")
+    report(rollout, trained, exact=tasks is None and deterministic, task_names=make_env(info.env_id).task_names)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import signal
 import threading
 import time
@@ -27,12 +28,13 @@ import torch
 from torch import nn
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.checkpoint import CheckpointInfo, load_checkpoint, save_checkpoint
+from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint, save_checkpoint
+from sim_bridge.registry import ENV_IDS
 from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides, default_config
 from training import exploration, ppo, vae
 from training.allocator import keep_freed_memory
 from training.exploration import ExplorationBonuses
-from training.evaluate import default_eval_episodes, oracle_input, test_rollout
+from training.evaluate import default_eval_episodes, oracle_input, task_set_size, test_rollout
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
@@ -335,24 +337,37 @@ class _StopOnSignal:
         self._previous = {}
 
 
+class RunSetupError(Exception):
+    """The run cannot start: a bad config, checkpoint or training state. Nothing was written."""
+
+
 def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, resume: bool = False) -> Trainer:
     """Train into ``run_dir``; with ``resume``, continue the run saved there. Raises
-    ``TrainingStopped`` when SIGINT or SIGTERM stopped it early (saved, to be resumed)."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(config)
+    ``TrainingStopped`` when SIGINT or SIGTERM stopped it early (saved, to be resumed), and
+    ``RunSetupError`` before writing anything when the run cannot start."""
     previous_wall = 0.0
+    try:
+        trainer = Trainer(config)
+        if resume:
+            state = load_training_state(run_dir / TRAINING_STATE)
+            trainer.load_training_state(state, log)
+            previous_wall = state.get("wall_s", 0.0)
+        elif config.init_from:
+            trainer.start_from(Path(config.init_from))
+    except (ValueError, CheckpointError) as error:
+        raise RunSetupError(str(error)) from error
     if resume:
-        state = load_training_state(run_dir / TRAINING_STATE)
-        trainer.load_training_state(state, log)
-        previous_wall = state.get("wall_s", 0.0)
         log(f"resuming {run_dir} at iteration {trainer.iteration}, {trainer.frames:,} frames")
     elif config.init_from:
-        trainer.start_from(Path(config.init_from))
         log(f"starting from the agent in {config.init_from}")
+    run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config.to_json())
     frames_per_iteration = config.ppo.num_steps * config.ppo.num_processes
     iterations = math.ceil(config.num_frames / frames_per_iteration)
     k, eval_episodes = config.episodes_per_task, default_eval_episodes(config.episodes_per_task)
+    # A finite task set no larger than eval_tasks is rolled out once per task: the exact figure.
+    finite = task_set_size(config.env_id)
+    eval_tasks = None if finite is not None and finite <= config.eval_tasks else config.eval_tasks
     columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
                + ([f"eval/success_{i + 1}" for i in range(eval_episodes)] if trainer.envs.reports_success else [])
@@ -380,7 +395,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                            "wall_s": round(previous_wall + elapsed, 1),
                            **trainer.pop_episode_returns(), **stats}
                     if trainer.iteration % config.eval_interval == 0 or last:
-                        rollout = test_rollout(trainer.agent, config.env_id, config.eval_tasks, eval_episodes,
+                        rollout = test_rollout(trainer.agent, config.env_id, eval_tasks, eval_episodes,
                                                config.seed, deterministic=True)
                         row.update({f"eval/episode_{i + 1}": float(v)
                                     for i, v in enumerate(rollout.returns.mean(0))})
@@ -405,42 +420,81 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     return trainer
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", help="task distribution, e.g. Gridworld or HalfCheetahDir")
-    parser.add_argument("--algorithm", default="varibad", choices=ALGORITHMS)
+#: What a run directory holds; a directory with any of these holds a run.
+RUN_FILES = ("config.json", "progress.csv", "agent.safetensors", TRAINING_STATE, "tensorboard", "snapshots")
+
+
+def parse_arguments(argv=None) -> tuple[TrainConfig, Path, bool]:
+    """The run's config and directory and whether it resumes; a user's mistake exits with one line."""
+    parser = argparse.ArgumentParser(
+        prog="python -m training.meta_train", description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=f"environments: {', '.join(ENV_IDS)}\nalgorithms: {', '.join(ALGORITHMS)}\n"
+               "config keys: --show-config prints the resolved config; each of its fields can be --set, "
+               "e.g. --set ppo.lr=3e-4")
+    parser.add_argument("--env", metavar="ENV", help="task distribution to start a run on (listed below)")
+    parser.add_argument("--algorithm", default="varibad", choices=ALGORITHMS, help="(default: varibad)")
     parser.add_argument("--table", choices=TABLES,
                         help="for Meta-World ML1, which thesis table a new run's defaults come from: the HyperX "
                              f"table's ML1 columns or variBAD's table B.4 (default: {TABLES[0]})")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. ppo.lr=3e-4 (repeatable)")
     parser.add_argument("--out", type=Path, help="run directory (default runs/ENV-ALGORITHM-seedN)")
+    parser.add_argument("--overwrite", action="store_true", help="replace the run already in the run directory")
     parser.add_argument("--resume", type=Path, metavar="RUN_DIR",
                         help="continue the run in RUN_DIR from its last save (--set num_frames=N extends it)")
     parser.add_argument("--init-from", type=Path, metavar="CHECKPOINT",
                         help="start a new run from this checkpoint's agent (sets init_from)")
+    parser.add_argument("--show-config", action="store_true",
+                        help="print the resolved config (every key --set takes) as JSON and exit")
     args = parser.parse_args(argv)
-    if args.resume and args.table:
-        parser.error("--table chooses a new run's defaults; a resumed run keeps those in its config.json")
     if args.resume:
-        config = TrainConfig.from_dict(json.loads((args.resume / "config.json").read_text()))
-        run_dir = args.resume
+        for option, given in (("--env", args.env), ("--table", args.table), ("--out", args.out),
+                              ("--init-from", args.init_from), ("--overwrite", args.overwrite)):
+            if given:
+                parser.error(f"{option} is for a new run; --resume continues the one in {args.resume} with its "
+                             "config.json (change it with --set)")
+        if not (args.resume / "config.json").is_file():
+            parser.error(f"no run to resume in {args.resume} (no config.json there)")
+        try:
+            config = TrainConfig.from_dict(json.loads((args.resume / "config.json").read_text()))
+        except (ValueError, TypeError, KeyError) as error:
+            parser.error(f"{args.resume / 'config.json'} is not a run's config: {error}")
     elif args.env:
         try:
             config = default_config(args.env, args.algorithm, args.table or TABLES[0])
         except ValueError as error:
             parser.error(str(error))
-        run_dir = None
     else:
         parser.error("give --env to start a run or --resume RUN_DIR to continue one")
-    config = apply_overrides(config, args.overrides)
-    if args.init_from:
-        if args.resume:
-            parser.error("--init-from starts a new run; --resume continues one")
-        config = replace(config, init_from=str(args.init_from))
-    run_dir = run_dir or args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
     try:
-        train(config, run_dir, resume=bool(args.resume))
+        config = apply_overrides(config, args.overrides)
+    except (ValueError, TypeError) as error:
+        parser.error(str(error))
+    if args.init_from:
+        config = replace(config, init_from=str(args.init_from))
+    if args.show_config:
+        print(config.to_json())
+        parser.exit()
+    run_dir = args.resume or args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
+    if not args.resume and run_dir.exists():
+        holds_run = any((run_dir / name).exists() for name in RUN_FILES)
+        if not run_dir.is_dir() or (any(run_dir.iterdir()) and not holds_run):
+            parser.error(f"{run_dir} is not an empty directory nor a run's; choose another --out")
+        if holds_run and not args.overwrite:
+            parser.error(f"{run_dir} holds a run already: continue it with --resume {run_dir}, choose another "
+                         "--out, or replace it with --overwrite")
+        if holds_run:
+            shutil.rmtree(run_dir)  # a run's files only (checked above): no stale rows, events or snapshots
+    return config, run_dir, bool(args.resume)
+
+
+def main(argv=None) -> None:
+    config, run_dir, resume = parse_arguments(argv)
+    try:
+        train(config, run_dir, resume=resume)
+    except RunSetupError as error:
+        raise SystemExit(f"python -m training.meta_train: error: {error}") from None
     except TrainingStopped as stopped:
         print(f"{stopped}; continue with --resume {run_dir}")
         raise SystemExit(128 + stopped.signum) from None  # the shell's code for a run ended by that signal

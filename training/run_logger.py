@@ -3,9 +3,14 @@ from __future__ import annotations
 
 import csv
 import math
+from collections import deque
 from pathlib import Path
 
 from torch.utils.tensorboard import SummaryWriter
+
+
+#: Log rows the progress line's frames/s and ETA are measured over.
+RATE_WINDOW_ROWS = 5
 
 
 class RunLogger:
@@ -24,6 +29,9 @@ class RunLogger:
         self._tensorboard = SummaryWriter(str(Path(run_dir) / "tensorboard"))
         self.total_frames = total_frames
         self.echo = echo
+        # (wall_s, frames) of the latest rows: the rate the run goes at now, not one that still
+        # counts its start-up (the first iterations, the first evaluation) as a since-start one does.
+        self._recent = deque(maxlen=RATE_WINDOW_ROWS + 1)
 
     def log(self, row: dict) -> None:
         self._csv.writerow(row)
@@ -33,10 +41,15 @@ class RunLogger:
             if key not in ("iteration", "frames") and isinstance(value, (int, float)) and math.isfinite(value):
                 self._tensorboard.add_scalar(key, value, frames)
         self._tensorboard.flush()
+        self._recent.append((float(row["wall_s"]), frames))
         self.echo(self.progress_line(row))
 
     def progress_line(self, row: dict) -> str:
+        """The row's frames, the rate over the latest rows logged (since the start at the first) and the ETA."""
         frames, fps = int(row["frames"]), float(row["fps"])
+        (first_wall, first_frames), (last_wall, last_frames) = self._recent[0], self._recent[-1]
+        if last_wall > first_wall:
+            fps = (last_frames - first_frames) / (last_wall - first_wall)
         done = min(frames / self.total_frames, 1.0)
         bar = "#" * round(24 * done) + "-" * (24 - round(24 * done))
         eta_min = (self.total_frames - frames) / max(fps, 1e-9) / 60

@@ -1,13 +1,14 @@
 """Evaluate every snapshot of a run, to choose the agent to ship on tasks apart from those reported.
 
-    python -m training.snapshot_sweep RUN_DIR [RUN_DIR ...] [--tasks 50 | --each-task] [--seed 0] [--train-tasks]
+    python -m training.snapshot_sweep RUN_DIR [RUN_DIR ...] [--tasks N | --each-task] [--seed 0] [--train-tasks]
         [--from-frames N] [--plot FILE]
 
 Runs can oscillate (a sparse-reward strategy found and lost again; Meta-World success swinging
 by tens of points from one snapshot to the next), which makes the last checkpoint a poor pick.
 Each snapshot in RUN_DIR/snapshots, and the run's final agent, is rolled out deterministically
-on ``--tasks`` held-out tasks (``--train-tasks``: the training set; ``--each-task``: each task of
-Meta-World's 50 goals once) for the episodes it was trained on. The rows go to
+for the episodes it was trained on, once on each held-out task where the task set is finite
+(``--train-tasks``: the training set; Meta-World's 50 goals, Gridworld's 21), else on ``--tasks``
+draws (50). The rows go to
 RUN_DIR/snapshot_sweep-{held-out,train}-seedS-{tasksN,each-task}.csv as each is done, and a
 rerun evaluates only the snapshots not in it yet. The best is the one with the highest episode-1
 success rate where the environment reports success, else (and among equals) the highest
@@ -19,13 +20,16 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 from pathlib import Path
 
 import torch
 
 from fastadapt_ros.checkpoint import load_checkpoint, read_checkpoint_info
-from training.evaluate import NoTaskSet, add_task_arguments, confidence_interval, describe_tasks, test_rollout
+from training.evaluate import (
+    NoTaskSet, add_task_arguments, confidence_interval, describe_tasks, resolve_tasks, test_rollout,
+)
 
 
 def sweep_file(run_dir: Path, tasks: int | None, seed: int, train_tasks: bool) -> Path:
@@ -98,18 +102,20 @@ def sweep(run_dir: Path, tasks: int | None, seed: int, train_tasks: bool, from_f
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m training.snapshot_sweep", description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", type=Path, nargs="+")
     add_task_arguments(parser, default_tasks=50)
     parser.add_argument("--from-frames", type=int, default=0, help="leave out snapshots from before this many frames")
     parser.add_argument("--plot", type=Path, help="draw the runs' episode-1 success (or return) over frames here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    tasks = None if args.each_task else args.tasks
     sweeps = {}
     for run_dir in args.run_dirs:
-        print(f"{run_dir}: {describe_tasks(tasks, args.train_tasks)}, seed {args.seed}")
+        if not (run_dir / "config.json").is_file():
+            parser.error(f"{run_dir} is not a run directory (no config.json)")
         try:
+            tasks = resolve_tasks(args, json.loads((run_dir / "config.json").read_text())["env_id"])
+            print(f"{run_dir}: {describe_tasks(tasks, args.train_tasks)}, seed {args.seed}")
             rows = sweep(run_dir, tasks, args.seed, args.train_tasks, args.from_frames)
         except NoTaskSet as error:
             parser.error(str(error))

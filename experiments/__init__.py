@@ -1,0 +1,1 @@
+"""One-off probes behind the studies in docs/results/; see experiments/README.md."""
