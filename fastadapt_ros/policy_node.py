@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -370,11 +369,7 @@ class PolicyNode(Node):
 
 
 def main(args=None) -> None:
-    try:
-        ri.run_node(PolicyNode, args)
-    except CheckpointError as e:
-        rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {e}")
-        raise SystemExit(1) from None
+    ri.run_node(PolicyNode, args, startup_errors=(CheckpointError,))
 
 
 if __name__ == "__main__":

@@ -1,11 +1,15 @@
 """ROS 2 node that records a run's topics to an MCAP file (what ``ros2 bag record -s mcap`` writes).
 
 The loop's own topics it subscribes to at once, with the types and QoS the nodes use, so that
-a recorder started before the sim sees the run from its first step. Any other listed topic it
-subscribes to once a publisher appears, with the type the graph reports and a QoS that matches
-every publisher (like rosbag2: reliable only if all are, transient-local only if all are).
-Messages are taken serialized and written unchanged; each channel carries the QoS its
-publishers offer. Stop it with Ctrl-C: the file is then closed with its summary.
+a recorder started before the sim sees the run from its first step; ``transition`` only once it
+has matched a publisher of each topic in ``wait_for_publishers`` (the policy node's and the
+sim's per-step topics), and half a second more for them to match it, so that a sim whose
+``min_subscribers`` counts it starts only when every message of the loop reaches the recording.
+Any other listed topic it subscribes to once a publisher appears, with the type the graph
+reports and a QoS that matches every publisher (like rosbag2: reliable only if all are,
+transient-local only if all are). Messages are taken serialized and written unchanged; each
+channel carries the QoS its publishers offer. Stop it with Ctrl-C or SIGTERM: the file is then
+closed with its summary, with every message received until then.
 """
 from __future__ import annotations
 
@@ -33,6 +37,11 @@ KNOWN_TOPICS = {
     "/joint_states": ("sensor_msgs/msg/JointState", ri.STREAM_QOS),
     "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", ri.DIAGNOSTICS_QOS),
 }
+# The per-step topics of the policy node and the sim: a message published before its publisher
+# and the recorder have matched is lost (volatile), so the loop must not start before.
+STEP_TOPICS = ["/action", "/belief", "/surprise", "/joint_states", "/clock"]
+# How long after it has matched their publishers the recorder gives them to match it in turn.
+MATCH_SETTLE_S = 0.5
 # Deep enough that the recorder, a Python subscriber, keeps up with bursts of the loop.
 RECORD_DEPTH = 1000
 _INFINITE_NS = 0x7FFF_FFFF_FFFF_FFFF
@@ -91,14 +100,29 @@ class RecorderNode(Node):
             ParameterDescriptor(description="topics to record (relative names resolve in this namespace)",
                                 read_only=True),
         ).value
+        wait_for = self.declare_parameter(
+            "wait_for_publishers", STEP_TOPICS,
+            ParameterDescriptor(description="subscribe to transition (which the sim's min_subscribers counts) only "
+                                            "once a publisher of each of these recorded topics is matched; [] none",
+                                read_only=True),
+        ).value or []  # rclpy reads `:=[]` as unset
         self._wanted = [self.resolve_topic_name(t) for t in topics]
-        self.writer = RosMcapWriter(output)
-        try:  # a Ctrl-C while starting up still closes the file
+        self._transition = self.resolve_topic_name(ri.TRANSITION_TOPIC)
+        self._wait_for = [t for t in map(self.resolve_topic_name, wait_for) if t in self._wanted]
+        self._started_at = time.monotonic()
+        self._matched_at: float | None = None  # since when every topic waited for has a matched publisher
+        try:
+            self.writer = RosMcapWriter(output)
+        except FileExistsError:
+            raise ValueError(f"{output} exists: a recording is never overwritten; give another output") from None
+        try:  # an error while starting up still closes the file
             self._recorded = {}
             self._types: dict[str, str] = {}
             self.create_timer(0.2, self._subscribe_to_new_topics)
             self._subscribe_to_new_topics()
-            self.get_logger().info(f"recording {', '.join(self._wanted)} to {Path(output).resolve()}")
+            held = (f"; {self._transition} once {', '.join(self._wait_for)} have publishers"
+                    if self._transition in self._wanted and self._wait_for else "")
+            self.get_logger().info(f"recording {', '.join(self._wanted)} to {Path(output).resolve()}{held}")
         except BaseException:
             self.writer.close()
             raise
@@ -107,9 +131,33 @@ class RecorderNode(Node):
     def subscribed(self) -> list[str]:
         return list(self._recorded)
 
+    def _ready_for_transition(self) -> bool:
+        """Whether a publisher of each topic of wait_for_publishers is matched, so that the sim may count it.
+
+        This side matching a publisher does not mean that the publisher has matched this side yet
+        (each participant processes the other's announcements when it gets to them; on a loaded
+        machine tens of ms apart): what it publishes before then is lost. Hence MATCH_SETTLE_S more.
+        """
+        if not self._wait_for:
+            return True
+        now = time.monotonic()
+        unmatched = [t for t in self._wait_for
+                     if t not in self._recorded or (self._recorded[t] and not self._recorded[t].get_publisher_count())]
+        if unmatched:
+            self._matched_at = None
+            if now - self._started_at > 10.0:
+                self.get_logger().warn(f"not recording {self._transition} yet: no publisher of {', '.join(unmatched)} "
+                                       "(parameter wait_for_publishers)", throttle_duration_sec=10.0)
+            return False
+        self._matched_at = self._matched_at or now
+        if now - self._matched_at < MATCH_SETTLE_S:
+            return False
+        self.get_logger().info(f"publishers of {', '.join(self._wait_for)} matched: recording {self._transition}")
+        return True
+
     def _subscribe_to_new_topics(self) -> None:
         for topic in self._wanted:
-            if topic in self._recorded:
+            if topic in self._recorded or (topic == self._transition and not self._ready_for_transition()):
                 continue
             if topic in KNOWN_TOPICS:
                 type_name, offered = KNOWN_TOPICS[topic][0], [KNOWN_TOPICS[topic][1]]
@@ -149,6 +197,10 @@ class RecorderNode(Node):
         self.writer.add_channel(topic, type_name, metadata)
 
     def destroy_node(self):
+        # What arrived after the last spin (the loop's last belief, a Ctrl-C mid-run) is written too.
+        for topic, sub in self._recorded.items():
+            while sub is not None and (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+                self._write(topic, *taken)
         self.writer.close()
         counts = ", ".join(f"{t} {n}" for t, n in self.writer.message_counts.items())
         self.get_logger().info(f"wrote {sum(self.writer.message_counts.values())} messages to "

@@ -5,13 +5,16 @@ no ROS installation. A file whose recorder was killed (no summary) is read as fa
 """
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
 from fastadapt_ros.wire_format import (
@@ -21,6 +24,15 @@ from fastadapt_ros.wire_format import (
 
 class RecordingError(ValueError):
     pass
+
+
+def recording_parser(module: str, doc: str) -> argparse.ArgumentParser:
+    """The argument parser of a tool that reads a recording. Its usage names the tool as it was run:
+    ``replay`` installed (``ros2 run fastadapt_ros replay``), ``python -m fastadapt_ros.replay`` from source."""
+    prog = f"python -m {module}" if sys.argv[0].endswith(".py") else None
+    parser = argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("recording", type=Path, help="an MCAP file written by recorder_node")
+    return parser
 
 
 @dataclass
@@ -89,6 +101,20 @@ class Recording:
     def obs_names(self) -> tuple[str, ...]:
         return obs_names_from_label(self.label)
 
+    def missing_steps(self) -> dict[str, list[int]]:
+        """Per step topic, the steps of the loop it has no message for; a complete recording has none.
+
+        The sim numbers its transitions from 0, the policy node answers each with an action and a
+        belief, and each with a reward (not an episode start) with a surprise where the agent
+        publishes surprises at all (RL² has no reward decoder).
+        """
+        steps = range(self.transitions[-1][1].step + 1)
+        rewarded = [tr.step for _, tr in self.transitions if not tr.episode_start] if self.surprises else []
+        expected = {"transition": ({tr.step for _, tr in self.transitions}, steps), "action": (self.actions, steps),
+                    "belief": (self.beliefs, steps), "surprise": (self.surprises, rewarded)}
+        missing = {name: [s for s in wanted if s not in have] for name, (have, wanted) in expected.items()}
+        return {name: gaps for name, gaps in missing.items() if gaps}
+
     def episodes(self) -> list[Episode]:
         """Per-episode returns of the recorded run, in order."""
         episodes: list[Episode] = []
@@ -107,6 +133,9 @@ def _decoded_messages(path: Path):
     if not path.is_file():
         raise RecordingError(f"{path}: no such recording")
     with open(path, "rb") as f:
+        if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file")
+        f.seek(0)
         try:
             summary = make_reader(f).get_summary()
         except (McapError, EOFError, ValueError):

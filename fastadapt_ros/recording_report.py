@@ -1,16 +1,18 @@
 """What a recorded run shows: per-episode returns and the belief over time, as a table and a plot.
 
     python -m fastadapt_ros.recording_report RUN.mcap [--plot RUN.png]
+    ros2 run fastadapt_ros recording_report RUN.mcap [--plot RUN.png]     # installed
+
+It warns about every step of the loop whose transition, action, belief or surprise the recording lacks.
 """
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from fastadapt_ros.recording import Recording, RecordingError
+from fastadapt_ros.recording import Recording, RecordingError, recording_parser
 
 
 @dataclass
@@ -32,6 +34,17 @@ class BeliefTrace:
         surprise_steps = np.array(sorted(rec.surprises), dtype=int)
         surprises = np.array([rec.surprises[s][2] for s in surprise_steps])
         return cls(steps, means, logvars, surprise_steps, surprises)
+
+
+def step_ranges(steps: list[int]) -> str:
+    """Sorted steps as ranges: ``0-52, 700``."""
+    runs: list[list[int]] = []
+    for s in steps:
+        if runs and s == runs[-1][1] + 1:
+            runs[-1][1] = s
+        else:
+            runs.append([s, s])
+    return ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs)
 
 
 def episode_table(rec: Recording) -> str:
@@ -79,8 +92,7 @@ def plot_recording(rec: Recording, trace: BeliefTrace, path: Path, title: str) -
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("recording", type=Path)
+    parser = recording_parser("fastadapt_ros.recording_report", __doc__)
     parser.add_argument("--plot", type=Path, help="write the plot here (default: next to the recording, .png)")
     args = parser.parse_args(argv)
     try:
@@ -90,6 +102,10 @@ def main(argv=None) -> None:
     env = (rec.env_info or {}).get("env_id", "unknown env")
     agents = ", ".join(f"{m['algorithm']} {Path(m['checkpoint']).name}" for m in rec.models) or "not recorded"
     print(f"{args.recording}: {env}, {len(rec.transitions)} steps, agent(s): {agents}")
+    loop_steps = rec.transitions[-1][1].step + 1
+    for topic, steps in rec.missing_steps().items():
+        print(f"warning: the recording lacks {topic} for {len(steps)} of the loop's {loop_steps} steps "
+              f"({step_ranges(steps)})")
     print(episode_table(rec))
     plot = plot_recording(rec, BeliefTrace.recorded(rec), args.plot or args.recording.with_suffix(".png"),
                           f"{args.recording.name}: {env}, recorded belief")

@@ -2,6 +2,7 @@
 
     python -m fastadapt_ros.replay RUN.mcap                      # the recorded agent: reproduce it
     python -m fastadapt_ros.replay RUN.mcap --checkpoint A.safetensors [--plot A.png]
+    ros2 run fastadapt_ros replay RUN.mcap ...                   # the same, installed
 
 The transitions are replayed from the first task start in the recording (where the belief is
 the prior), each with the action the sim applied before it, through the same ``OnlineAgent``
@@ -11,7 +12,6 @@ how A's belief behaves on B's behaviour (thesis §9.3): its surprise and what A 
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +20,7 @@ import numpy as np
 
 from fastadapt_ros.checkpoint import CheckpointError, load_deployable
 from fastadapt_ros.online_agent import OnlineAgent, TransitionRejected
-from fastadapt_ros.recording import Recording, RecordingError
+from fastadapt_ros.recording import Recording, RecordingError, recording_parser
 from fastadapt_ros.recording_report import BeliefTrace, plot_recording
 
 TOLERANCE = 1e-5
@@ -89,8 +89,7 @@ def recorded_checkpoint(rec: Recording) -> dict:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("recording", type=Path)
+    parser = recording_parser("fastadapt_ros.replay", __doc__)
     parser.add_argument("--checkpoint", help="agent to replay (default: the one that made the recording)")
     parser.add_argument("--plot", type=Path, help="plot the replayed belief and surprise to this file")
     args = parser.parse_args(argv)

@@ -17,15 +17,22 @@ from __future__ import annotations
 
 import array
 import signal
+import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
 
 from fastadapt_ros import wire_format
+
+RCLError = _rclpy.RCLError  # rcl's failures, e.g. arguments it cannot parse
 
 TRANSITION_TOPIC = "transition"
 ACTION_TOPIC = "action"
@@ -93,32 +100,39 @@ def belief_from_msg(msg) -> tuple[int | None, np.ndarray, np.ndarray]:
     return wire_format.answered_step(wire_format.array_label(msg)), data[0], data[1]
 
 
-def run_node(make_node, args=None, finished=lambda node: False) -> None:
-    """A node's ``main``: spin until Ctrl-C, an external shutdown or ``finished(node)``.
+def run_node(make_node, args=None, finished=lambda node: False, startup_errors=()) -> None:
+    """A node's ``main``: spin until Ctrl-C or SIGTERM, an external shutdown or ``finished(node)``.
 
-    Ctrl-C only sets a flag (rclpy's own handler, which runs first, shuts the context down): an
-    exception raised at an arbitrary point could leave a lock held and hang the shutdown. The
-    node is destroyed and the context shut down however the loop ends.
+    Both signals only set a flag, checked every 0.1 s: an exception raised at an arbitrary point
+    could leave a lock held and hang the shutdown, and rclpy's own handler would shut the context
+    down at once, so that the node's last log lines could not reach /rosout ("Failed to publish
+    log message to rosout"). The node is destroyed, then the context shut down, however the loop
+    ends. Arguments rcl cannot parse, or a parameter the node refuses while it is made
+    (``ValueError``, rclpy's parameter errors, or one of ``startup_errors``), are a user's
+    mistake: one fatal line, exit status 1.
     """
-    interrupted = threading.Event()
-    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     executor, node = None, None
     try:
-        rclpy.init(args=args)
-        executor = SingleThreadedExecutor()
-        node = make_node()
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+            executor = SingleThreadedExecutor()
+            node = make_node()
+        except (RCLError, ValueError, ParameterException, *startup_errors) as e:
+            # Under the name it was run by: sim_node for `ros2 run` and for `python -m sim_bridge.sim_node`.
+            rclpy.logging.get_logger(Path(sys.argv[0]).stem).fatal(f"cannot start: {e}")
+            raise SystemExit(1) from None
         executor.add_node(node)
-        while rclpy.ok() and not interrupted.is_set() and not finished(node):
+        while rclpy.ok() and not stop.is_set() and not finished(node):
             executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
-    except Exception:
-        if not interrupted.is_set():
-            raise  # a Ctrl-C during start-up makes the next ROS call fail: not an error then
     finally:
         if executor is not None:
             executor.shutdown()  # before the node goes, so nothing waits on its entities
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-        signal.signal(signal.SIGINT, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)

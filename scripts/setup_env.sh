@@ -15,6 +15,10 @@ if [ ! -x "$venv/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; 
   # From scratch: upgrading in place can leave files of the old versions behind (MuJoCo's plugins).
   "$python" -m venv --clear "$venv"
   "$venv/bin/python" -m pip install --quiet --upgrade pip >&2
+  # torch's CPU build is on PyTorch's own index only; alone and without its dependencies, so that
+  # nothing else is looked up there.
+  "$venv/bin/python" -m pip install --quiet --no-deps --retries 0 --timeout 20 \
+    --extra-index-url https://download.pytorch.org/whl/cpu "$(grep -E '^torch==' "$root/requirements.txt")" >&2
   "$venv/bin/python" -m pip install --quiet -r "$root/requirements.txt" >&2
   echo "$want" >"$stamp"
 fi

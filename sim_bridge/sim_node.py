@@ -220,14 +220,17 @@ class SimNode(Node):
         if result.episode_start:
             return  # nothing was done in this episode yet
         self.episode_returns.append(self._episode_return)
-        success = ""
+        outcome = ""
         if self.env.reports_success:
             self.episode_successes.append(self._episode_success)
-            success = ", success" if self._episode_success else ", no success"
+            outcome = ", success" if self._episode_success else ", no success"
+        if "goals_reached" in result.info:  # goals that open in order (MultiStageGridworld's G1, G2, G3)
+            outcome += ", goals reached: " + (", ".join(f"G{k + 1}" for k in range(result.info["goals_reached"]))
+                                              or "none")
         task = ", ".join(f"{n}={v:+.3g}" for n, v in zip(self.env.task_names, self.bamdp.task))
         self.get_logger().info(
             f"task {result.task_index} ({task}) episode {result.episode + 1}/{self.bamdp.episodes_per_task}: "
-            f"return {self._episode_return:.2f} over {result.t} steps{success}{note}"
+            f"return {self._episode_return:.2f} over {result.t} steps{outcome}{note}"
         )
 
     def _while_waiting(self) -> None:

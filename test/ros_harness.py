@@ -40,6 +40,13 @@ class RosHarness:
                 self._running.remove(entry)
                 self._stop(*entry)
 
+    def stop_spinning(self, node) -> None:
+        """Stop the node's executor, as Ctrl-C does before the node is destroyed (by ``stop``)."""
+        for _, executor, running, thread in self._running:
+            if running is node:
+                executor.shutdown(timeout_sec=5.0)
+                thread.join(timeout=5.0)
+
     @staticmethod
     def _stop(context, executor, node, thread) -> None:
         executor.shutdown(timeout_sec=5.0)

@@ -142,3 +142,121 @@ def test_a_killed_recorder_leaves_what_it_wrote_readable(tmp_path):
     steps = [tr.step for _, tr in rec.transitions]
     assert steps == list(range(len(steps))) and 1000 < len(steps) < 5000
     assert np.isfinite(rec.transitions[-1][1].obs).all()
+
+
+GRIDWORLD = str(conftest.ROOT / "checkpoints" / "Gridworld-varibad.safetensors")
+
+
+def test_a_recorder_started_after_the_policy_node_records_every_step_from_step_0(ros, tmp_path):
+    """The sim (min_subscribers 2) waits for the policy node and the recorder on transition, so the
+    recorder holds off subscribing to it until it has matched the policy node's and the sim's
+    publishers. Whether a fresh participant matches in time is a race of discovery, so the loop
+    is started afresh three times."""
+    for attempt in range(3):
+        path = tmp_path / f"late-{attempt}.mcap"
+        policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=GRIDWORLD)])
+        sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value="Gridworld"),
+                                                      Parameter("max_episodes", value=4),
+                                                      Parameter("min_subscribers", value=2)])
+        wait_for(lambda: sim._transition_pub.get_subscription_count() == 1, 20, "the policy node on transition")
+        recorder = ros.start(RecorderNode, parameter_overrides=[Parameter("output", value=str(path))])
+        assert "/transition" not in recorder.subscribed  # it has matched nothing yet
+        wait_for(sim.finished.is_set, 30, "four episodes")
+        steps = sim.steps_published
+        counts = recorder.writer.message_counts  # a surprise at every step but the four episode starts
+        wait_for(lambda: counts.get("/action", 0) >= sim.actions_applied and counts.get("/belief", 0) >= steps
+                 and counts.get("/surprise", 0) >= steps - len(sim.episode_returns), 10,
+                 f"the recorder to have every action, belief and surprise (start {attempt})")
+        for node in (recorder, policy, sim):
+            ros.stop(node)
+        rec = Recording.load(path)
+        assert [tr.step for _, tr in rec.transitions] == list(range(steps))
+        assert sorted(rec.actions) == sorted(rec.beliefs) == list(range(steps)), f"start {attempt}"
+        assert rec.missing_steps() == {}
+
+
+def test_a_recorder_refuses_to_overwrite_a_recording(ros, tmp_path):
+    path = tmp_path / "earlier.mcap"
+    path.write_bytes(b"an earlier recording")
+    with pytest.raises(ValueError, match="earlier.mcap exists: a recording is never overwritten"):
+        ros.start(RecorderNode, parameter_overrides=[Parameter("output", value=str(path))])
+    assert path.read_bytes() == b"an earlier recording"
+
+
+def _write_recording(path, transitions: set[int], answered: set[int]) -> None:
+    """A Gridworld recording of the ``transitions`` steps, with an action and a belief for the ``answered``."""
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float32MultiArray, Float64MultiArray
+
+    from fastadapt_ros import ros_interface as ri
+    from fastadapt_ros.mcap_writer import RosMcapWriter
+    from fastadapt_ros.wire_format import Transition, step_label, transition_label
+
+    writer = RosMcapWriter(path)
+    for topic, type_name in (("/transition", Float64MultiArray), ("/action", Float64MultiArray),
+                             ("/belief", Float32MultiArray)):
+        writer.add_channel(topic, f"std_msgs/msg/{type_name.__name__}", {"offered_qos_profiles": ""})
+    label = transition_label(["x", "y"])
+    for step in range(max(transitions) + 1):
+        tr = Transition(step, 0, 0, step, -0.1, False, False, step == 0, step == 0, np.zeros(2))
+        if step in transitions:
+            writer.write("/transition", serialize_message(ri.transition_msg(tr, label)), step, step)
+        if step in answered:
+            action = ri.labelled_array(Float64MultiArray, [1.0], step_label(step))
+            writer.write("/action", serialize_message(action), step, step)
+            writer.write("/belief", serialize_message(ri.belief_msg(step, np.zeros(5), np.zeros(5))), step, step)
+    writer.close()
+
+
+def test_the_report_says_which_steps_the_recording_lacks(tmp_path, capsys):
+    path = tmp_path / "gaps.mcap"
+    _write_recording(path, transitions=set(range(2, 20)), answered={*range(4, 12), *range(13, 20)})
+    assert Recording.load(path).missing_steps() == {"transition": [0, 1], "action": [0, 1, 2, 3, 12],
+                                                    "belief": [0, 1, 2, 3, 12]}
+    recording_report.main([str(path), "--plot", str(tmp_path / "gaps.png")])
+    out = capsys.readouterr().out
+    assert "warning: the recording lacks transition for 2 of the loop's 20 steps (0-1)" in out
+    assert "warning: the recording lacks action for 5 of the loop's 20 steps (0-3, 12)" in out
+    assert "warning: the recording lacks belief for 5 of the loop's 20 steps (0-3, 12)" in out
+
+
+@pytest.mark.parametrize("tool", [replay, recording_report])
+@pytest.mark.parametrize("content, problem", [(None, "no such recording"), (b"", "not an MCAP file"),
+                                              (b"step,reward\n0,1.0\n", "not an MCAP file")])
+def test_replay_and_report_refuse_a_file_that_is_not_a_recording_in_one_line(tmp_path, tool, content, problem):
+    path = tmp_path / "run.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(SystemExit) as exit_info:
+        tool.main([str(path)])
+    assert exit_info.value.code == f"error: {path}: {problem}"  # printed on stderr, exit status 1
+
+
+@pytest.mark.parametrize("module", ["fastadapt_ros.replay", "fastadapt_ros.recording_report"])
+def test_replay_and_report_run_with_python_m_and_their_usage_says_so(module, tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(conftest.ROOT)}
+    help_text = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, env=env,
+                               check=True).stdout
+    assert help_text.startswith(f"usage: python -m {module} [-h]") and "RUN.mcap" in help_text
+    missing = subprocess.run([sys.executable, "-m", module, str(tmp_path / "none.mcap")], capture_output=True,
+                             text=True, env=env)
+    assert missing.returncode == 1 and missing.stderr == f"error: {tmp_path / 'none.mcap'}: no such recording\n"
+
+
+def test_a_stopped_recorder_writes_what_arrived_after_its_last_spin(ros, tmp_path):
+    """Messages in the recorder's queue when it stops (the loop's last step's belief) go into the file."""
+    from rclpy.duration import Duration
+    from rclpy.node import Node
+    from std_msgs.msg import Float32MultiArray
+
+    from fastadapt_ros import ros_interface as ri
+
+    recorder = ros.start(RecorderNode, parameter_overrides=[Parameter("output", value=str(tmp_path / "last.mcap"))])
+    belief_pub = ros.start(Node, node_name="agent").create_publisher(Float32MultiArray, ri.BELIEF_TOPIC, ri.STREAM_QOS)
+    wait_for(lambda: belief_pub.get_subscription_count() == 1, 20, "the recorder on belief")
+    ros.stop_spinning(recorder)
+    for step in range(5):
+        belief_pub.publish(ri.belief_msg(step, np.zeros(5), np.zeros(5)))
+    assert belief_pub.wait_for_all_acked(Duration(seconds=10))  # in the recorder's queue, not yet taken
+    ros.stop(recorder)
+    assert recorder.writer.message_counts["/belief"] == 5
