@@ -3,7 +3,6 @@ lost to a re-run, an exact figure where the task set is finite, a progress rate 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -52,7 +52,8 @@ def plan_rewards(plan) -> np.ndarray:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m experiments.gridworld.route_probe", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.gridworld.route_probe",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("checkpoints", nargs="+")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -63,7 +64,8 @@ def main(argv=None) -> None:
     optimal = plan_rewards(plan)
     assert np.allclose(optimal.reshape(len(GOAL_CELLS), EPISODES, H).sum(2), episode_returns_of_plan(plan, EPISODES))
     discount = GAMMA ** np.arange(H * EPISODES)
-    print(f"Bayes-optimal plan: return {optimal.sum(1).mean():.3f}, discounted (γ {GAMMA}) {(optimal @ discount).mean():.3f}")
+    print(f"Bayes-optimal plan: return {optimal.sum(1).mean():.3f}, "
+          f"discounted (γ {GAMMA}) {(optimal @ discount).mean():.3f}")
     for e, cells in enumerate(plan):
         print(f"  episode {e + 1} searches " + " ".join(f"{cell}@{step}" for cell, step in cells))
     for path in args.checkpoints:
