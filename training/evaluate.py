@@ -75,8 +75,10 @@ def task_set(env_id: str, train_tasks: bool) -> np.ndarray:
 
 def task_set_size(env_id: str, train_tasks: bool = False) -> int | None:
     """How many tasks ``task_set`` has; None where the distribution has no finite set."""
-    tasks = make_env(env_id).finite_task_set(held_out=not train_tasks)
-    return None if tasks is None else len(tasks)
+    try:
+        return len(task_set(env_id, train_tasks))
+    except NoTaskSet:
+        return None
 
 
 @torch.no_grad()
