@@ -4,7 +4,8 @@ A checkpoint is one ``.safetensors`` file: the agent's tensors (weights and norm
 statistics) and a JSON header under the metadata key ``fastadapt_ros`` with everything needed
 to rebuild and check the agent: format version, env id, algorithm, architecture, observation and
 action spaces (names and bounds), training config and frame count. safetensors holds only
-tensors and strings, so loading never executes code from the file.
+tensors and strings, so loading never executes code from the file; a pickle (what ``torch.save``
+writes) is told from its first bytes and refused, named as one, without being unpickled.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import json
 import os
 import shutil
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,10 +136,44 @@ def load_deployable(path) -> tuple[Agent, CheckpointInfo]:
     return agent, info
 
 
+def _pickle_kind(path: Path) -> str | None:
+    """Which kind of pickle the file is, told from its first bytes alone (nothing is unpickled).
+
+    A safetensors file starts with its header's length (8 bytes, little-endian) and then "{":
+    a 640-byte header also starts 0x80 0x02, like a protocol 2 pickle, so the "{" tells them apart.
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(9)
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read: {e.strerror}") from e
+    if head[8:9] == b"{":
+        return None
+    if len(head) > 1 and head[0] == 0x80 and 2 <= head[1] <= 5:
+        return f"a pickle (protocol {head[1]})"
+    if head[:4] == b"PK\x03\x04":
+        try:  # torch.save's zip archive holds the pickle as <name>/data.pkl; listing reads no member
+            with zipfile.ZipFile(path) as archive:
+                pickled = next((n for n in archive.namelist() if n.endswith(".pkl")), None)
+        except zipfile.BadZipFile:
+            return None
+        return pickled and f"a zip archive holding a pickle ({pickled}), as torch.save writes"
+    return None
+
+
 def _open(path, with_tensors: bool = False):
+    if not str(path):  # Path("") would be ".", the current directory
+        raise CheckpointError("no checkpoint path given")
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a directory, not a checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    if kind := _pickle_kind(path):
+        raise CheckpointError(
+            f"{path}: {kind}; refused without unpickling it, as unpickling can run any code: checkpoints are "
+            "safetensors (to convert one you trust: torch.load it with weights_only=True, load the weights "
+            "into an Agent and write that with fastadapt_ros.checkpoint.save_checkpoint)")
     try:
         with safe_open(str(path), framework="pt") as f:
             metadata = f.metadata() or {}

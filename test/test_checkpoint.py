@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import json
 import pickle
+import zipfile
 
 import pytest
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import save, save_file
 
 from fastadapt_ros import checkpoint as ckpt
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_info
@@ -56,21 +57,82 @@ def test_damaged_files_are_refused_with_a_reason(cheetah, damage):
         load_checkpoint(cheetah)
 
 
-def test_a_pickle_is_refused_without_running_it(tmp_path):
+class Payload:
+    """Unpickling it creates ``marker``: proof that a file was unpickled."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def _unpickle(path):
+    return pickle.loads(path.read_bytes())
+
+
+def _torch_load(path):
+    with open(path, "rb") as f:  # a file object: torch.load reads a path named .safetensors as safetensors
+        return torch.load(f, weights_only=False)
+
+
+# How each kind of pickle is written, and how it would be loaded by code that trusts it.
+PICKLES = {
+    **{f"protocol-{n}": (lambda obj, path, n=n: path.write_bytes(pickle.dumps(obj, protocol=n)), _unpickle)
+       for n in (2, 3, 4, 5)},
+    "torch.save": (torch.save, _torch_load),
+    "torch.save-legacy": (lambda obj, path: torch.save(obj, path, _use_new_zipfile_serialization=False), _torch_load),
+}
+
+
+@pytest.mark.parametrize("suffix", [".pt", ".safetensors"])
+@pytest.mark.parametrize("kind", PICKLES)
+def test_a_pickle_is_named_and_refused_without_running_it(tmp_path, kind, suffix):
     marker = tmp_path / "pwned"
-
-    class Payload:
-        def __reduce__(self):
-            return (open, (str(marker), "w"))
-
-    evil = tmp_path / "evil.safetensors"
-    evil.write_bytes(pickle.dumps(Payload()))
-    with pytest.raises(CheckpointError):
+    evil = tmp_path / f"evil{suffix}"
+    write, trusting_load = PICKLES[kind]
+    write({"weights": Payload(marker)}, evil)
+    with pytest.raises(CheckpointError) as refused:
         load_checkpoint(evil)
-    torch.save({"weights": Payload()}, tmp_path / "evil.pt")
-    with pytest.raises(CheckpointError):
-        load_checkpoint(tmp_path / "evil.pt")
+    message = str(refused.value)
+    assert message.startswith(f"{evil}: a ") and "pickle" in message and "can run any code" in message
+    assert ("zip archive holding a pickle" in message) == (kind == "torch.save"), message
     assert not marker.exists()
+    trusting_load(evil)  # the payload is live: unpickling it does create the marker
+    assert marker.exists()
+
+
+def test_a_safetensors_header_that_starts_like_a_pickle_is_read_as_safetensors(tmp_path):
+    # A 640-byte header's length starts b"\x80\x02", a protocol 2 pickle's first bytes.
+    path = tmp_path / "odd.safetensors"
+    for pad in range(700):
+        path.write_bytes(save({"x": torch.zeros(1)}, metadata={"pad": "x" * pad}))
+        if path.read_bytes()[:2] == b"\x80\x02":
+            break
+    else:
+        pytest.fail("no header of 640 bytes")
+    with pytest.raises(CheckpointError, match=f"safetensors file without a '{ckpt.METADATA_KEY}' header"):
+        load_checkpoint(path)
+
+
+def test_a_zip_without_a_pickle_is_not_called_one(tmp_path):
+    path = tmp_path / "weights.zip"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("notes.txt", "no pickle here")
+    with pytest.raises(CheckpointError, match="not a readable safetensors file"):
+        load_checkpoint(path)
+
+
+@pytest.mark.parametrize("case", ["empty", "directory", "missing"])
+def test_an_unusable_path_says_why(tmp_path, case):
+    path, reason = {
+        "empty": ("", "no checkpoint path given"),
+        "directory": (str(tmp_path), f"{tmp_path}: is a directory, not a checkpoint file"),
+        "missing": (str(tmp_path / "nope.safetensors"), f"{tmp_path / 'nope.safetensors'}: no such checkpoint file"),
+    }[case]
+    with pytest.raises(CheckpointError) as refused:
+        load_checkpoint(path)
+    assert str(refused.value) == reason
 
 
 def test_headers_and_weights_are_checked(cheetah, tmp_path):

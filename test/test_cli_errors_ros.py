@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 from mcap.reader import make_reader
 
 import conftest
@@ -49,6 +50,24 @@ def test_recorder_node_refuses_an_existing_output_in_one_line(ros_domain, tmp_pa
     assert line.endswith(f"[recorder_node]: cannot start: {path} exists: a recording is never overwritten; "
                          "give another output")
     assert path.read_bytes() == b"an earlier recording"
+
+
+class MarkerPayload:
+    """Unpickling it creates the marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_policy_node_refuses_a_pickled_checkpoint_in_one_line_without_running_it(ros_domain, tmp_path):
+    marker, path = tmp_path / "pwned", tmp_path / "agent.safetensors"
+    torch.save({"weights": MarkerPayload(marker)}, path)  # a zip archive holding the pickle
+    line = refusal("fastadapt_ros.policy_node", "-p", f"checkpoint:={path}")
+    assert f"[policy_node]: cannot start: {path}: a zip archive holding a pickle " in line
+    assert not marker.exists()
 
 
 @pytest.mark.parametrize("module, started, stopped, signum", [
