@@ -1,9 +1,10 @@
 """An MCAP file in the ``ros2`` profile, as rosbag2 and Foxglove read it (no ROS import here).
 
 Messages are stored as they travelled (CDR), each channel with a ``ros2msg`` schema carrying
-the full message definition and the publishers' ``offered_qos_profiles``; closing the file
-writes the summary (statistics, indexes). Chunks are small so that a killed recorder loses at
-most the last fraction of a second: what was written is still readable by a streaming reader.
+the full message definition and the publishers' ``offered_qos_profiles``, each message with its
+publisher's sequence number (a jump is a lost message); closing the file writes the summary
+(statistics, indexes). Chunks are small so that a killed recorder loses at most the last
+fraction of a second: what was written is still readable by a streaming reader.
 """
 from __future__ import annotations
 
@@ -37,10 +38,13 @@ class RosMcapWriter:
             topic, MessageEncoding.CDR, self._schemas[type_name], metadata)
         self.message_counts[topic] = 0
 
-    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
-        sequence = self.message_counts[topic]
-        self._writer.add_message(self._channels[topic], log_time_ns, data, publish_time_ns, sequence)
-        self.message_counts[topic] = sequence + 1
+    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int,
+              sequence: int | None = None) -> None:
+        """Add a message. ``sequence`` is the publisher's number for it, so that a reader sees where
+        messages were lost; without one (0 or None), the channel's messages are numbered from 1."""
+        count = self.message_counts[topic] + 1
+        self._writer.add_message(self._channels[topic], log_time_ns, data, publish_time_ns, sequence or count)
+        self.message_counts[topic] = count
 
     def close(self) -> None:
         if self._file.closed:

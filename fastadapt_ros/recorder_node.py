@@ -7,9 +7,10 @@ sim's per-step topics), and half a second more for them to match it, so that a s
 ``min_subscribers`` counts it starts only when every message of the loop reaches the recording.
 Any other listed topic it subscribes to once a publisher appears, with the type the graph
 reports and a QoS that matches every publisher (like rosbag2: reliable only if all are,
-transient-local only if all are). Messages are taken serialized and written unchanged; each
-channel carries the QoS its publishers offer. Stop it with Ctrl-C or SIGTERM: the file is then
-closed with its summary, with every message received until then.
+transient-local only if all are). Messages are taken serialized and written unchanged, each
+with its publisher's sequence number (so a reader sees a lost message as a gap); each channel
+carries the QoS its publishers offer. Stop it with Ctrl-C or SIGTERM: the file is then closed
+with its summary, with every message received until then.
 """
 from __future__ import annotations
 
@@ -89,7 +90,7 @@ def subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
 
 class RecorderNode(Node):
     def __init__(self, **node_kwargs):
-        super().__init__("recorder", **node_kwargs)
+        super().__init__("recorder_node", **node_kwargs)
         output = self.declare_parameter(
             "output", "", ParameterDescriptor(
                 description="MCAP file to write (must not exist); empty: fastadapt_<date-time>.mcap here",
@@ -184,7 +185,8 @@ class RecorderNode(Node):
         if topic not in self.writer.message_counts:
             self._add_channel(topic)
         received = info.get("received_timestamp") or time.time_ns()
-        self.writer.write(topic, data, received, info.get("source_timestamp") or received)
+        self.writer.write(topic, data, received, info.get("source_timestamp") or received,
+                          info.get("publication_sequence_number"))  # None where the rmw does not tell
 
     def _add_channel(self, topic: str) -> None:
         """Declare the channel at its first message, with the QoS its publishers offer now."""

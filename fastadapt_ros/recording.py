@@ -55,12 +55,24 @@ class Recording:
     env_info: dict | None = None
     models: list[dict] = field(default_factory=list)  # every ~/model announcement, in order
     message_counts: dict[str, int] = field(default_factory=dict)
+    # Per topic, each jump of the publisher's sequence number by more than 1: (last before, first after).
+    sequence_gaps: dict[str, list[tuple[int, int]]] = field(default_factory=dict)
+    # Per topic, how often the sequence number fell back: a new publisher (a restarted node), not a gap.
+    new_publishers: dict[str, int] = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: str | Path) -> "Recording":
         rec = cls(Path(path))
-        for topic, msg in _decoded_messages(rec.path):
+        last_sequence: dict[str, int] = {}
+        for topic, sequence, msg in _decoded_messages(rec.path):
             rec.message_counts[topic] = rec.message_counts.get(topic, 0) + 1
+            if sequence:  # 0: no number (MCAP's default)
+                previous = last_sequence.get(topic, sequence - 1)  # a topic's first message follows nothing
+                if sequence <= previous:
+                    rec.new_publishers[topic] = rec.new_publishers.get(topic, 0) + 1
+                elif sequence > previous + 1:
+                    rec.sequence_gaps.setdefault(topic, []).append((previous, sequence))
+                last_sequence[topic] = sequence
             name = topic.rsplit("/", 1)[-1]
             if name == "transition":
                 rec._add_transition(msg)
@@ -143,10 +155,10 @@ def _decoded_messages(path: Path):
         f.seek(0)
         if summary is not None:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            yield from ((c.topic, m) for _, c, _, m in reader.iter_decoded_messages(log_time_order=True))
+            yield from ((c.topic, m.sequence, d) for _, c, m, d in reader.iter_decoded_messages(log_time_order=True))
             return
         reader = NonSeekingReader(f, decoder_factories=[DecoderFactory()])
         try:
-            yield from ((c.topic, m) for _, c, _, m in reader.iter_decoded_messages(log_time_order=False))
+            yield from ((c.topic, m.sequence, d) for _, c, m, d in reader.iter_decoded_messages(log_time_order=False))
         except (McapError, EOFError, ValueError):
             return  # the recording ends where the killed recorder stopped writing

@@ -3,7 +3,10 @@
     python -m fastadapt_ros.recording_report RUN.mcap [--plot RUN.png]
     ros2 run fastadapt_ros recording_report RUN.mcap [--plot RUN.png]     # installed
 
-It warns about every step of the loop whose transition, action, belief or surprise the recording lacks.
+It warns about every step of the loop whose transition, action, belief or surprise the recording lacks,
+and about every topic's messages lost between publisher and recording: where the publisher's sequence
+number jumps by more than 1. A sequence number that falls back is a new publisher (a restarted node):
+it is noted, not counted as a gap.
 """
 from __future__ import annotations
 
@@ -106,6 +109,13 @@ def main(argv=None) -> None:
     for topic, steps in rec.missing_steps().items():
         print(f"warning: the recording lacks {topic} for {len(steps)} of the loop's {loop_steps} steps "
               f"({step_ranges(steps)})")
+    for topic, gaps in rec.sequence_gaps.items():
+        missing = ", ".join(f"{a + 1}-{b - 1}" if b - a > 2 else f"{a + 1}" for a, b in gaps)
+        print(f"warning: the recording lacks {sum(b - a - 1 for a, b in gaps)} message(s) of {topic} in "
+              f"{len(gaps)} sequence gap(s) (sequence {missing})")
+    for topic, count in rec.new_publishers.items():
+        print(f"note: {topic}'s sequence number fell back {count} time(s): a new publisher (a restarted node), "
+              "not a gap")
     print(episode_table(rec))
     plot = plot_recording(rec, BeliefTrace.recorded(rec), args.plot or args.recording.with_suffix(".png"),
                           f"{args.recording.name}: {env}, recorded belief")

@@ -90,6 +90,20 @@ def test_the_file_is_a_ros2_mcap_whose_every_message_decodes(recorded_run):
     assert rec.models[0]["checkpoint"] == default_checkpoint() and rec.env_info["env_id"] == ENV
 
 
+def test_every_message_carries_its_publishers_sequence_number(recorded_run):
+    path, steps, _ = recorded_run
+    sequences: dict[str, list[int]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            sequences.setdefault(channel.topic, []).append(message.sequence)
+    for topic, numbers in sequences.items():
+        assert numbers[0] > 0 and all(a < b for a, b in zip(numbers, numbers[1:])), topic
+    # Recorded from the publishers' first message on, none lost (the fixture waits for every belief).
+    assert sequences["/belief"] == sequences["/action"] == list(range(1, steps + 1))
+    assert sequences["/transition"] == list(range(1, len(sequences["/transition"]) + 1))
+    assert Recording.load(path).new_publishers == {}
+
+
 def test_replay_reproduces_the_recorded_beliefs_and_actions_and_returns(recorded_run, capsys):
     path, steps, returns = recorded_run
     rec = Recording.load(path)
@@ -183,8 +197,9 @@ def test_a_recorder_refuses_to_overwrite_a_recording(ros, tmp_path):
     assert path.read_bytes() == b"an earlier recording"
 
 
-def _write_recording(path, transitions: set[int], answered: set[int]) -> None:
-    """A Gridworld recording of the ``transitions`` steps, with an action and a belief for the ``answered``."""
+def _write_recording(path, transitions: set[int], answered: set[int], sequence=lambda topic, step: None) -> None:
+    """A Gridworld recording of the ``transitions`` steps, with an action and a belief for the ``answered``;
+    ``sequence(topic, step)`` is the publisher's number of the step's message (None: the writer's count)."""
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float32MultiArray, Float64MultiArray
 
@@ -200,11 +215,13 @@ def _write_recording(path, transitions: set[int], answered: set[int]) -> None:
     for step in range(max(transitions) + 1):
         tr = Transition(step, 0, 0, step, -0.1, False, False, step == 0, step == 0, np.zeros(2))
         if step in transitions:
-            writer.write("/transition", serialize_message(ri.transition_msg(tr, label)), step, step)
+            writer.write("/transition", serialize_message(ri.transition_msg(tr, label)), step, step,
+                         sequence("/transition", step))
         if step in answered:
             action = ri.labelled_array(Float64MultiArray, [1.0], step_label(step))
-            writer.write("/action", serialize_message(action), step, step)
-            writer.write("/belief", serialize_message(ri.belief_msg(step, np.zeros(5), np.zeros(5))), step, step)
+            writer.write("/action", serialize_message(action), step, step, sequence("/action", step))
+            writer.write("/belief", serialize_message(ri.belief_msg(step, np.zeros(5), np.zeros(5))), step, step,
+                         sequence("/belief", step))
     writer.close()
 
 
@@ -213,11 +230,67 @@ def test_the_report_says_which_steps_the_recording_lacks(tmp_path, capsys):
     _write_recording(path, transitions=set(range(2, 20)), answered={*range(4, 12), *range(13, 20)})
     assert Recording.load(path).missing_steps() == {"transition": [0, 1], "action": [0, 1, 2, 3, 12],
                                                     "belief": [0, 1, 2, 3, 12]}
+    with open(path, "rb") as f:
+        numbered = [m.sequence for _, channel, m in make_reader(f).iter_messages() if channel.topic == "/transition"]
+    assert numbered == list(range(1, 19))  # given no publisher's numbers, the writer counts from 1
     recording_report.main([str(path), "--plot", str(tmp_path / "gaps.png")])
     out = capsys.readouterr().out
     assert "warning: the recording lacks transition for 2 of the loop's 20 steps (0-1)" in out
     assert "warning: the recording lacks action for 5 of the loop's 20 steps (0-3, 12)" in out
     assert "warning: the recording lacks belief for 5 of the loop's 20 steps (0-3, 12)" in out
+
+
+def test_the_report_flags_lost_messages_by_sequence_number_but_not_a_restarted_publisher(tmp_path, capsys):
+    def published(topic, step):  # the sim numbers its transitions from 1; the policy node restarts after step 9
+        return step + 1 if topic == "/transition" or step < 10 else step - 9
+
+    path = tmp_path / "lost.mcap"
+    _write_recording(path, transitions=set(range(20)) - {7, 8, 15}, answered=set(range(20)), sequence=published)
+    rec = Recording.load(path)
+    assert rec.sequence_gaps == {"/transition": [(7, 10), (15, 17)]}
+    assert rec.new_publishers == {"/action": 1, "/belief": 1}
+    recording_report.main([str(path), "--plot", str(tmp_path / "lost.png")])
+    out = capsys.readouterr().out
+    assert "warning: the recording lacks 3 message(s) of /transition in 2 sequence gap(s) (sequence 8-9, 16)" in out
+    for topic in ("/action", "/belief"):
+        assert f"of {topic} in" not in out
+        assert f"note: {topic}'s sequence number fell back 1 time(s): a new publisher (a restarted node), not a gap" \
+            in out
+
+
+def test_messages_without_sequence_numbers_show_no_gap_nor_new_publisher(tmp_path):
+    """MCAP's sequence is optional: messages another writer left unnumbered (0) are not read as gaps or restarts."""
+    from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+    from mcap.writer import Writer
+    from rclpy.serialization import serialize_message
+
+    from fastadapt_ros import ros_interface as ri
+    from fastadapt_ros.msg_definitions import full_definition
+    from fastadapt_ros.wire_format import Transition, transition_label
+
+    path = tmp_path / "unnumbered.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile=Profile.ROS2)
+        type_name = "std_msgs/msg/Float64MultiArray"
+        schema = writer.register_schema(type_name, SchemaEncoding.ROS2, full_definition(type_name).encode())
+        channel = writer.register_channel("/transition", MessageEncoding.CDR, schema)
+        for step in range(5):
+            tr = Transition(step, 0, 0, step, -0.1, False, False, step == 0, step == 0, np.zeros(2))
+            writer.add_message(channel, step, serialize_message(ri.transition_msg(tr, transition_label(["x", "y"]))),
+                               step, sequence=0)
+        writer.finish()
+    rec = Recording.load(path)
+    assert len(rec.transitions) == 5 and rec.sequence_gaps == {} and rec.new_publishers == {}
+
+
+def test_the_recorder_node_is_named_like_its_executable(ros, tmp_path):
+    from rclpy.node import Node
+
+    ros.start(RecorderNode, parameter_overrides=[Parameter("output", value=str(tmp_path / "named.mcap"))])
+    observer = ros.start(Node, node_name="observer")
+    wait_for(lambda: ("recorder_node", "/") in observer.get_node_names_and_namespaces(), 20,
+             "a node /recorder_node in the graph")
 
 
 @pytest.mark.parametrize("tool", [replay, recording_report])
