@@ -19,7 +19,7 @@ from fastadapt_ros.numpy_step import NumpyRewardPrediction, NumpyStep
 from fastadapt_ros.wire_format import Transition, WireFormatError, decode_transition, transition_label
 
 #: Why a transition can be rejected; each is counted on /diagnostics.
-REJECTION_REASONS = ("wrong_stream", "malformed", "out_of_order", "conflicting_duplicate")
+REJECTION_REASONS = ("obs_mismatch", "other_stream", "malformed", "out_of_order", "conflicting_duplicate")
 
 
 class TransitionRejected(ValueError):
@@ -55,10 +55,11 @@ class StepOutput:
 class OnlineAgent:
     """The belief, the last action and the stream position of one agent on one stream.
 
-    A re-sent step (same step, same data) is answered with the same action again without
-    touching the belief, so a lost action can be recovered; a different message under an
-    answered step number, or one from before it, is rejected. A new task may restart the
-    step count (a restarted sim).
+    It follows one stream (the first it is given, or the one ``follow`` names) and refuses
+    others. Within it, each transition must be the next step: a re-sent step (same step, same
+    data) is answered with the same action again without touching the belief, so a lost action
+    can be recovered; a different message under an answered step number, or any other step, is
+    rejected, so that a stray message can never move the stream on.
     """
 
     def __init__(self, agent: Agent, deterministic: bool = True, surprise: bool = True):
@@ -69,6 +70,11 @@ class OnlineAgent:
         if self.surprise_enabled:
             self._predict_reward = NumpyRewardPrediction(agent, self._numpy_step)
         self.label = transition_label(agent.observation_space.names)
+        self.follow(None)
+
+    def follow(self, stream: int | None) -> None:
+        """Follow ``stream`` (None: the next one given) from its next transition, from the prior."""
+        self.stream = stream
         self._belief = self._numpy_step.prior  # (hidden, mean, logvar), float32
         self.last: StepOutput | None = None
         self._last_data: np.ndarray | None = None
@@ -83,7 +89,8 @@ class OnlineAgent:
 
     def continue_from(self, other: "OnlineAgent") -> None:
         """Take over another agent's stream position (a checkpoint swap); the belief restarts."""
-        self.last, self._last_data, self._prev_obs = other.last, other._last_data, other._prev_obs
+        self.stream, self.last = other.stream, other.last
+        self._last_data, self._prev_obs = other._last_data, other._prev_obs
         if other.agent.action_space == self.agent.action_space:
             self._prev_action = other._prev_action  # else not an input this encoder can take
 
@@ -98,19 +105,23 @@ class OnlineAgent:
         transition (a replay feeds the recorded ones).
         """
         if label != self.label:
-            raise TransitionRejected("wrong_stream", "the transition's element names are not the model's")
+            raise TransitionRejected("obs_mismatch", "the transition's element names are not the model's")
         values = np.asarray(data, dtype=np.float64)
         try:
             tr = decode_transition(values, self.agent.observation_space.size)
         except WireFormatError as e:
             raise TransitionRejected("malformed", f"malformed transition: {e}") from None
+        if self.stream is not None and tr.stream != self.stream:
+            raise TransitionRejected("other_stream", f"transition of stream {tr.stream}, not of the followed "
+                                                     f"stream {self.stream}")
         if self.last is not None and tr.step == self.last_step:
             if np.array_equal(values, self._last_data):
                 return StepOutput(tr, self.last.action, None, None)
             raise TransitionRejected("conflicting_duplicate",
                                      f"transition {tr.step} differs from the step {tr.step} already answered")
-        if tr.step < self.last_step and not tr.new_task:
-            raise TransitionRejected("out_of_order", f"transition {tr.step} is not after step {self.last_step}")
+        if self.last is not None and tr.step != self.last_step + 1:
+            raise TransitionRejected("out_of_order", f"transition {tr.step} does not follow step {self.last_step}")
+        self.stream = tr.stream
         if prev_action is not None:
             self._prev_action = np.asarray(prev_action).reshape(-1).astype(self._action_dtype)
         # Without the action that led to it (the stream was joined mid-episode) a transition

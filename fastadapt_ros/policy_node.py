@@ -5,6 +5,11 @@ At every incoming ``transition`` it updates the belief, publishes an ``action``,
 logged (throttled) and counted on ``/diagnostics``; when transitions stop it publishes nothing,
 or a configured safe action, until they come back.
 
+It follows one transition stream (one run of a sim, by the stream id in every transition): a
+second sim, a replayed recording or a stray message is refused and counted while the followed
+stream is live; once that one has been silent for ``stall_timeout_s`` (a sim that stopped or
+restarted), the next stream to send is followed, with a fresh belief.
+
 The ``checkpoint`` parameter can be set at runtime: the new model is loaded and checked
 against the incoming stream before it replaces the old one, atomically, with a fresh belief;
 a file that cannot be used is rejected with the reason and the old model keeps acting.
@@ -23,10 +28,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
@@ -34,13 +38,19 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_deployable
 from fastadapt_ros.online_agent import REJECTION_REASONS, OnlineAgent, TransitionRejected
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
+from fastadapt_ros.ros_interface import described
 from fastadapt_ros.wire_format import (
-    SAFE_ACTION_LABEL, WireFormatError, array_label, obs_names_from_label, step_label,
+    SAFE_ACTION_LABEL, WireFormatError, array_label, obs_names_from_label, step_label, stream_position,
 )
 
 DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-varibad.safetensors"
 #: Every reason a transition is refused, as counted on /diagnostics.
 REJECTED = (*REJECTION_REASONS, "env_mismatch")
+#: ``safe_action``'s value for none: an empty array would not survive `ros2 param dump` and
+#: ``--params-file`` (rcl reads ``[]`` as no value).
+NO_SAFE_ACTION = [math.nan]
+#: env_info descriptions kept, by stream: the followed one's and a few that may take over.
+MAX_STREAM_ENVS = 8
 #: No QoS event handlers on the publishers: a subscriber with incompatible QoS reports it itself,
 #: and each handler is two more entities the executor handles around every message.
 QUIET = PublisherEventCallbacks(use_default_callbacks=False)
@@ -92,45 +102,62 @@ class LoadedModel:
                 "algorithm": info.algorithm, "frames": info.frames, "deterministic": deterministic}
 
 
+@dataclass(frozen=True)
+class StreamEnv:
+    """What a sim's ``env_info`` says about its stream."""
+
+    env_id: str
+    action_space: SpaceSpec
+
+
 class PolicyNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("policy_node", **node_kwargs)
         path = self.declare_parameter(
             "checkpoint", default_checkpoint(),
-            ParameterDescriptor(description="agent checkpoint (.safetensors); set at runtime to swap models"),
+            described("agent checkpoint (.safetensors); set at runtime to swap models"),
         ).value
         deterministic = self.declare_parameter(
-            "deterministic", True, ParameterDescriptor(description="act with the mean action instead of sampling")
+            "deterministic", True, described("act with the mean action instead of sampling")
         ).value
         self._log_period = self.declare_parameter(
             "belief_log_period", 0,
-            ParameterDescriptor(description="log the belief every this many steps (0: never)"),
+            described("log the belief every this many steps (0: never)", within=(0, 2**31 - 1)),
         ).value
         self._publish_surprise = self.declare_parameter(
-            "publish_surprise", True,
-            ParameterDescriptor(description="publish the reward decoder's surprise at every transition"),
+            "publish_surprise", True, described("publish the reward decoder's surprise at every transition"),
         ).value
         self._stall_timeout = self.declare_parameter(
             "stall_timeout_s", 1.0,
-            ParameterDescriptor(description="after this long without a transition the loop counts as stalled"),
+            described("after this long without a transition the loop counts as stalled, and another "
+                      "transition stream (a restarted sim) may take over", within=(0.1, 3600.0)),
         ).value
-        self._safe_action = list(self.declare_parameter(
-            "safe_action", Parameter.Type.DOUBLE_ARRAY,
-            ParameterDescriptor(description="action published (labelled 'safe') while stalled; unset: none"),
-        ).value or [])
+        self._safe_action = self._safe_action_of(self.declare_parameter(
+            "safe_action", NO_SAFE_ACTION,
+            described("action published (labelled 'safe') while stalled; [nan]: none"),
+        ).value)
+        self._require_same_env = self.declare_parameter(
+            "require_same_env", False,
+            described("refuse a checkpoint trained on another task distribution (env id) than the stream's "
+                      "sim runs, and do not act on such a stream; off, it acts and warns"),
+        ).value
         diagnostics_period = self.declare_parameter(
-            "diagnostics_period_s", 1.0,
-            ParameterDescriptor(description="publish /diagnostics this often", read_only=True),
+            "diagnostics_period_s", 1.0, described("publish /diagnostics this often", True, within=(0.1, 60.0)),
         ).value
         self._model = LoadedModel.load(path)  # a node without a usable model has nothing to do
         self._check_safe_action(self._safe_action, self._model)
         self._lock = threading.Lock()
         self._online = OnlineAgent(self._model.agent, deterministic)
-        self._env_action_space: SpaceSpec | None = None
-        self._env_mismatch: str | None = None  # why the model cannot act in the announced env
+        self._set_aside: OnlineAgent | None = None  # the stream followed before, should it come back
+        self._stream_envs: dict[int | None, StreamEnv] = {}  # by stream id (None: a sim that gives none)
+        self._stream_names: tuple[str, ...] | None = None  # the followed stream's observation names
+        self._stream_heard_at: float | None = None  # monotonic time of its last well-formed message
+        self._not_acting: str | None = None  # why the model does not act on the followed stream
+        self._other_env: str | None = None  # the followed stream's env, where the model was trained on another
         self._rejected_label: str | None = None
-        self._stream_matched = False  # a transition with the model's element names has come
-        self.counts = dict.fromkeys(("processed", "repeated", *REJECTED, "safe_actions", "swaps", "swaps_rejected"), 0)
+        self._refused_stream: int | None = None
+        self.counts = dict.fromkeys(("processed", "repeated", *REJECTED, "safe_actions", "swaps", "swaps_rejected",
+                                     "streams_followed"), 0)
         self._reported_counts = dict(self.counts)
         self._latencies_us: deque[float] = deque(maxlen=10_000)
         self._last_transition_at: float | None = None  # monotonic time of the last accepted one
@@ -149,8 +176,8 @@ class PolicyNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # A watchdog, reset by every transition: it runs only while the stream pauses (every
         # 0.1 s then), never between two steps of a loop faster than 10 Hz.
-        self._stream_watchdog = self.create_timer(0.1, self._watch_stream)
-        self.create_timer(diagnostics_period, self._publish_diagnostics)
+        self._stream_watchdog = ri.steady_timer(self, 0.1, self._watch_stream)
+        ri.steady_timer(self, diagnostics_period, self._publish_diagnostics)
         self._log_model("loaded")
 
     @property
@@ -164,10 +191,16 @@ class PolicyNode(Node):
     # -- parameters ----------------------------------------------------------------------------
 
     @staticmethod
+    def _safe_action_of(values) -> list[float]:
+        """The safe action a parameter value sets: none for [nan] (or empty)."""
+        values = list(values or [])
+        return [] if len(values) == 1 and math.isnan(values[0]) else values
+
+    @staticmethod
     def _check_safe_action(values, model: LoadedModel) -> None:
         size = model.info.action_space.size
         if values and (len(values) != size or not all(math.isfinite(v) for v in values)):
-            raise ValueError(f"safe_action must be empty or {size} finite numbers, got {list(values)}")
+            raise ValueError(f"safe_action must be [nan] (none) or {size} finite numbers, got {list(values)}")
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         staged = {}
@@ -177,10 +210,6 @@ class PolicyNode(Node):
                     model = LoadedModel.load(p.value)
                 except CheckpointError as e:
                     return self._refuse(str(e))
-                names = self._model.info.observation_space.names if self._stream_matched else None
-                reasons = model.mismatches(names, self._env_action_space)
-                if reasons:
-                    return self._refuse(f"{p.value} does not fit the running stream: " + "; ".join(reasons))
                 staged["model"] = model
             elif p.name == "deterministic":
                 staged["deterministic"] = bool(p.value)
@@ -191,8 +220,20 @@ class PolicyNode(Node):
             elif p.name == "stall_timeout_s":
                 staged["stall_timeout"] = float(p.value)
             elif p.name == "safe_action":
-                staged["safe_action"] = list(p.value or [])
+                staged["safe_action"] = self._safe_action_of(p.value)
+            elif p.name == "require_same_env":
+                staged["require_same_env"] = bool(p.value)
         model = staged.get("model", self._model)
+        require_same_env = staged.get("require_same_env", self._require_same_env)
+        with self._lock:  # the stream a swap must fit is the one followed now
+            names, env = self._stream_names, self._stream_env()
+        if "model" in staged:
+            reasons = model.mismatches(names, env.action_space if env else None)
+            if env and require_same_env and env.env_id != model.info.env_id:
+                reasons.append(f"it was trained on {model.info.env_id}, the stream is {env.env_id} "
+                               "(require_same_env is set)")
+            if reasons:
+                return self._refuse(f"{model.path} does not fit the running stream: " + "; ".join(reasons))
         try:
             self._check_safe_action(staged.get("safe_action", self._safe_action), model)
         except ValueError as e:
@@ -203,14 +244,15 @@ class PolicyNode(Node):
             deterministic = staged.get("deterministic", self._online.deterministic)
             if online is not None:
                 online.continue_from(self._online)
-                self._model, self._online = model, online
-                self._env_mismatch = None  # a model that does not fit the env was refused above
+                self._model, self._online, self._set_aside = model, online, None
                 self.counts["swaps"] += 1
             self._online.deterministic = deterministic
             self._log_period = staged.get("log_period", self._log_period)
             self._publish_surprise = staged.get("publish_surprise", self._publish_surprise)
             self._stall_timeout = staged.get("stall_timeout", self._stall_timeout)
             self._safe_action = staged.get("safe_action", self._safe_action)
+            self._require_same_env = require_same_env
+            self._refit()
         if "model" in staged:
             self._log_model("swapped to")
         elif "deterministic" in staged:
@@ -233,42 +275,119 @@ class PolicyNode(Node):
             f"({info.observation_space.size} observations, {info.action_space.kind} actions "
             f"of size {info.action_space.size}, trained for {info.frames} frames)"
         )
+        if self._other_env:
+            self.get_logger().warn(self._other_env)
 
-    # -- the loop ------------------------------------------------------------------------------
+    # -- the stream ----------------------------------------------------------------------------
+
+    def _stream_env(self) -> StreamEnv | None:
+        """The followed stream's env_info (or, before any stream, the latest one)."""
+        stream = self._online.stream
+        if stream is None:
+            return next(reversed(self._stream_envs.values()), None)
+        return self._stream_envs.get(stream, self._stream_envs.get(None))
+
+    def _refit(self) -> None:
+        """Say again whether, and how, the model fits the followed stream's env (under the lock)."""
+        env = self._stream_env()
+        self._not_acting = self._other_env = None
+        if env is None:
+            return
+        reasons = self._model.mismatches(None, env.action_space)
+        trained_on = self._model.info.env_id
+        if trained_on != env.env_id:
+            if self._require_same_env:
+                reasons.append(f"the model was trained on {trained_on} (require_same_env is set)")
+            else:
+                self._other_env = f"acting on {env.env_id} with a checkpoint trained on {trained_on}"
+        self._not_acting = f"env {env.env_id}: " + "; ".join(reasons) if reasons else None
 
     def _on_env_info(self, msg: String) -> None:
         try:
             info = json.loads(msg.data)
-            action_space = SpaceSpec.from_dict(info["action_space"])
+            env = StreamEnv(str(info["env_id"]), SpaceSpec.from_dict(info["action_space"]))
+            stream = info.get("stream")
+            if stream is not None and not isinstance(stream, int):
+                raise TypeError(f"stream {stream!r} is not an integer")
         except (ValueError, KeyError, TypeError, AttributeError) as e:
             self.get_logger().error(f"ignoring malformed env_info: {e!r}")
             return
         with self._lock:
-            self._env_action_space = action_space
-            reasons = self._model.mismatches(None, action_space)
-            self._env_mismatch = f"env {info.get('env_id')}: " + "; ".join(reasons) if reasons else None
-        if reasons:
-            self.get_logger().error(f"the model cannot act in {self._env_mismatch}")
+            self._stream_envs.pop(stream, None)
+            self._stream_envs[stream] = env  # the latest last
+            while len(self._stream_envs) > MAX_STREAM_ENVS:
+                del self._stream_envs[next(iter(self._stream_envs))]
+            if self._stream_env() is not env:
+                return  # another stream's: it counts once that stream is followed
+            self._refit()
+            not_acting, other_env = self._not_acting, self._other_env
+        if not_acting:
+            self.get_logger().error(f"the model cannot act in {not_acting}")
+        elif other_env:
+            self.get_logger().warn(other_env)
+
+    def _follow(self, stream: int, quiet_for: float | None) -> None:
+        """Follow another stream from its next transition (under the lock); the one left is set aside."""
+        previous, back = self._online, self._set_aside
+        if previous.stream is None:
+            previous.follow(stream)  # the first stream
+        elif back is not None and back.stream == stream and back.agent is self._model.agent:
+            self._online, self._set_aside = back, previous  # it paused while a stray one came: its belief goes on
+            back.deterministic = previous.deterministic
+        else:
+            self._online, self._set_aside = OnlineAgent(self._model.agent, previous.deterministic), previous
+            self._online.follow(stream)
+        self._stream_names = None
+        self._rejected_label = None
+        self.counts["streams_followed"] += 1
+        self._refit()
+        left = f" (stream {previous.stream} silent for {quiet_for:.1f} s)" if previous is not self._online else ""
+        self.get_logger().info(f"following transition stream {stream}{left}"
+                               + (": its belief goes on" if self._online is back else ""))
+        if self._not_acting:
+            self.get_logger().error(f"the model cannot act in {self._not_acting}")
+        elif self._other_env:
+            self.get_logger().warn(self._other_env)
+
+    def _admit(self, position) -> bool:
+        """Whether a transition's stream is the followed one, now or from now on (under the lock)."""
+        followed = self._online.stream
+        if position.stream == followed:
+            return True
+        now = time.monotonic()
+        quiet_for = None if self._stream_heard_at is None else now - self._stream_heard_at
+        if followed is None or quiet_for is None or quiet_for > self._stall_timeout:
+            self._follow(position.stream, quiet_for)
+            return True
+        self.counts["other_stream"] += 1
+        if position.stream != self._refused_stream:
+            self._refused_stream = position.stream
+            self.get_logger().warn(
+                f"refusing transitions of stream {position.stream} (step {position.step}): following stream "
+                f"{followed}, which is live; another stream is taken up only after {self._stall_timeout:g} s "
+                f"(stall_timeout_s) without a message of the followed one", throttle_duration_sec=5.0)
+        return False
+
+    # -- the loop ------------------------------------------------------------------------------
 
     def _on_transition(self, msg: Float64MultiArray, msg_info) -> None:
         with self._lock:
             out = self._process(msg)
             if out is None:
                 return
-            self.action_pub.publish(ri.labelled_array(Float64MultiArray, out.action, step_label(out.transition.step)))
+            tr = out.transition
+            self.action_pub.publish(ri.labelled_array(Float64MultiArray, out.action, step_label(tr.step, tr.stream)))
             received_ns = msg_info.get("received_timestamp", 0)
             if received_ns:
                 self._latencies_us.append((time.time_ns() - received_ns) / 1e3)
             self._stream_watchdog.reset()
             if out.repeated:
                 return
-            step = out.transition.step
             mean, logvar = out.belief_mean, out.belief_logvar
-            self.belief_pub.publish(ri.belief_msg(step, mean, logvar))
+            self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream))
             surprise = self._online.last_surprise() if self._publish_surprise else None
             if surprise is not None:
-                self.surprise_pub.publish(ri.surprise_msg(step, surprise.values()))
-        tr = out.transition
+                self.surprise_pub.publish(ri.surprise_msg(tr.step, surprise.values(), tr.stream))
         if self._log_period and tr.step % self._log_period == 0:
             self.get_logger().info(
                 f"step {tr.step} (task {tr.task} episode {tr.episode} t {tr.t}): belief mean "
@@ -278,46 +397,55 @@ class PolicyNode(Node):
     def _process(self, msg: Float64MultiArray):
         """Check and apply one transition: the agent's output, or None (rejected and counted)."""
         label = array_label(msg)
-        if label == self._online.label:
-            self._stream_matched = True
-            if self._env_mismatch:
-                self.counts["env_mismatch"] += 1
-                self.get_logger().error(f"not acting: the model does not fit {self._env_mismatch}",
-                                        throttle_duration_sec=5.0)
-                return None
+        try:
+            position = stream_position(label, msg.data)
+        except WireFormatError as e:
+            return self._reject(TransitionRejected("malformed", f"malformed transition: {e}"))
+        if not self._admit(position):
+            return None
+        self._stream_heard_at = time.monotonic()
+        self._stream_names = position.obs_names
+        if label == self._online.label and self._not_acting:
+            self.counts["env_mismatch"] += 1
+            self.get_logger().error(f"not acting: the model does not fit {self._not_acting}",
+                                    throttle_duration_sec=5.0)
+            return None
         last_step = self._online.last_step
         try:
             out = self._online.step(label, msg.data)
         except TransitionRejected as e:
-            self.counts[e.reason] += 1
-            if e.reason == "wrong_stream":
-                self._say_stream_rejected(label)
-            else:
-                self.get_logger().warn(f"ignoring transition ({e.reason}, {self.counts[e.reason]} so far): {e}",
-                                       throttle_duration_sec=1.0)
-            return None
+            return self._reject(e, label)
         self.counts["repeated" if out.repeated else "processed"] += 1
         if last_step < 0 and not out.transition.new_task:
             self.get_logger().warn("joined mid-task: the belief starts from the prior")
         self._last_transition_at = time.monotonic()
+        if self._stalled:
+            self._stalled = False
+            self.get_logger().info("transitions are back: acting again")
         return out
+
+    def _reject(self, e: TransitionRejected, label: str = "") -> None:
+        self.counts[e.reason] += 1
+        if e.reason == "obs_mismatch":
+            self._say_stream_rejected(label)
+        else:
+            self.get_logger().warn(f"ignoring transition ({e.reason}, {self.counts[e.reason]} so far): {e}",
+                                   throttle_duration_sec=1.0)
+        return None
 
     def _say_stream_rejected(self, label: str) -> None:
         if label == self._rejected_label:
             return  # said once per distinct stream; counted every time
         self._rejected_label = label
         model = self._model
-        try:
-            reasons = model.mismatches(obs_names_from_label(label), None)
-        except WireFormatError as e:
-            reasons = [str(e)]
+        reasons = model.mismatches(obs_names_from_label(label), None)
         self.get_logger().error(
             f"refusing the transition stream: it does not fit {model.path} "
             f"({model.info.env_id}): " + "; ".join(reasons)
         )
 
     def _watch_stream(self) -> None:
-        """Notice a stalled stream: say so, publish the safe action while it lasts, and its end."""
+        """Notice a stalled stream: say so, and publish the safe action while it lasts."""
         with self._lock:
             if self._last_transition_at is None:
                 return
@@ -331,37 +459,40 @@ class PolicyNode(Node):
         if stalled and not was_stalled:
             what = f"publishing the safe action {self._safe_action}" if self._safe_action else "publishing nothing"
             self.get_logger().warn(f"no transition for {waited:.1f} s: {what} until the stream is back")
-        elif was_stalled and not stalled:
-            self.get_logger().info("transitions are back: acting again")
 
     def _publish_diagnostics(self) -> None:
         with self._lock:
             counts, previous = dict(self.counts), self._reported_counts
             self._reported_counts = counts
             latencies = np.array(self._latencies_us)
-            stalled, env_mismatch, model = self._stalled, self._env_mismatch, self._model
-            last_step, since = self._online.last_step, self._last_transition_at
+            stalled, not_acting, other_env, model = self._stalled, self._not_acting, self._other_env, self._model
+            last_step, since, stream, env = (self._online.last_step, self._last_transition_at, self._online.stream,
+                                             self._stream_env())
         new = {k: counts[k] - previous[k] for k in counts}
         rejected = {k: new[k] for k in REJECTED if new[k]}
         level, message = DiagnosticStatus.OK, "acting"
         if since is None:
             message = "waiting for transitions"
+        if other_env:
+            level, message = DiagnosticStatus.WARN, other_env
         if stalled:
             level, message = DiagnosticStatus.WARN, "stalled: no transitions"
         if rejected:
             level = DiagnosticStatus.WARN
             message = "rejected " + ", ".join(f"{n} {k}" for k, n in rejected.items()) + " since the last report"
-        if env_mismatch or (new["wrong_stream"] and not new["processed"]):
+        if not_acting or (new["obs_mismatch"] and not new["processed"]):
             level = DiagnosticStatus.ERROR
-            message = f"not acting: {env_mismatch or 'the transition stream does not fit the model'}"
-        values = {"checkpoint": model.path, "env_id": model.info.env_id, "last_step": last_step,
+            message = f"not acting: {not_acting or 'the transition stream does not fit the model'}"
+        values = {"checkpoint": model.path, "checkpoint_env_id": model.info.env_id,
+                  "env_id": env.env_id if env else "", "stream": "" if stream is None else stream,
+                  "last_step": last_step,
                   "seconds_since_transition": "" if since is None else f"{time.monotonic() - since:.3f}",
                   **counts}
         if latencies.size:
             p50, p99 = np.percentile(latencies, [50, 99])
             values.update(latency_p50_us=f"{p50:.0f}", latency_p99_us=f"{p99:.0f}", latency_samples=latencies.size)
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: agent loop", message=message,
-                                  hardware_id=model.info.env_id,
+                                  hardware_id=env.env_id if env else model.info.env_id,
                                   values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()

@@ -18,7 +18,7 @@ from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
 from fastadapt_ros.wire_format import (
-    Transition, answered_step, array_label, decode_transition, obs_names_from_label,
+    Transition, WireFormatError, answered_step, answered_stream, array_label, decode_transition, obs_names_from_label,
 )
 
 
@@ -48,7 +48,11 @@ class Episode:
 class Recording:
     path: Path
     label: str = ""  # the transition stream's element names
+    stream: int | None = None  # the run recorded: the first stream's id
     transitions: list[tuple[np.ndarray, Transition]] = field(default_factory=list)  # in order, no re-sends
+    # Transitions left out: another stream's (a restarted or second sim, a stray publisher), or
+    # steps before the last one (a stray message).
+    left_out: int = 0
     actions: dict[int, np.ndarray] = field(default_factory=dict)
     beliefs: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     surprises: dict[int, np.ndarray] = field(default_factory=dict)
@@ -64,6 +68,7 @@ class Recording:
     def load(cls, path: str | Path) -> "Recording":
         rec = cls(Path(path))
         last_sequence: dict[str, int] = {}
+        env_infos: dict[int | None, dict] = {}  # by stream (None: a sim that names none)
         for topic, sequence, msg in _decoded_messages(rec.path):
             rec.message_counts[topic] = rec.message_counts.get(topic, 0) + 1
             if sequence:  # 0: no number (MCAP's default)
@@ -76,6 +81,9 @@ class Recording:
             name = topic.rsplit("/", 1)[-1]
             if name == "transition":
                 rec._add_transition(msg)
+            elif name in ("action", "belief", "surprise") and answered_stream(array_label(msg)) not in (
+                    None, rec.stream):
+                continue  # the answer to another stream's transition
             elif name == "action":
                 step = answered_step(array_label(msg))
                 if step is not None:
@@ -86,27 +94,35 @@ class Recording:
             elif name == "surprise":
                 rec.surprises[answered_step(array_label(msg))] = np.asarray(msg.data, dtype=np.float64)
             elif name == "env_info":
-                rec.env_info = json.loads(msg.data)
+                info = json.loads(msg.data)
+                env_infos.setdefault(info.get("stream"), info)
             elif name == "model":
                 rec.models.append(json.loads(msg.data))
         if not rec.transitions:
             raise RecordingError(f"{rec.path}: no transitions recorded")
+        rec.env_info = env_infos.get(rec.stream, env_infos.get(None, next(iter(env_infos.values()), None)))
         return rec
 
     def _add_transition(self, msg) -> None:
         label = array_label(msg)
-        if self.label and label != self.label:
-            raise RecordingError(f"{self.path}: transitions of two different streams")
-        self.label = label
         data = np.asarray(msg.data, dtype=np.float64)
-        tr = decode_transition(data, len(obs_names_from_label(label)))
+        try:
+            tr = decode_transition(data, len(obs_names_from_label(label)))
+        except WireFormatError:
+            self.left_out += 1
+            return
+        if self.stream is None:
+            self.stream, self.label = tr.stream, label
+        if tr.stream != self.stream or label != self.label:
+            self.left_out += 1
+            return
         if self.transitions:
             last_data, last = self.transitions[-1]
             if tr.step == last.step and np.array_equal(data, last_data):
                 return  # the sim re-sent it while waiting
-            if tr.step <= last.step:
-                raise RecordingError(f"{self.path}: step {tr.step} after step {last.step}: the recording "
-                                     "holds more than one run of the sim; record one run per file")
+            if tr.step <= last.step:  # (a later one may follow a gap: the recorder can miss messages)
+                self.left_out += 1
+                return
         self.transitions.append((data, tr))
 
     @property

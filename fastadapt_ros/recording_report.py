@@ -32,8 +32,8 @@ class BeliefTrace:
     def recorded(cls, rec: Recording) -> "BeliefTrace":
         steps = np.array(sorted(rec.beliefs), dtype=int)
         width = len(next(iter(rec.beliefs.values()))[0]) if rec.beliefs else 0
-        means = np.array([rec.beliefs[s][0] for s in steps]).reshape(-1, width)
-        logvars = np.array([rec.beliefs[s][1] for s in steps]).reshape(-1, width)
+        means = np.array([rec.beliefs[s][0] for s in steps], dtype=np.float32).reshape(len(steps), width)
+        logvars = np.array([rec.beliefs[s][1] for s in steps], dtype=np.float32).reshape(len(steps), width)
         surprise_steps = np.array(sorted(rec.surprises), dtype=int)
         surprises = np.array([rec.surprises[s][2] for s in surprise_steps])
         return cls(steps, means, logvars, surprise_steps, surprises)
@@ -106,6 +106,9 @@ def main(argv=None) -> None:
     agents = ", ".join(f"{m['algorithm']} {Path(m['checkpoint']).name}" for m in rec.models) or "not recorded"
     print(f"{args.recording}: {env}, {len(rec.transitions)} steps, agent(s): {agents}")
     loop_steps = rec.transitions[-1][1].step + 1
+    if rec.left_out:
+        print(f"note: {rec.left_out} transition(s) left out, of other streams (a restarted or second sim, a stray "
+              f"publisher) or out of order: this report covers stream {rec.stream}, the first recorded")
     for topic, steps in rec.missing_steps().items():
         print(f"warning: the recording lacks {topic} for {len(steps)} of the loop's {loop_steps} steps "
               f"({step_ranges(steps)})")

@@ -16,6 +16,7 @@ QoS choices (the loop is lockstep: one transition out, one action back):
 from __future__ import annotations
 
 import array
+import os
 import signal
 import sys
 import threading
@@ -23,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -53,6 +56,26 @@ DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliabil
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
+def described(text: str, read_only: bool = False, within: tuple[float, float] | None = None) -> ParameterDescriptor:
+    """A parameter's descriptor: what it does and, with ``within``, the closed range rclpy enforces
+    (an ``IntegerRange`` for integer bounds, else a ``FloatingPointRange``) at declaration and on
+    every set, refusing other values with the range in the reason."""
+    descriptor = ParameterDescriptor(description=text, read_only=read_only)
+    if within is not None:
+        low, high = within
+        if isinstance(low, int) and isinstance(high, int):
+            descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
+        else:
+            descriptor.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high))]
+    return descriptor
+
+
+def steady_timer(node, period_s: float, callback):
+    """A timer on the steady clock: watchdogs and periodic reports keep wall-clock time whatever
+    ``use_sim_time`` says (on sim time they would race with a fast sim and stop with a paused one)."""
+    return node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
 def _typed(msg_type, values) -> array.array:
     # An array of the field's own type is taken as it is; a list is checked element by element.
     return array.array("d" if msg_type is Float64MultiArray else "f", np.asarray(values, dtype=np.float64).ravel())
@@ -70,11 +93,12 @@ def transition_msg(tr: wire_format.Transition, label: str) -> Float64MultiArray:
     return labelled_array(Float64MultiArray, wire_format.encode_transition(tr), label)
 
 
-def stepped_array(msg_type, step: int, rows: np.ndarray, labels: tuple[str, ...]):
-    """A 1 x ... array whose outer dimension says the step it belongs to, inner ones ``labels``."""
+def stepped_array(msg_type, step: int, rows: np.ndarray, labels: tuple[str, ...], stream: int | None = None):
+    """A 1 x ... array whose outer dimension says the step (and stream) it belongs to, inner ones ``labels``."""
     rows = np.asarray(rows)
     msg = msg_type()
-    dims, stride = [MultiArrayDimension(label=wire_format.step_label(step), size=1, stride=rows.size)], rows.size
+    stride = rows.size
+    dims = [MultiArrayDimension(label=wire_format.step_label(step, stream), size=1, stride=stride)]
     for label, size in zip(labels, rows.shape):
         dims.append(MultiArrayDimension(label=label, size=size, stride=stride))
         stride //= size
@@ -83,21 +107,51 @@ def stepped_array(msg_type, step: int, rows: np.ndarray, labels: tuple[str, ...]
     return msg
 
 
-def belief_msg(step: int, mean: np.ndarray, logvar: np.ndarray) -> Float32MultiArray:
+def belief_msg(step: int, mean: np.ndarray, logvar: np.ndarray, stream: int | None = None) -> Float32MultiArray:
     rows = np.stack((mean, logvar)).astype(np.float32)
     return stepped_array(Float32MultiArray, step, rows,
-                         (wire_format.BELIEF_ROWS_LABEL, wire_format.BELIEF_COLUMNS_LABEL))
+                         (wire_format.BELIEF_ROWS_LABEL, wire_format.BELIEF_COLUMNS_LABEL), stream)
 
 
-def surprise_msg(step: int, values) -> Float64MultiArray:
+def surprise_msg(step: int, values, stream: int | None = None) -> Float64MultiArray:
     return stepped_array(Float64MultiArray, step, np.asarray(values, dtype=np.float64),
-                         (wire_format.SURPRISE_LABEL,))
+                         (wire_format.SURPRISE_LABEL,), stream)
 
 
 def belief_from_msg(msg) -> tuple[int | None, np.ndarray, np.ndarray]:
     """(step, mean, logvar) of a belief message (or of a recorded one decoded from MCAP)."""
     data = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
     return wire_format.answered_step(wire_format.array_label(msg)), data[0], data[1]
+
+
+def use_fast_discovery_profile(environ) -> str | None:
+    """Point Fast DDS at the package's fast-discovery profile (``config/fastdds_fast_discovery.xml``,
+    from share/ when installed) unless the user has configured Fast DDS; returns the file set, or None.
+
+    With Fast DDS's built-in discovery a node started after another is often found only at the
+    other's next periodic announcement, seconds later (docs/results/loop_speed.md). Left alone: an
+    RMW other than Fast DDS, either profiles variable set (even empty), or a profiles file in the
+    working directory, which Fast DDS loads by itself.
+    """
+    names = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")  # Fast DDS 2.x, 3.x
+    rmw = environ.get("RMW_IMPLEMENTATION") or "rmw_fastrtps_cpp"  # empty or unset: Jazzy's default
+    if (not rmw.startswith("rmw_fastrtps") or any(name in environ for name in names)
+            or Path("DEFAULT_FASTRTPS_PROFILES.xml").exists() or Path("DEFAULT_FASTDDS_PROFILES.xml").exists()):
+        return None
+    folders = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        folders.append(Path(get_package_share_directory("fastadapt_ros")) / "config")
+    except (ImportError, LookupError, OSError):  # not installed in a sourced ROS 2 workspace
+        pass
+    folders.append(Path(__file__).resolve().parents[1] / "config")
+    for folder in folders:
+        profile = folder / "fastdds_fast_discovery.xml"
+        if profile.is_file():
+            environ.update(dict.fromkeys(names, str(profile)))
+            return str(profile)
+    return None
 
 
 def run_node(make_node, args=None, finished=lambda node: False, startup_errors=()) -> None:
@@ -109,13 +163,15 @@ def run_node(make_node, args=None, finished=lambda node: False, startup_errors=(
     log message to rosout"). The node is destroyed, then the context shut down, however the loop
     ends. Arguments rcl cannot parse, or a parameter the node refuses while it is made
     (``ValueError``, rclpy's parameter errors, or one of ``startup_errors``), are a user's
-    mistake: one fatal line, exit status 1.
+    mistake: one fatal line, exit status 1. Fast DDS gets the fast-discovery profile unless the
+    user configured it (``use_fast_discovery_profile``).
     """
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     executor, node = None, None
     try:
         try:
+            use_fast_discovery_profile(os.environ)  # Fast DDS reads it as it makes the first participant
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
             executor = SingleThreadedExecutor()
             node = make_node()

@@ -3,46 +3,55 @@
 Transition (``std_msgs/Float64MultiArray`` on ``transition``), one message per step, so a
 step's state, reward and episode flags can never be paired with another step's:
 
-    data   = [step, task, episode, t, reward, terminated, truncated, episode_start, new_task,
+    data   = [stream, step, task, episode, t, reward, terminated, truncated, episode_start, new_task,
               obs_0, ..., obs_{D-1}]
-    layout = one dimension of size 9 + D whose label is the comma-separated element names,
+    layout = one dimension of size 10 + D whose label is the comma-separated element names,
              so every message names its elements and a mismatched stream is caught at once.
 
-- ``step`` counts messages from 0; ``task`` counts tasks; ``episode`` is the episode within the
-  task; ``t`` the step within the episode.
+- ``stream`` identifies the publishing run: a random integer below 2**48 (exact in a float64)
+  that a sim draws when it starts, so that a restarted sim, a second one, a replayed recording
+  or a stray ``ros2 topic pub`` can be told from the stream an agent follows.
+- ``step`` counts the stream's messages from 0, one more each message (a re-send repeats it);
+  ``task`` counts tasks; ``episode`` is the episode within the task; ``t`` the step within the
+  episode.
 - ``episode_start`` = 1: obs is a reset observation, reached by no action (reward is 0); the
   agent keeps its belief (or restarts from the prior when ``new_task`` = 1) and acts.
 - otherwise obs and reward result from the previous action; after ``terminated`` or
   ``truncated`` the next message is an episode start.
 Action (``std_msgs/Float64MultiArray`` on ``action``, as ros2_control's forward command
 controller takes it; a discrete action is one element, its index): one per transition, its
-single layout dimension labelled ``step=<step>`` with the step it answers. The sim applies an
-action labelled with another step than the one it waits on never (a late repeat), nor one
-labelled ``safe`` (the policy node's stand-in while no transitions come, meant for a robot's
-command controller); it applies an action without a label (another publisher) to the pending step.
+single layout dimension labelled ``step=<step>,stream=<stream>`` with the step it answers and
+that step's stream. The sim never applies an action labelled with another step than the one it
+waits on (a late repeat) or another stream (the answer to a second sim), nor one labelled
+``safe`` (the policy node's stand-in while no transitions come, meant for a robot's command
+controller); it applies an action without a label (another publisher), or labelled
+``step=<step>`` alone, to the pending step.
 
 Belief (``std_msgs/Float32MultiArray`` on ``belief``): a 1 x 2 x L array whose dimensions are
-labelled ``step=<step>`` (the step whose transition it has seen), ``mean,logvar`` and ``latent``:
-row 0 the mean, row 1 the log-variance.
+labelled ``step=<step>,stream=<stream>`` (the transition it has seen), ``mean,logvar`` and
+``latent``: row 0 the mean, row 1 the log-variance.
 
 Surprise (``std_msgs/Float64MultiArray`` on ``surprise``): a 1 x 3 array labelled
-``step=<step>`` and ``predicted_reward,observed_reward,surprise``: the reward decoder's
+``step=<step>,stream=<stream>`` and ``predicted_reward,observed_reward,surprise``: the reward decoder's
 prediction for the step's transition from the belief before it, the reward observed, and the
 observed reward's negative log-likelihood under that prediction (up to a constant).
 """
 from __future__ import annotations
 
 import math
+import secrets
 from dataclasses import dataclass
 
 import numpy as np
 
-HEADER = ("step", "task", "episode", "t", "reward", "terminated", "truncated", "episode_start", "new_task")
+HEADER = ("stream", "step", "task", "episode", "t", "reward", "terminated", "truncated", "episode_start", "new_task")
 ACTION_STEP_PREFIX = "step="
+STREAM_PREFIX = "stream="
 BELIEF_ROWS_LABEL = "mean,logvar"
 BELIEF_COLUMNS_LABEL = "latent"
 SAFE_ACTION_LABEL = "safe"
 SURPRISE_LABEL = "predicted_reward,observed_reward,surprise"
+STREAM_ID_LIMIT = 2 ** 48
 
 
 class WireFormatError(ValueError):
@@ -61,6 +70,7 @@ class Transition:
     episode_start: bool
     new_task: bool
     obs: np.ndarray
+    stream: int = 0
 
     @property
     def done(self) -> bool:
@@ -75,19 +85,34 @@ def array_label(msg) -> str:
     return msg.layout.dim[0].label if msg.layout.dim else ""
 
 
-def step_label(step: int) -> str:
-    """``step=<step>``: what actions, beliefs and surprises say they belong to."""
-    return f"{ACTION_STEP_PREFIX}{step}"
+def step_label(step: int, stream: int | None = None) -> str:
+    """``step=<step>,stream=<stream>``: what actions, beliefs and surprises say they belong to."""
+    return f"{ACTION_STEP_PREFIX}{step}" + ("" if stream is None else f",{STREAM_PREFIX}{stream}")
 
 
-def answered_step(label: str) -> int | None:
-    """The step an action says it answers, or None when its label names none."""
-    if label.startswith(ACTION_STEP_PREFIX):
+def _labelled_int(label: str, prefix: str, position: int) -> int | None:
+    parts = label.split(",")
+    if len(parts) > position and parts[position].startswith(prefix):
         try:
-            return int(label[len(ACTION_STEP_PREFIX):])
+            return int(parts[position][len(prefix):])
         except ValueError:
             return None
     return None
+
+
+def answered_step(label: str) -> int | None:
+    """The step an action (belief, surprise) says it answers, or None when its label names none."""
+    return _labelled_int(label, ACTION_STEP_PREFIX, 0)
+
+
+def answered_stream(label: str) -> int | None:
+    """The stream an action (belief, surprise) says it answers, or None when its label names none."""
+    return _labelled_int(label, STREAM_PREFIX, 1) if answered_step(label) is not None else None
+
+
+def new_stream_id() -> int:
+    """A fresh stream id: drawn from the OS, so two sims started with the same seed differ."""
+    return secrets.randbelow(STREAM_ID_LIMIT)
 
 
 def transition_label(obs_names) -> str:
@@ -102,7 +127,7 @@ def obs_names_from_label(label: str) -> tuple[str, ...]:
 
 
 def encode_transition(tr: Transition) -> list[float]:
-    header = [tr.step, tr.task, tr.episode, tr.t, tr.reward, tr.terminated, tr.truncated,
+    header = [tr.stream, tr.step, tr.task, tr.episode, tr.t, tr.reward, tr.terminated, tr.truncated,
               tr.episode_start, tr.new_task]
     return [float(v) for v in header] + np.asarray(tr.obs, dtype=np.float64).tolist()
 
@@ -117,6 +142,30 @@ def decode_transition(data, obs_size: int) -> Transition:
     if not np.all(np.isfinite(values)):
         bad = [i for i, v in enumerate(values) if not math.isfinite(v)]
         raise WireFormatError(f"transition has non-finite elements at indices {bad}")
-    step, task, episode, t, reward, terminated, truncated, episode_start, new_task = values[: len(HEADER)]
+    stream, step, task, episode, t, reward, terminated, truncated, episode_start, new_task = values[: len(HEADER)]
     return Transition(int(step), int(task), int(episode), int(t), float(reward), bool(terminated),
-                      bool(truncated), bool(episode_start), bool(new_task), values[len(HEADER):])
+                      bool(truncated), bool(episode_start), bool(new_task), values[len(HEADER):], int(stream))
+
+
+@dataclass(frozen=True)
+class StreamPosition:
+    """Where a transition message says it is, read without knowing its observations."""
+
+    stream: int
+    step: int
+    new_task: bool
+    obs_names: tuple[str, ...]
+
+
+def stream_position(label: str, data) -> StreamPosition:
+    """The stream, step and observation names of a transition message, or WireFormatError."""
+    obs_names = obs_names_from_label(label)
+    values = np.asarray(data, dtype=np.float64)
+    if values.shape != (len(HEADER) + len(obs_names),):
+        raise WireFormatError(f"transition has {values.size} elements, its label names {len(HEADER) + len(obs_names)}")
+    stream, step, new_task = values[0], values[1], values[HEADER.index("new_task")]
+    if not (math.isfinite(stream) and 0 <= stream < STREAM_ID_LIMIT and stream == int(stream)
+            and math.isfinite(step) and step >= 0 and step == int(step)):
+        raise WireFormatError(f"transition stream {stream} and step {step} are not non-negative integers "
+                              f"(a stream id is below 2**48)")
+    return StreamPosition(int(stream), int(step), bool(new_task), obs_names)

@@ -13,7 +13,6 @@ import threading
 import time
 
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -21,13 +20,16 @@ from std_msgs.msg import Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
-from fastadapt_ros.wire_format import SAFE_ACTION_LABEL, Transition, answered_step, array_label, transition_label
+from fastadapt_ros.ros_interface import described
+from fastadapt_ros.wire_format import (
+    SAFE_ACTION_LABEL, Transition, answered_step, answered_stream, array_label, new_stream_id, transition_label,
+)
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import ENV_IDS, make_env
 
 
-def _describe(text: str, read_only: bool = True) -> ParameterDescriptor:
-    return ParameterDescriptor(description=text, read_only=read_only)
+def _describe(text: str, within=None):
+    return described(text, read_only=True, within=within)
 
 
 class SimNode(Node):
@@ -37,10 +39,10 @@ class SimNode(Node):
             "env", "HalfCheetahDir", _describe(f"task distribution: one of {', '.join(ENV_IDS)}")
         ).value
         self.env = make_env(env_id)
-        seed = self.declare_parameter("seed", 0, _describe("seed of task sampling and resets")).value
+        seed = self.declare_parameter("seed", 0, _describe("seed of task sampling and resets", (0, 2**32 - 1))).value
         episodes = self.declare_parameter(
             "episodes_per_task", self.env.default_episodes_per_task,
-            _describe("episodes per task (k of the BAMDP); default: the thesis's value for env"),
+            _describe("episodes per task (k of the BAMDP); default: the thesis's value for env", (1, 10_000)),
         ).value
         task = self.declare_parameter(
             "task", [float("nan")],
@@ -58,17 +60,20 @@ class SimNode(Node):
         self._min_subscribers = self.declare_parameter(
             "min_subscribers", 0,
             _describe("hold the first transition until this many subscribers (the policy node, a recorder) "
-                      "match 'transition', so that none misses the start"),
+                      "match 'transition', so that none misses the start", (0, 1_000)),
         ).value
-        self.declare_parameter("max_episodes", 0, _describe("stop after this many episodes (0 runs forever)", False))
+        self.declare_parameter("max_episodes", 0,
+                               described("stop after this many episodes (0 runs forever)", within=(0, 2**31 - 1)))
         self.declare_parameter(
             "resend_period_s", 0.25,
-            _describe("re-send the pending transition this often while no action comes", False))
-        self.declare_parameter("wait_warning_s", 5.0, _describe("warn when no action came for this long", False))
+            described("re-send the pending transition this often while no action comes", within=(0.01, 60.0)))
+        self.declare_parameter("wait_warning_s", 5.0,
+                               described("warn when no action came for this long", within=(0.1, 3600.0)))
         fixed_task = None if any(math.isnan(v) for v in task) else list(task)
         self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task, outside_support)
 
         self._obs_label = transition_label(self.env.observation_spec.names)
+        self.stream_id = new_stream_id()  # tells this run's transitions from any other's
         self._action_spec = self.env.action_spec
         self._transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.STREAM_QOS)
         self._task_pub = self.create_publisher(Float64MultiArray, ri.TASK_TOPIC, ri.LATCHED_QOS)
@@ -79,7 +84,7 @@ class SimNode(Node):
         self.create_subscription(Float64MultiArray, ri.ACTION_TOPIC, self._on_action, ri.STREAM_QOS)
         self.create_service(Trigger, "~/reset_episode", self._on_reset_episode)
         self.create_service(Trigger, "~/new_task", self._on_new_task)
-        self.create_timer(0.1, self._while_waiting)
+        ri.steady_timer(self, 0.1, self._while_waiting)
 
         self.finished = threading.Event()
         self.episode_returns: list[float] = []
@@ -89,6 +94,7 @@ class SimNode(Node):
         self.actions_applied = 0
         self.actions_rejected = 0
         self.stale_actions = 0
+        self.other_stream_actions = 0
         self.resends = 0
         self._first_action_at: float | None = None
         self._restart_request: str | None = None
@@ -102,7 +108,7 @@ class SimNode(Node):
         if not self._min_subscribers:
             self._publish(self._first_result)
         self.get_logger().info(
-            f"{env_id}: {episodes} episode(s) per task of {self.env.horizon} steps, "
+            f"{env_id} (stream {self.stream_id}): {episodes} episode(s) per task of {self.env.horizon} steps, "
             f"task {'fixed at ' + str(fixed_task) if fixed_task else 'sampled'}; waiting for actions on "
             f"'{self.resolve_topic_name(ri.ACTION_TOPIC)}'"
             + (f" once {self._min_subscribers} subscriber(s) listen" if self._min_subscribers else "")
@@ -120,8 +126,8 @@ class SimNode(Node):
         seconds = now - (self._first_action_at or now)
         rate = self.actions_applied / seconds if seconds > 0 else 0.0
         return (f"{self.actions_applied} actions applied in {seconds:.2f} s ({rate:.0f} steps/s); "
-                f"{self.steps_published} transitions, {self.resends} re-sent, {self.stale_actions} stale "
-                f"and {self.actions_rejected} refused actions")
+                f"{self.steps_published} transitions, {self.resends} re-sent, {self.stale_actions} stale, "
+                f"{self.other_stream_actions} for another stream and {self.actions_rejected} refused actions")
 
     def env_info(self) -> dict:
         return {
@@ -132,6 +138,7 @@ class SimNode(Node):
             "horizon": self.env.horizon,
             "episodes_per_task": self.bamdp.episodes_per_task,
             "dt": self.env.dt,
+            "stream": self.stream_id,
         }
 
     # -- the lockstep loop -------------------------------------------------------------------
@@ -140,7 +147,10 @@ class SimNode(Node):
         if self.finished.is_set():
             return
         label = array_label(msg)
-        answered = answered_step(label)
+        answered, stream = answered_step(label), answered_stream(label)
+        if stream is not None and stream != self.stream_id:
+            self.other_stream_actions += 1  # a policy node's answer to another sim
+            return
         late = answered is not None and answered != self.steps_published - 1  # for a step already applied
         if self._pending is None or label == SAFE_ACTION_LABEL or late:
             self.stale_actions += 1  # nothing to answer yet, a late repeat, or a stall's stand-in
@@ -202,7 +212,8 @@ class SimNode(Node):
             self._joint_pub.publish(JointState(name=names, position=positions, velocity=velocities,
                                                header=Header(stamp=stamp)))
         tr = Transition(self.steps_published, result.task_index, result.episode, result.t, result.reward,
-                        result.terminated, result.truncated, result.episode_start, result.new_task, result.obs)
+                        result.terminated, result.truncated, result.episode_start, result.new_task, result.obs,
+                        self.stream_id)
         self._pending_msg = ri.transition_msg(tr, self._obs_label)
         self._transition_pub.publish(self._pending_msg)
         self.steps_published += 1

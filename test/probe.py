@@ -84,12 +84,13 @@ class Probe(Node):
 class TransitionDriver(Probe):
     """Stands in for a sim: publishes transitions it is given and collects the replies."""
 
-    def __init__(self, env_info: dict, **kwargs):
+    def __init__(self, env_info: dict | None, **kwargs):
         super().__init__(**kwargs)
         self.destroy_subscription(self.transition_sub)
         self.transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.STREAM_QOS)
-        env_pub = self.create_publisher(String, ri.ENV_INFO_TOPIC, ri.LATCHED_QOS)
-        env_pub.publish(String(data=json.dumps(env_info)))
+        if env_info is not None:  # None: a stray publisher, as `ros2 topic pub` is
+            env_pub = self.create_publisher(String, ri.ENV_INFO_TOPIC, ri.LATCHED_QOS)
+            env_pub.publish(String(data=json.dumps(env_info)))
 
     def send(self, tr: Transition, label: str) -> None:
         self.transition_pub.publish(ri.transition_msg(tr, label))

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import sysconfig
+import threading
 from pathlib import Path
 
 import pytest
@@ -63,12 +64,14 @@ def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_ins
     prefix = colcon_install
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     checkpoint = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-varibad.safetensors"
-    expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir: 2 episode(s) per task",
+    expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir (stream ",
                 "recorder_node": f"to {tmp_path}/fastadapt_"}
     # As `ros2 run fastadapt_ros <executable>` in a shell that sourced the workspace.
     command = f"source {prefix.parent / 'setup.bash'} && exec {prefix / 'lib' / 'fastadapt_ros' / executable}"
     proc = subprocess.Popen(["bash", "-c", command], env=env, cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up_or_killed = threading.Timer(60, proc.kill)  # a node that never says it is up must not hang the suite
+    up_or_killed.start()
     try:
         seen = []
         for line in proc.stdout:  # until the node says it is up (or dies)
@@ -83,6 +86,7 @@ def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_ins
             with open(recording, "rb") as f:
                 assert make_reader(f).get_summary() is not None
     finally:
+        up_or_killed.cancel()
         proc.kill()
         proc.wait()
 

@@ -58,25 +58,25 @@ def test_bad_transitions_are_rejected_counted_on_diagnostics_and_never_acted_on(
     obs = np.linspace(-1, 1, 20)
     driver.send(transition(0, 0, obs, start=True), label)
     wait_for(lambda: 0 in driver.actions, 10, "the first action")
-    good = [1, 0, 0, 1, 0.5, 0, 0, 0, 0, *obs]  # step 1, t 1, reward 0.5
+    good = [0, 1, 0, 0, 1, 0.5, 0, 0, 0, 0, *obs]  # stream 0, step 1, t 1, reward 0.5
     bad = {
         "wrong length": ([*good[:-1]], "malformed"),
-        "missing reward": ([*good[:4], *good[5:]], "malformed"),
-        "NaN": ([*good[:4], float("nan"), *good[5:]], "malformed"),
-        "inf": ([*good[:9], float("inf"), *good[10:]], "malformed"),
-        "conflicting duplicate of step 0": ([0, *good[1:]], "conflicting_duplicate"),
+        "missing reward": ([*good[:5], *good[6:]], "malformed"),
+        "NaN": ([*good[:5], float("nan"), *good[6:]], "malformed"),
+        "inf": ([*good[:10], float("inf"), *good[11:]], "malformed"),
+        "conflicting duplicate of step 0": ([0, 0, *good[2:]], "conflicting_duplicate"),
     }
     for what, (data, reason) in bad.items():
         before = policy.counts[reason]
         driver.send_raw(data, label)
         wait_for(lambda: policy.counts[reason] == before + 1, 10, f"the {what} transition to be refused")
     driver.send_raw(good, transition_label([f"joint{i}" for i in range(20)]))
-    wait_for(lambda: policy.counts["wrong_stream"] == 1, 10, "the wrong element names to be refused")
+    wait_for(lambda: policy.counts["obs_mismatch"] == 1, 10, "the wrong element names to be refused")
     assert set(driver.actions) == {0} and driver.action_count[0] == 1
 
     driver.send_raw(good, label)  # the stream goes on where it was
     wait_for(lambda: 1 in driver.actions, 10, "the action for step 1")
-    driver.send_raw([0, *good[1:4], 0, 0, 0, 0, 0, *obs], label)  # an old step, not a new task
+    driver.send_raw([0, 0, *good[2:5], 0, 0, 0, 0, 0, *obs], label)  # an old step, not a new task
     wait_for(lambda: policy.counts["out_of_order"] == 1, 10, "the out-of-order transition to be refused")
     assert set(driver.actions) == {0, 1} and policy.transitions_processed == 2
 
@@ -84,7 +84,7 @@ def test_bad_transitions_are_rejected_counted_on_diagnostics_and_never_acted_on(
         return [d for d in driver.diagnostics if d.get("out_of_order") == "1"]
     wait_for(lambda: reported(), 10, "diagnostics counting the rejections")
     report = reported()[-1]
-    assert report["malformed"] == "4" and report["conflicting_duplicate"] == "1" and report["wrong_stream"] == "1"
+    assert report["malformed"] == "4" and report["conflicting_duplicate"] == "1" and report["obs_mismatch"] == "1"
     assert report["processed"] == "2" and report["checkpoint"].endswith("a.safetensors")
     assert any(d["level"] == WARN and "rejected" in d["message"] for d in driver.diagnostics)
 

@@ -333,3 +333,38 @@ def test_a_stopped_recorder_writes_what_arrived_after_its_last_spin(ros, tmp_pat
     assert belief_pub.wait_for_all_acked(Duration(seconds=10))  # in the recorder's queue, not yet taken
     ros.stop(recorder)
     assert recorder.writer.message_counts["/belief"] == 5
+
+
+def test_a_recording_keeps_its_first_stream_and_leaves_out_strays_and_a_restarted_sim(tmp_path, capsys):
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from fastadapt_ros import ros_interface as ri
+    from fastadapt_ros.mcap_writer import RosMcapWriter
+    from fastadapt_ros.wire_format import Transition, step_label, transition_label
+
+    path, label = tmp_path / "two_runs.mcap", transition_label(["x", "y"])
+    writer = RosMcapWriter(path)
+    for topic in ("/transition", "/action"):
+        writer.add_channel(topic, "std_msgs/msg/Float64MultiArray", {"offered_qos_profiles": ""})
+    clock = iter(range(1000))
+
+    def run(stream, steps, action):
+        for step in steps:
+            t = next(clock)
+            tr = Transition(step, 0, 0, step % 10, -0.1, False, False, step == 0, step == 0, np.zeros(2), stream)
+            writer.write("/transition", serialize_message(ri.transition_msg(tr, label)), t, t)
+            answer = ri.labelled_array(Float64MultiArray, [action], step_label(step, stream))
+            writer.write("/action", serialize_message(answer), t, t)
+
+    run(11, range(6), 1.0)
+    run(22, [10**9], 2.0)  # a stray of another stream
+    run(11, [2], 1.0)  # a stray under the recorded stream's id, out of order
+    run(11, range(6, 10), 1.0)
+    run(33, range(5), 3.0)  # the sim restarted: a new stream from step 0
+    writer.close()
+    rec = Recording.load(path)
+    assert rec.stream == 11 and [tr.step for _, tr in rec.transitions] == list(range(10))
+    assert rec.left_out == 7 and all(a.tolist() == [1.0] for a in rec.actions.values()) and len(rec.actions) == 10
+    recording_report.main([str(path), "--plot", str(tmp_path / "two_runs.png")])
+    assert "note: 7 transition(s) left out" in capsys.readouterr().out

@@ -6,26 +6,47 @@ import pytest
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
-    HEADER, Transition, WireFormatError, array_label, decode_transition, obs_names_from_label, transition_label,
+    HEADER, STREAM_ID_LIMIT, Transition, WireFormatError, array_label, decode_transition, new_stream_id,
+    obs_names_from_label, stream_position, transition_label,
 )
 
 
 def test_transition_round_trip_and_self_describing_label():
-    tr = Transition(12, 3, 1, 7, -0.25, False, True, False, False, np.array([0.5, -1.0, 2.0]))
+    stream = STREAM_ID_LIMIT - 1  # the largest id must survive the float64 exactly
+    tr = Transition(12, 3, 1, 7, -0.25, False, True, False, False, np.array([0.5, -1.0, 2.0]), stream)
     msg = ri.transition_msg(tr, transition_label(["x", "y", "z"]))
     assert msg.layout.dim[0].size == len(HEADER) + 3 == len(msg.data)
     assert obs_names_from_label(array_label(msg)) == ("x", "y", "z")
     back = decode_transition(msg.data, 3)
-    assert back == Transition(12, 3, 1, 7, -0.25, False, True, False, False, back.obs)
+    assert back == Transition(12, 3, 1, 7, -0.25, False, True, False, False, back.obs, stream)
     assert back.obs.tolist() == [0.5, -1.0, 2.0] and back.done
+    position = stream_position(array_label(msg), msg.data)
+    assert (position.stream, position.step, position.new_task) == (stream, 12, False)
+    assert position.obs_names == ("x", "y", "z")
 
 
-@pytest.mark.parametrize("data,why", [([0.0] * 11, "elements"), ([0.0] * 8 + [np.inf] + [0.0] * 3, "non-finite")])
+def test_stream_ids_differ_between_runs():
+    ids = {new_stream_id() for _ in range(100)}
+    assert len(ids) == 100 and all(0 <= i < STREAM_ID_LIMIT for i in ids)
+
+
+@pytest.mark.parametrize("data,why", [([0.0] * 12, "elements"),
+                                      ([0.0] * 9 + [np.inf] + [0.0] * 3, "non-finite")])
 def test_malformed_transitions_are_refused(data, why):
     with pytest.raises(WireFormatError, match=why):
         decode_transition(data, 3)
     with pytest.raises(WireFormatError):
         obs_names_from_label("reward,x,y")
+
+
+@pytest.mark.parametrize("stream,step", [(-1, 0), (0.5, 0), (STREAM_ID_LIMIT, 0), (np.nan, 0), (0, -1), (0, 2.5),
+                                         (0, np.inf)])
+def test_a_stream_position_is_two_non_negative_integers(stream, step):
+    label = transition_label(["x"])
+    with pytest.raises(WireFormatError, match="not non-negative integers"):
+        stream_position(label, [stream, step] + [0.0] * (len(HEADER) - 1))
+    with pytest.raises(WireFormatError, match="elements"):
+        stream_position(label, [0.0] * len(HEADER))
 
 
 def test_belief_and_surprise_messages_say_their_step_and_name_their_rows():
