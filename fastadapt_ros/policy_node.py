@@ -5,10 +5,10 @@ At every incoming ``transition`` it updates the belief, publishes an ``action``,
 logged (throttled) and counted on ``/diagnostics``; when transitions stop it publishes nothing,
 or a configured safe action, until they come back.
 
-It follows one transition stream (one run of a sim, by the stream id in every transition): a
-second sim, a replayed recording or a stray message is refused and counted while the followed
-stream is live; once that one has been silent for ``stall_timeout_s`` (a sim that stopped or
-restarted), the next stream to send is followed, with a fresh belief.
+It follows one transition stream at a time (``fastadapt_ros.stream_choice``): a second sim, a
+replayed recording or a stray message is refused and counted while the followed stream is live;
+once that one has been silent for ``stall_timeout_s`` (a sim that stopped or restarted), the next
+stream to send is followed, with a fresh belief.
 
 The ``checkpoint`` parameter can be set at runtime: the new model is loaded and checked
 against the incoming stream before it replaces the old one, atomically, with a fresh belief;
@@ -38,6 +38,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_deployable
 from fastadapt_ros.online_agent import REJECTION_REASONS, OnlineAgent, TransitionRejected
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
+from fastadapt_ros.stream_choice import StreamChoice, StreamEnv
 from fastadapt_ros.ros_interface import described
 from fastadapt_ros.wire_format import (
     SAFE_ACTION_LABEL, WireFormatError, array_label, obs_names_from_label, step_label, stream_position,
@@ -49,8 +50,6 @@ REJECTED = (*REJECTION_REASONS, "env_mismatch")
 #: ``safe_action``'s value for none: an empty array would not survive `ros2 param dump` and
 #: ``--params-file`` (rcl reads ``[]`` as no value).
 NO_SAFE_ACTION = [math.nan]
-#: env_info descriptions kept, by stream: the followed one's and a few that may take over.
-MAX_STREAM_ENVS = 8
 #: No QoS event handlers on the publishers: a subscriber with incompatible QoS reports it itself,
 #: and each handler is two more entities the executor handles around every message.
 QUIET = PublisherEventCallbacks(use_default_callbacks=False)
@@ -102,14 +101,6 @@ class LoadedModel:
                 "algorithm": info.algorithm, "frames": info.frames, "deterministic": deterministic}
 
 
-@dataclass(frozen=True)
-class StreamEnv:
-    """What a sim's ``env_info`` says about its stream."""
-
-    env_id: str
-    action_space: SpaceSpec
-
-
 class PolicyNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("policy_node", **node_kwargs)
@@ -147,11 +138,7 @@ class PolicyNode(Node):
         self._model = LoadedModel.load(path)  # a node without a usable model has nothing to do
         self._check_safe_action(self._safe_action, self._model)
         self._lock = threading.Lock()
-        self._online = OnlineAgent(self._model.agent, deterministic)
-        self._set_aside: OnlineAgent | None = None  # the stream followed before, should it come back
-        self._stream_envs: dict[int | None, StreamEnv] = {}  # by stream id (None: a sim that gives none)
-        self._stream_names: tuple[str, ...] | None = None  # the followed stream's observation names
-        self._stream_heard_at: float | None = None  # monotonic time of its last well-formed message
+        self._streams = StreamChoice(OnlineAgent(self._model.agent, deterministic))
         self._not_acting: str | None = None  # why the model does not act on the followed stream
         self._other_env: str | None = None  # the followed stream's env, where the model was trained on another
         self._rejected_label: str | None = None
@@ -179,6 +166,11 @@ class PolicyNode(Node):
         self._stream_watchdog = ri.steady_timer(self, 0.1, self._watch_stream)
         ri.steady_timer(self, diagnostics_period, self._publish_diagnostics)
         self._log_model("loaded")
+
+    @property
+    def _online(self) -> OnlineAgent:
+        """The agent on the followed stream."""
+        return self._streams.online
 
     @property
     def transitions_processed(self) -> int:
@@ -226,7 +218,7 @@ class PolicyNode(Node):
         model = staged.get("model", self._model)
         require_same_env = staged.get("require_same_env", self._require_same_env)
         with self._lock:  # the stream a swap must fit is the one followed now
-            names, env = self._stream_names, self._stream_env()
+            names, env = self._streams.obs_names, self._streams.env()
         if "model" in staged:
             reasons = model.mismatches(names, env.action_space if env else None)
             if env and require_same_env and env.env_id != model.info.env_id:
@@ -244,7 +236,8 @@ class PolicyNode(Node):
             deterministic = staged.get("deterministic", self._online.deterministic)
             if online is not None:
                 online.continue_from(self._online)
-                self._model, self._online, self._set_aside = model, online, None
+                self._model = model
+                self._streams.replace_online(online)
                 self.counts["swaps"] += 1
             self._online.deterministic = deterministic
             self._log_period = staged.get("log_period", self._log_period)
@@ -280,16 +273,9 @@ class PolicyNode(Node):
 
     # -- the stream ----------------------------------------------------------------------------
 
-    def _stream_env(self) -> StreamEnv | None:
-        """The followed stream's env_info (or, before any stream, the latest one)."""
-        stream = self._online.stream
-        if stream is None:
-            return next(reversed(self._stream_envs.values()), None)
-        return self._stream_envs.get(stream, self._stream_envs.get(None))
-
     def _refit(self) -> None:
         """Say again whether, and how, the model fits the followed stream's env (under the lock)."""
-        env = self._stream_env()
+        env = self._streams.env()
         self._not_acting = self._other_env = None
         if env is None:
             return
@@ -313,11 +299,7 @@ class PolicyNode(Node):
             self.get_logger().error(f"ignoring malformed env_info: {e!r}")
             return
         with self._lock:
-            self._stream_envs.pop(stream, None)
-            self._stream_envs[stream] = env  # the latest last
-            while len(self._stream_envs) > MAX_STREAM_ENVS:
-                del self._stream_envs[next(iter(self._stream_envs))]
-            if self._stream_env() is not env:
+            if not self._streams.announce(stream, env):
                 return  # another stream's: it counts once that stream is followed
             self._refit()
             not_acting, other_env = self._not_acting, self._other_env
@@ -326,47 +308,31 @@ class PolicyNode(Node):
         elif other_env:
             self.get_logger().warn(other_env)
 
-    def _follow(self, stream: int, quiet_for: float | None) -> None:
-        """Follow another stream from its next transition (under the lock); the one left is set aside."""
-        previous, back = self._online, self._set_aside
-        if previous.stream is None:
-            previous.follow(stream)  # the first stream
-        elif back is not None and back.stream == stream and back.agent is self._model.agent:
-            self._online, self._set_aside = back, previous  # it paused while a stray one came: its belief goes on
-            back.deterministic = previous.deterministic
-        else:
-            self._online, self._set_aside = OnlineAgent(self._model.agent, previous.deterministic), previous
-            self._online.follow(stream)
-        self._stream_names = None
-        self._rejected_label = None
-        self.counts["streams_followed"] += 1
-        self._refit()
-        left = f" (stream {previous.stream} silent for {quiet_for:.1f} s)" if previous is not self._online else ""
-        self.get_logger().info(f"following transition stream {stream}{left}"
-                               + (": its belief goes on" if self._online is back else ""))
-        if self._not_acting:
-            self.get_logger().error(f"the model cannot act in {self._not_acting}")
-        elif self._other_env:
-            self.get_logger().warn(self._other_env)
-
     def _admit(self, position) -> bool:
         """Whether a transition's stream is the followed one, now or from now on (under the lock)."""
-        followed = self._online.stream
-        if position.stream == followed:
-            return True
-        now = time.monotonic()
-        quiet_for = None if self._stream_heard_at is None else now - self._stream_heard_at
-        if followed is None or quiet_for is None or quiet_for > self._stall_timeout:
-            self._follow(position.stream, quiet_for)
-            return True
-        self.counts["other_stream"] += 1
-        if position.stream != self._refused_stream:
-            self._refused_stream = position.stream
-            self.get_logger().warn(
-                f"refusing transitions of stream {position.stream} (step {position.step}): following stream "
-                f"{followed}, which is live; another stream is taken up only after {self._stall_timeout:g} s "
-                f"(stall_timeout_s) without a message of the followed one", throttle_duration_sec=5.0)
-        return False
+        admission = self._streams.admit(position, time.monotonic(), self._stall_timeout)
+        if admission.switched:
+            self.counts["streams_followed"] += 1
+            self._rejected_label = None
+            self._refit()
+            said = f"following transition stream {position.stream}"
+            if admission.left is not None:
+                said += f" (stream {admission.left} silent for {admission.quiet_for:.1f} s)"
+            self.get_logger().info(said + (": its belief goes on" if admission.resumed else ""))
+            if self._not_acting:
+                self.get_logger().error(f"the model cannot act in {self._not_acting}")
+            elif self._other_env:
+                self.get_logger().warn(self._other_env)
+        elif not admission.admitted:
+            self.counts["other_stream"] += 1
+            if position.stream != self._refused_stream:
+                self._refused_stream = position.stream
+                self.get_logger().warn(
+                    f"refusing transitions of stream {position.stream} (step {position.step}): following stream "
+                    f"{self._streams.stream}, which is live; another stream is taken up only after "
+                    f"{self._stall_timeout:g} s (stall_timeout_s) without a message of the followed one",
+                    throttle_duration_sec=5.0)
+        return admission.admitted
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -403,8 +369,6 @@ class PolicyNode(Node):
             return self._reject(TransitionRejected("malformed", f"malformed transition: {e}"))
         if not self._admit(position):
             return None
-        self._stream_heard_at = time.monotonic()
-        self._stream_names = position.obs_names
         if label == self._online.label and self._not_acting:
             self.counts["env_mismatch"] += 1
             self.get_logger().error(f"not acting: the model does not fit {self._not_acting}",
@@ -466,8 +430,8 @@ class PolicyNode(Node):
             self._reported_counts = counts
             latencies = np.array(self._latencies_us)
             stalled, not_acting, other_env, model = self._stalled, self._not_acting, self._other_env, self._model
-            last_step, since, stream, env = (self._online.last_step, self._last_transition_at, self._online.stream,
-                                             self._stream_env())
+            last_step, since, stream, env = (self._online.last_step, self._last_transition_at, self._streams.stream,
+                                             self._streams.env())
         new = {k: counts[k] - previous[k] for k in counts}
         rejected = {k: new[k] for k in REJECTED if new[k]}
         level, message = DiagnosticStatus.OK, "acting"

@@ -119,7 +119,7 @@ class RecorderNode(Node):
         try:  # an error while starting up still closes the file
             self._recorded = {}
             self._types: dict[str, str] = {}
-            self.create_timer(0.2, self._subscribe_to_new_topics)
+            ri.steady_timer(self, 0.2, self._subscribe_to_new_topics)  # topics appear in wall time, sim paused or not
             self._subscribe_to_new_topics()
             held = (f"; {self._transition} once {', '.join(self._wait_for)} have publishers"
                     if self._transition in self._wanted and self._wait_for else "")

@@ -137,7 +137,7 @@ def test_a_model_that_does_not_fit_the_announced_action_space_does_not_act(ros, 
             "action_space": actions}
     policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(path))])
     driver = ros.start(TransitionDriver, env_info=info)
-    wait_for(lambda: policy._stream_envs, 20, "env_info at the policy node")
+    wait_for(lambda: policy._streams.env() is not None, 20, "env_info at the policy node")
     wait_for(lambda: driver.transition_pub.get_subscription_count() == 1, 20, "policy_node subscribed")
     driver.send(Transition(0, 0, 0, 0, 0.0, False, False, True, True, np.zeros(20)),
                 transition_label(env.observation_spec.names))

@@ -1,0 +1,94 @@
+"""Which transition stream a policy follows, and what each sim said of its own; no ROS.
+
+A stream is one run of a sim, named by the stream id in each of its transitions. The policy
+follows one at a time: the first to send, and after that, once the followed one has been silent
+for ``quiet_after_s``, the next to send (a sim that stopped or restarted). Any other stream's
+transitions are refused meanwhile, so a second sim, a replayed recording or a stray message never
+moves the loop. The stream left is set aside, so that one that only paused while a stray message
+took over gets its belief back when it resumes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fastadapt_ros.online_agent import OnlineAgent
+from fastadapt_ros.spaces import SpaceSpec
+from fastadapt_ros.wire_format import StreamPosition
+
+#: env_info descriptions kept, by stream: the followed one's and a few that may take over.
+MAX_STREAM_ENVS = 8
+
+
+@dataclass(frozen=True)
+class StreamEnv:
+    """What a sim's ``env_info`` says about its stream."""
+
+    env_id: str
+    action_space: SpaceSpec
+
+
+@dataclass(frozen=True)
+class Admission:
+    admitted: bool
+    switched: bool = False  # a stream other than the one followed until now is followed from here on
+    left: int | None = None  # the stream that was followed before the switch, if any
+    quiet_for: float | None = None  # how long that one had been silent
+    resumed: bool = False  # the new stream is one set aside before: its belief goes on
+
+
+class StreamChoice:
+    """The followed stream (through its ``OnlineAgent``), its observation names and its env."""
+
+    def __init__(self, online: OnlineAgent):
+        self.online = online
+        self.obs_names: tuple[str, ...] | None = None  # the followed stream's, once it has sent
+        self._set_aside: OnlineAgent | None = None
+        self._envs: dict[int | None, StreamEnv] = {}  # by stream id (None: a sim that names none)
+        self._heard_at: float | None = None  # when the followed stream last sent a well-formed message
+
+    @property
+    def stream(self) -> int | None:
+        return self.online.stream
+
+    def replace_online(self, online: OnlineAgent) -> None:
+        """Another model goes on with the followed stream (a swap); a stream set aside is forgotten."""
+        self.online, self._set_aside = online, None
+
+    def env(self) -> StreamEnv | None:
+        """The followed stream's env (before any stream: the latest announced)."""
+        if self.stream is None:
+            return next(reversed(self._envs.values()), None)
+        return self._envs.get(self.stream, self._envs.get(None))
+
+    def announce(self, stream: int | None, env: StreamEnv) -> bool:
+        """Note a sim's env_info; whether it describes the stream followed (or, before any, the next)."""
+        self._envs.pop(stream, None)
+        self._envs[stream] = env  # the latest last
+        while len(self._envs) > MAX_STREAM_ENVS:
+            del self._envs[next(iter(self._envs))]
+        return self.env() is env
+
+    def admit(self, position: StreamPosition, now: float, quiet_after_s: float) -> Admission:
+        """Whether a well-formed transition is of the followed stream, now or from now on."""
+        followed = self.stream
+        quiet_for = None if self._heard_at is None else now - self._heard_at
+        if position.stream == followed:
+            admission = Admission(True)
+        elif followed is None:
+            self.online.follow(position.stream)  # the first stream
+            admission = Admission(True, switched=True)
+        elif quiet_for is not None and quiet_for > quiet_after_s:
+            previous, back = self.online, self._set_aside
+            resumed = back is not None and back.stream == position.stream and back.agent is previous.agent
+            if resumed:
+                back.deterministic = previous.deterministic
+                self.online = back
+            else:
+                self.online = OnlineAgent(previous.agent, previous.deterministic, previous.surprise_enabled)
+                self.online.follow(position.stream)
+            self._set_aside = previous
+            admission = Admission(True, True, followed, quiet_for, resumed)
+        else:
+            return Admission(False, quiet_for=quiet_for)
+        self._heard_at, self.obs_names = now, position.obs_names
+        return admission

@@ -1,0 +1,80 @@
+"""The rules by which a policy picks the transition stream it follows, without ROS."""
+from __future__ import annotations
+
+import numpy as np
+
+from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+from fastadapt_ros.online_agent import OnlineAgent
+from fastadapt_ros.spaces import SpaceSpec
+from fastadapt_ros.stream_choice import MAX_STREAM_ENVS, StreamChoice, StreamEnv
+from fastadapt_ros.wire_format import Transition, encode_transition, stream_position, transition_label
+
+LABEL = transition_label(("x", "y"))
+QUIET = 1.0
+
+
+def message(stream, step, new_task=False):
+    tr = Transition(step, 0, 0, step, 0.0, False, False, new_task, new_task, np.array([0.0, 1.0]), stream)
+    return encode_transition(tr)
+
+
+def offer(choice, stream, step, now, new_task=False):
+    """Admit and, if admitted, act on one transition, as policy_node does."""
+    data = message(stream, step, new_task)
+    admission = choice.admit(stream_position(LABEL, data), now, QUIET)
+    if admission.admitted:
+        choice.online.step(LABEL, data)
+    return admission
+
+
+def test_the_first_stream_is_followed_and_a_live_one_keeps_the_loop(tmp_path):
+    agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    choice = StreamChoice(OnlineAgent(agent))
+    first = offer(choice, 7, 0, now=0.0, new_task=True)
+    assert first.admitted and first.switched and first.left is None and choice.stream == 7
+    for step in range(1, 5):
+        assert offer(choice, 7, step, now=step * 0.5).admitted
+    # Another stream while the followed one sent within the last QUIET seconds: refused.
+    refused = offer(choice, 8, 0, now=2.0 + QUIET, new_task=True)
+    assert not refused.admitted and choice.stream == 7 and choice.online.last_step == 4
+
+
+def test_a_silent_stream_gives_way_and_one_that_only_paused_gets_its_belief_back(tmp_path):
+    agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    choice = StreamChoice(OnlineAgent(agent))
+    for step in range(5):
+        offer(choice, 7, step, now=0.0, new_task=step == 0)
+    paused = choice.online
+    stray = offer(choice, 9, 10**9, now=QUIET + 0.1)  # after the pause: taken up
+    assert stray.switched and stray.left == 7 and not stray.resumed and choice.stream == 9
+    assert choice.online is not paused and choice.online.last_step == 10**9  # a fresh agent: from the prior
+    offer(choice, 9, 10**9, now=QUIET + 0.1)
+    back = offer(choice, 7, 5, now=2 * QUIET + 0.2)  # the stray is silent now: stream 7 resumes
+    assert back.switched and back.resumed and choice.online is paused and choice.online.last_step == 5
+
+
+def test_a_swap_forgets_the_stream_set_aside(tmp_path):
+    agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    choice = StreamChoice(OnlineAgent(agent))
+    offer(choice, 7, 0, now=0.0, new_task=True)
+    offer(choice, 9, 0, now=QUIET + 1, new_task=True)
+    swapped = OnlineAgent(agent)
+    swapped.continue_from(choice.online)
+    choice.replace_online(swapped)
+    back = offer(choice, 7, 1, now=2 * QUIET + 2)
+    assert back.switched and not back.resumed and choice.online.last_step == 1
+
+
+def test_each_stream_keeps_its_own_env(tmp_path):
+    agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    choice = StreamChoice(OnlineAgent(agent))
+    spec = SpaceSpec.from_dict({"kind": "discrete", "names": ["a", "b"]})
+    grid, other = StreamEnv("Gridworld", spec), StreamEnv("MultiStageGridworld", spec)
+    assert choice.announce(1, grid) and choice.env() is grid  # before any stream: the latest
+    assert choice.announce(2, other) and choice.env() is other
+    offer(choice, 1, 0, now=0.0, new_task=True)
+    assert choice.env() is grid and not choice.announce(3, other) and choice.env() is grid
+    for stream in range(10, 10 + MAX_STREAM_ENVS):
+        choice.announce(stream, other)
+    assert choice.env() is None  # forgotten after MAX_STREAM_ENVS newer ones
