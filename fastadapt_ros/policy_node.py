@@ -37,9 +37,9 @@ from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_deployable
 from fastadapt_ros.online_agent import REJECTION_REASONS, OnlineAgent, TransitionRejected
+from fastadapt_ros.package_files import shipped_file
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
 from fastadapt_ros.stream_choice import StreamChoice, StreamEnv
-from fastadapt_ros.ros_interface import described
 from fastadapt_ros.wire_format import (
     SAFE_ACTION_LABEL, WireFormatError, array_label, obs_names_from_label, step_label, stream_position,
 )
@@ -57,18 +57,7 @@ QUIET = PublisherEventCallbacks(use_default_callbacks=False)
 
 def default_checkpoint() -> str:
     """The shipped HalfCheetahDir checkpoint: the installed share/ first, else the source tree."""
-    folders = []
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        folders.append(Path(get_package_share_directory("fastadapt_ros")) / "checkpoints")
-    except (ImportError, LookupError, OSError):  # not installed in a sourced ROS 2 workspace
-        pass
-    folders.append(Path(__file__).resolve().parents[1] / "checkpoints")
-    for folder in folders:
-        if (folder / DEFAULT_CHECKPOINT_NAME).is_file():
-            return str(folder / DEFAULT_CHECKPOINT_NAME)
-    return str(folders[0] / DEFAULT_CHECKPOINT_NAME)
+    return str(shipped_file("checkpoints", DEFAULT_CHECKPOINT_NAME))
 
 
 @dataclass(frozen=True)
@@ -106,34 +95,34 @@ class PolicyNode(Node):
         super().__init__("policy_node", **node_kwargs)
         path = self.declare_parameter(
             "checkpoint", default_checkpoint(),
-            described("agent checkpoint (.safetensors); set at runtime to swap models"),
+            ri.described("agent checkpoint (.safetensors); set at runtime to swap models"),
         ).value
         deterministic = self.declare_parameter(
-            "deterministic", True, described("act with the mean action instead of sampling")
+            "deterministic", True, ri.described("act with the mean action instead of sampling")
         ).value
         self._log_period = self.declare_parameter(
             "belief_log_period", 0,
-            described("log the belief every this many steps (0: never)", within=(0, 2**31 - 1)),
+            ri.described("log the belief every this many steps (0: never)", within=(0, 2**31 - 1)),
         ).value
         self._publish_surprise = self.declare_parameter(
-            "publish_surprise", True, described("publish the reward decoder's surprise at every transition"),
+            "publish_surprise", True, ri.described("publish the reward decoder's surprise at every transition"),
         ).value
         self._stall_timeout = self.declare_parameter(
             "stall_timeout_s", 1.0,
-            described("after this long without a transition the loop counts as stalled, and another "
+            ri.described("after this long without a transition the loop counts as stalled, and another "
                       "transition stream (a restarted sim) may take over", within=(0.1, 3600.0)),
         ).value
         self._safe_action = self._safe_action_of(self.declare_parameter(
             "safe_action", NO_SAFE_ACTION,
-            described("action published (labelled 'safe') while stalled; [nan]: none"),
+            ri.described("action published (labelled 'safe') while stalled; [nan]: none"),
         ).value)
         self._require_same_env = self.declare_parameter(
             "require_same_env", False,
-            described("refuse a checkpoint trained on another task distribution (env id) than the stream's "
+            ri.described("refuse a checkpoint trained on another task distribution (env id) than the stream's "
                       "sim runs, and do not act on such a stream; off, it acts and warns"),
         ).value
         diagnostics_period = self.declare_parameter(
-            "diagnostics_period_s", 1.0, described("publish /diagnostics this often", True, within=(0.1, 60.0)),
+            "diagnostics_period_s", 1.0, ri.described("publish /diagnostics this often", True, within=(0.1, 60.0)),
         ).value
         self._model = LoadedModel.load(path)  # a node without a usable model has nothing to do
         self._check_safe_action(self._safe_action, self._model)

@@ -34,6 +34,7 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
 
 from fastadapt_ros import wire_format
+from fastadapt_ros.package_files import shipped_file
 
 RCLError = _rclpy.RCLError  # rcl's failures, e.g. arguments it cannot parse
 
@@ -138,20 +139,11 @@ def use_fast_discovery_profile(environ) -> str | None:
     if (not rmw.startswith("rmw_fastrtps") or any(name in environ for name in names)
             or Path("DEFAULT_FASTRTPS_PROFILES.xml").exists() or Path("DEFAULT_FASTDDS_PROFILES.xml").exists()):
         return None
-    folders = []
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        folders.append(Path(get_package_share_directory("fastadapt_ros")) / "config")
-    except (ImportError, LookupError, OSError):  # not installed in a sourced ROS 2 workspace
-        pass
-    folders.append(Path(__file__).resolve().parents[1] / "config")
-    for folder in folders:
-        profile = folder / "fastdds_fast_discovery.xml"
-        if profile.is_file():
-            environ.update(dict.fromkeys(names, str(profile)))
-            return str(profile)
-    return None
+    profile = shipped_file("config", "fastdds_fast_discovery.xml")
+    if not profile.is_file():
+        return None
+    environ.update(dict.fromkeys(names, str(profile)))
+    return str(profile)
 
 
 def run_node(make_node, args=None, finished=lambda node: False, startup_errors=()) -> None:

@@ -38,6 +38,7 @@ observed reward's negative log-likelihood under that prediction (up to a constan
 """
 from __future__ import annotations
 
+import functools
 import math
 import secrets
 from dataclasses import dataclass
@@ -45,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 HEADER = ("stream", "step", "task", "episode", "t", "reward", "terminated", "truncated", "episode_start", "new_task")
+_NEW_TASK = HEADER.index("new_task")
 ACTION_STEP_PREFIX = "step="
 STREAM_PREFIX = "stream="
 BELIEF_ROWS_LABEL = "mean,logvar"
@@ -157,13 +159,19 @@ class StreamPosition:
     obs_names: tuple[str, ...]
 
 
+@functools.lru_cache(maxsize=16)  # a stream's label is the same every message: split it once
+def _obs_names_of(label: str) -> tuple[str, ...]:
+    return obs_names_from_label(label)
+
+
 def stream_position(label: str, data) -> StreamPosition:
-    """The stream, step and observation names of a transition message, or WireFormatError."""
-    obs_names = obs_names_from_label(label)
-    values = np.asarray(data, dtype=np.float64)
-    if values.shape != (len(HEADER) + len(obs_names),):
-        raise WireFormatError(f"transition has {values.size} elements, its label names {len(HEADER) + len(obs_names)}")
-    stream, step, new_task = values[0], values[1], values[HEADER.index("new_task")]
+    """The stream, step and observation names of a transition message, or WireFormatError.
+
+    On the loop's critical path, before the model's own checks: it reads three elements, no more."""
+    obs_names = _obs_names_of(label)
+    if len(data) != len(HEADER) + len(obs_names):
+        raise WireFormatError(f"transition has {len(data)} elements, its label names {len(HEADER) + len(obs_names)}")
+    stream, step, new_task = float(data[0]), float(data[1]), data[_NEW_TASK]
     if not (math.isfinite(stream) and 0 <= stream < STREAM_ID_LIMIT and stream == int(stream)
             and math.isfinite(step) and step >= 0 and step == int(step)):
         raise WireFormatError(f"transition stream {stream} and step {step} are not non-negative integers "

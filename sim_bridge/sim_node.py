@@ -20,7 +20,6 @@ from std_msgs.msg import Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
-from fastadapt_ros.ros_interface import described
 from fastadapt_ros.wire_format import (
     SAFE_ACTION_LABEL, Transition, answered_step, answered_stream, array_label, new_stream_id, transition_label,
 )
@@ -29,7 +28,7 @@ from sim_bridge.registry import ENV_IDS, make_env
 
 
 def _describe(text: str, within=None):
-    return described(text, read_only=True, within=within)
+    return ri.described(text, read_only=True, within=within)
 
 
 class SimNode(Node):
@@ -63,12 +62,12 @@ class SimNode(Node):
                       "match 'transition', so that none misses the start", (0, 1_000)),
         ).value
         self.declare_parameter("max_episodes", 0,
-                               described("stop after this many episodes (0 runs forever)", within=(0, 2**31 - 1)))
+                               ri.described("stop after this many episodes (0 runs forever)", within=(0, 2**31 - 1)))
         self.declare_parameter(
             "resend_period_s", 0.25,
-            described("re-send the pending transition this often while no action comes", within=(0.01, 60.0)))
+            ri.described("re-send the pending transition this often while no action comes", within=(0.01, 60.0)))
         self.declare_parameter("wait_warning_s", 5.0,
-                               described("warn when no action came for this long", within=(0.1, 3600.0)))
+                               ri.described("warn when no action came for this long", within=(0.1, 3600.0)))
         fixed_task = None if any(math.isnan(v) for v in task) else list(task)
         self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task, outside_support)
 
