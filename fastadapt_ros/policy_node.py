@@ -206,8 +206,9 @@ class PolicyNode(Node):
                 staged["require_same_env"] = bool(p.value)
         model = staged.get("model", self._model)
         require_same_env = staged.get("require_same_env", self._require_same_env)
-        with self._lock:  # the stream a swap must fit is the one followed now
-            names, env = self._streams.obs_names, self._streams.env()
+        with self._lock:  # the stream a swap must fit is the one followed now (or the next, see swap_target)
+            stream = self._streams.stream
+            names, env = self._streams.swap_target(time.monotonic(), self._stall_timeout)
         if "model" in staged:
             reasons = model.mismatches(names, env.action_space if env else None)
             if env and require_same_env and env.env_id != model.info.env_id:
@@ -222,6 +223,10 @@ class PolicyNode(Node):
         # Built outside the lock: the loop keeps acting meanwhile.
         online = OnlineAgent(model.agent) if "model" in staged else None
         with self._lock:
+            if online is not None and self._streams.stream != stream:
+                self.counts["swaps_rejected"] += 1
+                return SetParametersResult(successful=False, reason="another transition stream was taken up "
+                                                                    "while the checkpoint loaded; set it again")
             deterministic = staged.get("deterministic", self._online.deterministic)
             if online is not None:
                 online.continue_from(self._online)
@@ -242,7 +247,8 @@ class PolicyNode(Node):
         return SetParametersResult(successful=True)
 
     def _refuse(self, reason: str) -> SetParametersResult:
-        self.counts["swaps_rejected"] += 1
+        with self._lock:
+            self.counts["swaps_rejected"] += 1
         self.get_logger().error(f"checkpoint rejected, keeping {self._model.path}: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
@@ -267,6 +273,9 @@ class PolicyNode(Node):
         env = self._streams.env()
         self._not_acting = self._other_env = None
         if env is None:
+            if self._require_same_env and self._streams.stream is not None:
+                self._not_acting = (f"stream {self._streams.stream}, whose env is not known: no env_info "
+                                    "names it (require_same_env is set)")
             return
         reasons = self._model.mismatches(None, env.action_space)
         trained_on = self._model.info.env_id
@@ -280,7 +289,8 @@ class PolicyNode(Node):
     def _on_env_info(self, msg: String) -> None:
         try:
             info = json.loads(msg.data)
-            env = StreamEnv(str(info["env_id"]), SpaceSpec.from_dict(info["action_space"]))
+            env = StreamEnv(str(info["env_id"]), SpaceSpec.from_dict(info["observation_space"]).names,
+                            SpaceSpec.from_dict(info["action_space"]))
             stream = info.get("stream")
             if stream is not None and not isinstance(stream, int):
                 raise TypeError(f"stream {stream!r} is not an integer")
@@ -318,8 +328,8 @@ class PolicyNode(Node):
                 self._refused_stream = position.stream
                 self.get_logger().warn(
                     f"refusing transitions of stream {position.stream} (step {position.step}): following stream "
-                    f"{self._streams.stream}, which is live; another stream is taken up only after "
-                    f"{self._stall_timeout:g} s (stall_timeout_s) without a message of the followed one",
+                    f"{self._streams.stream}, which is live; another stream is taken up only once the agent "
+                    f"has acted on no new step of the followed one for {self._stall_timeout:g} s (stall_timeout_s)",
                     throttle_duration_sec=5.0)
         return admission.admitted
 
@@ -335,9 +345,9 @@ class PolicyNode(Node):
             received_ns = msg_info.get("received_timestamp", 0)
             if received_ns:
                 self._latencies_us.append((time.time_ns() - received_ns) / 1e3)
-            self._stream_watchdog.reset()
             if out.repeated:
                 return
+            self._stream_watchdog.reset()
             mean, logvar = out.belief_mean, out.belief_logvar
             self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream))
             surprise = self._online.last_surprise() if self._publish_surprise else None
@@ -369,9 +379,12 @@ class PolicyNode(Node):
         except TransitionRejected as e:
             return self._reject(e, label)
         self.counts["repeated" if out.repeated else "processed"] += 1
+        if out.repeated:
+            return out  # a re-send: the loop has not moved on
         if last_step < 0 and not out.transition.new_task:
             self.get_logger().warn("joined mid-task: the belief starts from the prior")
         self._last_transition_at = time.monotonic()
+        self._streams.moved_on(self._last_transition_at)
         if self._stalled:
             self._stalled = False
             self.get_logger().info("transitions are back: acting again")

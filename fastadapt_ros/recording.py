@@ -48,10 +48,10 @@ class Episode:
 class Recording:
     path: Path
     label: str = ""  # the transition stream's element names
-    stream: int | None = None  # the run recorded: the first stream's id
+    stream: int | None = None  # the run recorded: the id of the stream with the most transitions
     transitions: list[tuple[np.ndarray, Transition]] = field(default_factory=list)  # in order, no re-sends
-    # Transitions left out: another stream's (a restarted or second sim, a stray publisher), or
-    # steps before the last one (a stray message).
+    # Transitions left out: other streams' (a restarted or second sim, a stray publisher), and
+    # the run's own that are malformed or not after its last step (a stray message).
     left_out: int = 0
     actions: dict[int, np.ndarray] = field(default_factory=dict)
     beliefs: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
@@ -69,6 +69,8 @@ class Recording:
         rec = cls(Path(path))
         last_sequence: dict[str, int] = {}
         env_infos: dict[int | None, dict] = {}  # by stream (None: a sim that names none)
+        runs = _Runs()
+        answers: dict[str, dict] = {"action": {}, "belief": {}, "surprise": {}}  # by (stream, step)
         for topic, sequence, msg in _decoded_messages(rec.path):
             rec.message_counts[topic] = rec.message_counts.get(topic, 0) + 1
             if sequence:  # 0: no number (MCAP's default)
@@ -80,50 +82,38 @@ class Recording:
                 last_sequence[topic] = sequence
             name = topic.rsplit("/", 1)[-1]
             if name == "transition":
-                rec._add_transition(msg)
-            elif name in ("action", "belief", "surprise") and answered_stream(array_label(msg)) not in (
-                    None, rec.stream):
-                continue  # the answer to another stream's transition
-            elif name == "action":
-                step = answered_step(array_label(msg))
-                if step is not None:
-                    rec.actions.setdefault(step, np.asarray(msg.data, dtype=np.float64))
-            elif name == "belief":
-                rows = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
-                rec.beliefs[answered_step(array_label(msg))] = (rows[0], rows[1])
-            elif name == "surprise":
-                rec.surprises[answered_step(array_label(msg))] = np.asarray(msg.data, dtype=np.float64)
+                runs.add(msg)
+            elif name in ("action", "belief", "surprise"):
+                label = array_label(msg)
+                key = (answered_stream(label), answered_step(label))
+                if name == "action":
+                    answers[name].setdefault(key, msg)  # a repeat for a re-sent step is the same action
+                else:
+                    answers[name][key] = msg
             elif name == "env_info":
                 info = json.loads(msg.data)
                 env_infos.setdefault(info.get("stream"), info)
             elif name == "model":
                 rec.models.append(json.loads(msg.data))
-        if not rec.transitions:
+        if not runs.by_stream:
             raise RecordingError(f"{rec.path}: no transitions recorded")
+        # The run recorded is the stream with the most transitions; a stray message or a second sim
+        # has fewer. Its answers are those naming it, or naming no stream.
+        rec.stream, (rec.label, rec.transitions) = max(runs.by_stream.items(), key=lambda run: len(run[1][1]))
+        rec.left_out = runs.messages - len(rec.transitions) - runs.resends
+        for (stream, step), msg in answers["action"].items():
+            if stream in (None, rec.stream) and step is not None:
+                rec.actions.setdefault(step, np.asarray(msg.data, dtype=np.float64))
+        for (stream, step), msg in answers["belief"].items():
+            if stream in (None, rec.stream):
+                rows = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
+                rec.beliefs[step] = (rows[0], rows[1])
+        for (stream, step), msg in answers["surprise"].items():
+            if stream in (None, rec.stream):
+                rec.surprises[step] = np.asarray(msg.data, dtype=np.float64)
         rec.env_info = env_infos.get(rec.stream, env_infos.get(None, next(iter(env_infos.values()), None)))
         return rec
 
-    def _add_transition(self, msg) -> None:
-        label = array_label(msg)
-        data = np.asarray(msg.data, dtype=np.float64)
-        try:
-            tr = decode_transition(data, len(obs_names_from_label(label)))
-        except WireFormatError:
-            self.left_out += 1
-            return
-        if self.stream is None:
-            self.stream, self.label = tr.stream, label
-        if tr.stream != self.stream or label != self.label:
-            self.left_out += 1
-            return
-        if self.transitions:
-            last_data, last = self.transitions[-1]
-            if tr.step == last.step and np.array_equal(data, last_data):
-                return  # the sim re-sent it while waiting
-            if tr.step <= last.step:  # (a later one may follow a gap: the recorder can miss messages)
-                self.left_out += 1
-                return
-        self.transitions.append((data, tr))
 
     @property
     def obs_names(self) -> tuple[str, ...]:
@@ -155,6 +145,35 @@ class Recording:
                 ep.ret += tr.reward
             ep.complete = ep.complete or tr.done
         return episodes
+
+
+class _Runs:
+    """The transitions of each stream in a recording, in order, without re-sends."""
+
+    def __init__(self):
+        self.by_stream: dict[int, tuple[str, list[tuple[np.ndarray, Transition]]]] = {}
+        self.messages = 0  # every transition message read
+        self.resends = 0
+
+    def add(self, msg) -> None:
+        self.messages += 1
+        label = array_label(msg)
+        data = np.asarray(msg.data, dtype=np.float64)
+        try:
+            tr = decode_transition(data, len(obs_names_from_label(label)))
+        except WireFormatError:
+            return
+        run_label, run = self.by_stream.setdefault(tr.stream, (label, []))
+        if label != run_label:
+            return
+        if run:
+            last_data, last = run[-1]
+            if tr.step == last.step and np.array_equal(data, last_data):
+                self.resends += 1  # the sim re-sent it while waiting
+                return
+            if tr.step <= last.step:  # (a later one may follow a gap: the recorder can miss messages)
+                return
+        run.append((data, tr))
 
 
 def _decoded_messages(path: Path):

@@ -108,7 +108,7 @@ def main(argv=None) -> None:
     loop_steps = rec.transitions[-1][1].step + 1
     if rec.left_out:
         print(f"note: {rec.left_out} transition(s) left out, of other streams (a restarted or second sim, a stray "
-              f"publisher) or out of order: this report covers stream {rec.stream}, the first recorded")
+              f"publisher) or out of order: this report covers stream {rec.stream}, the one with the most")
     for topic, steps in rec.missing_steps().items():
         print(f"warning: the recording lacks {topic} for {len(steps)} of the loop's {loop_steps} steps "
               f"({step_ranges(steps)})")

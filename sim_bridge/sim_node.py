@@ -262,7 +262,9 @@ class SimNode(Node):
             self.get_logger().warn(
                 f"no action for step {self.steps_published - 1} for {waited:.0f} s "
                 f"({self.count_subscribers(ri.TRANSITION_TOPIC)} subscriber(s) on "
-                f"'{self.resolve_topic_name(ri.TRANSITION_TOPIC)}'); is a policy node running?",
+                f"'{self.resolve_topic_name(ri.TRANSITION_TOPIC)}'); is a policy node running?"
+                + (f" {self.other_stream_actions} action(s) came for another stream: a policy node follows another "
+                   "sim, and takes this one up once that one stops" if self.other_stream_actions else ""),
                 throttle_duration_sec=5.0,
             )
 

@@ -2,6 +2,8 @@
 stream a swap or a cross-distribution checkpoint is judged against; over real DDS."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from rclpy.parameter import Parameter
 
@@ -13,7 +15,8 @@ from ros_harness import wait_for
 from sim_bridge.sim_node import SimNode
 
 OK, WARN, ERROR = 0, 1, 2
-FAST = dict(stall_timeout_s=0.3, diagnostics_period_s=0.2)
+FAST = dict(stall_timeout_s=0.3, diagnostics_period_s=0.2)  # a stopped sim gives way at once
+PATIENT = dict(stall_timeout_s=3.0)  # where the followed sim must stay live on a loaded machine
 
 
 def start_policy(ros, checkpoint, **params):
@@ -43,7 +46,7 @@ def far_future(stream: int) -> Transition:
 
 
 def test_a_stray_far_future_step_of_the_followed_stream_is_refused_and_the_loop_goes_on(ros, tmp_path):
-    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"), **PATIENT)
     sim = start_sim(ros)
     runs_on(sim)
     driver = stray(ros, policy)
@@ -54,7 +57,7 @@ def test_a_stray_far_future_step_of_the_followed_stream_is_refused_and_the_loop_
 
 
 def test_a_stray_of_another_stream_is_refused_while_the_followed_one_is_live(ros, tmp_path):
-    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"), **PATIENT)
     sim = start_sim(ros)
     runs_on(sim)
     driver = stray(ros, policy)
@@ -64,14 +67,14 @@ def test_a_stray_of_another_stream_is_refused_while_the_followed_one_is_live(ros
     wait_for(lambda: policy.counts["other_stream"] == 3, 10, "the other stream's transitions to be refused")
     runs_on(sim)
     assert policy._online.stream == sim.stream_id and 10**9 not in driver.actions
-    reports = [d for d in driver.diagnostics if "other_stream" in d["message"]]
-    wait_for(lambda: [d for d in driver.diagnostics if "rejected 3 other_stream" in d["message"]], 10,
+    wait_for(lambda: [d for d in driver.diagnostics if d["other_stream"] == "3"], 10,
              "diagnostics counting the refused stream")
-    assert all(d["level"] == WARN and d["stream"] == str(sim.stream_id) for d in reports)
+    reports = [d for d in driver.diagnostics if "other_stream" in d["message"]]
+    assert reports and all(d["level"] == WARN and d["stream"] == str(sim.stream_id) for d in reports)
 
 
 def test_a_second_sim_waits_while_the_first_runs_and_takes_over_when_it_stops(ros, tmp_path):
-    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"), **PATIENT)
     first = start_sim(ros, seed=1)
     runs_on(first)
     second = start_sim(ros, seed=2)
@@ -144,3 +147,58 @@ def test_a_checkpoint_of_another_distribution_acts_with_a_warning_or_is_refused_
     runs_on(sim)
     wait_for(lambda: probe.diagnostics[-1]["message"] == "acting" and probe.diagnostics[-1]["level"] == OK, 10,
              "diagnostics OK with the matching checkpoint")
+
+
+def test_a_stream_the_model_cannot_act_on_gives_way_to_one_it_can(ros, tmp_path):
+    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    wrong = start_sim(ros, env="SparsePointRobot")  # the same observation names, continuous actions
+    wait_for(lambda: policy.counts["env_mismatch"] >= 2, 10, "the first stream refused by the model")
+    right = start_sim(ros)  # the first one keeps re-sending its first step, live as a process
+    runs_on(right)
+    assert policy._online.stream == right.stream_id and wrong.actions_applied == 0
+
+
+def test_a_repeating_stray_while_the_sim_restarts_gives_way_to_the_restarted_sim(ros, tmp_path):
+    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    sim = start_sim(ros, seed=1)
+    runs_on(sim)
+    label = transition_label(sim.env.observation_spec.names)
+    ros.stop(sim)
+    driver = stray(ros, policy)
+    copied = Transition(0, 0, 0, 0, 0.0, False, False, True, True, np.zeros(2), 12345)
+
+    def repeat_stray_until(done, what):  # as `ros2 topic pub -r 10` of one copied transition
+        deadline = time.monotonic() + 20
+        while not done():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            driver.send(copied, label)
+            time.sleep(0.1)
+
+    repeat_stray_until(lambda: policy._online.stream == 12345, "the stray taken up while no sim runs")
+    restarted = start_sim(ros, seed=2)
+    repeat_stray_until(lambda: restarted.actions_applied >= 30, "the restarted sim followed")
+    assert policy._online.stream == restarted.stream_id and policy.counts["repeated"] > 0
+
+
+def test_a_swap_fits_a_restarted_sim_that_waits_for_subscribers(ros, tmp_path):
+    cheetah = make_untrained_checkpoint("HalfCheetahDir", tmp_path / "cheetah.safetensors")
+    grid = make_untrained_checkpoint("Gridworld", tmp_path / "grid.safetensors")
+    policy = start_policy(ros, cheetah)
+    sim = start_sim(ros, env="HalfCheetahDir")
+    runs_on(sim, steps=5)
+    ros.stop(sim)
+    waiting = start_sim(ros, env="Gridworld", min_subscribers=5)  # announced, holding its first step
+    wait_for(lambda: policy._streams.swap_target(time.monotonic(), 0.3)[1].env_id == "Gridworld", 10,
+             "the waiting sim's env_info at the policy node")
+    result = policy.set_parameters([Parameter("checkpoint", value=str(grid))])[0]
+    assert result.successful, result.reason
+    assert waiting.steps_published == 0
+
+
+def test_require_same_env_does_not_act_on_a_stream_whose_env_is_unknown(ros, tmp_path):
+    policy = start_policy(ros, make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"),
+                          require_same_env=True)
+    driver = stray(ros, policy)  # transitions, but no env_info
+    driver.send(Transition(0, 0, 0, 0, 0.0, False, False, True, True, np.zeros(2), 77), transition_label(("x", "y")))
+    wait_for(lambda: policy.counts["env_mismatch"] == 1, 10, "the transition refused")
+    assert driver.actions == {} and "env is not known" in policy._not_acting

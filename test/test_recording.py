@@ -335,7 +335,7 @@ def test_a_stopped_recorder_writes_what_arrived_after_its_last_spin(ros, tmp_pat
     assert recorder.writer.message_counts["/belief"] == 5
 
 
-def test_a_recording_keeps_its_first_stream_and_leaves_out_strays_and_a_restarted_sim(tmp_path, capsys):
+def test_a_recording_keeps_its_run_and_leaves_out_strays_and_a_restarted_sim(tmp_path, capsys):
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64MultiArray
 
@@ -357,6 +357,7 @@ def test_a_recording_keeps_its_first_stream_and_leaves_out_strays_and_a_restarte
             answer = ri.labelled_array(Float64MultiArray, [action], step_label(step, stream))
             writer.write("/action", serialize_message(answer), t, t)
 
+    run(44, [5], 4.0)  # a stray before the run starts: it is not the run
     run(11, range(6), 1.0)
     run(22, [10**9], 2.0)  # a stray of another stream
     run(11, [2], 1.0)  # a stray under the recorded stream's id, out of order
@@ -365,6 +366,6 @@ def test_a_recording_keeps_its_first_stream_and_leaves_out_strays_and_a_restarte
     writer.close()
     rec = Recording.load(path)
     assert rec.stream == 11 and [tr.step for _, tr in rec.transitions] == list(range(10))
-    assert rec.left_out == 7 and all(a.tolist() == [1.0] for a in rec.actions.values()) and len(rec.actions) == 10
+    assert rec.left_out == 8 and all(a.tolist() == [1.0] for a in rec.actions.values()) and len(rec.actions) == 10
     recording_report.main([str(path), "--plot", str(tmp_path / "two_runs.png")])
-    assert "note: 7 transition(s) left out" in capsys.readouterr().out
+    assert "note: 8 transition(s) left out" in capsys.readouterr().out

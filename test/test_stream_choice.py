@@ -23,8 +23,8 @@ def offer(choice, stream, step, now, new_task=False):
     """Admit and, if admitted, act on one transition, as policy_node does."""
     data = message(stream, step, new_task)
     admission = choice.admit(stream_position(LABEL, data), now, QUIET)
-    if admission.admitted:
-        choice.online.step(LABEL, data)
+    if admission.admitted and not choice.online.step(LABEL, data).repeated:
+        choice.moved_on(now)
     return admission
 
 
@@ -70,11 +70,33 @@ def test_each_stream_keeps_its_own_env(tmp_path):
     agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
     choice = StreamChoice(OnlineAgent(agent))
     spec = SpaceSpec.from_dict({"kind": "discrete", "names": ["a", "b"]})
-    grid, other = StreamEnv("Gridworld", spec), StreamEnv("MultiStageGridworld", spec)
+    grid, other = StreamEnv("Gridworld", ("x", "y"), spec), StreamEnv("MultiStageGridworld", ("x", "y"), spec)
     assert choice.announce(1, grid) and choice.env() is grid  # before any stream: the latest
     assert choice.announce(2, other) and choice.env() is other
     offer(choice, 1, 0, now=0.0, new_task=True)
     assert choice.env() is grid and not choice.announce(3, other) and choice.env() is grid
-    for stream in range(10, 10 + MAX_STREAM_ENVS):
+    for stream in range(10, 10 + 2 * MAX_STREAM_ENVS):  # a sim that keeps respawning
         choice.announce(stream, other)
-    assert choice.env() is None  # forgotten after MAX_STREAM_ENVS newer ones
+    assert choice.env() is grid  # the followed stream's is never forgotten
+
+
+def test_a_swap_is_judged_against_the_followed_stream_or_once_it_is_silent_the_next(tmp_path):
+    agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    choice = StreamChoice(OnlineAgent(agent))
+    spec = SpaceSpec.from_dict({"kind": "discrete", "names": ["a", "b"]})
+    grid, cheetah = StreamEnv("Gridworld", ("x", "y"), spec), StreamEnv("HalfCheetahDir", ("q",), spec)
+    choice.announce(1, grid)
+    offer(choice, 1, 0, now=0.0, new_task=True)
+    choice.announce(2, cheetah)  # a sim restarted with another env, not sending yet
+    assert choice.swap_target(now=QUIET / 2, quiet_after_s=QUIET) == (("x", "y"), grid)
+    assert choice.swap_target(now=2 * QUIET, quiet_after_s=QUIET) == (("q",), cheetah)
+
+
+def test_only_steps_acted_on_keep_a_stream_live(tmp_path):
+    """A stream that repeats one message (a stray `ros2 topic pub -r`) gives way like a silent one."""
+    agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
+    choice = StreamChoice(OnlineAgent(agent))
+    assert offer(choice, 5, 0, now=0.0, new_task=True).switched
+    for k in range(1, 10):
+        offer(choice, 5, 0, now=k * 0.3, new_task=True)  # the same message again: a re-send
+    assert offer(choice, 6, 0, now=3.0, new_task=True).switched and choice.stream == 6
