@@ -102,7 +102,8 @@ def test_a_restarted_sim_is_followed_and_the_stall_ends_when_transitions_are_bac
     assert policy.counts["streams_followed"] == 3 and policy.transitions_rejected == 0
 
 
-def test_swaps_are_checked_against_the_stream_running_now(ros, tmp_path):
+def cheetah_loop_stopped(ros, tmp_path):
+    """A policy node that acted on a HalfCheetahDir sim, now stopped; and the two checkpoints."""
     cheetah = make_untrained_checkpoint("HalfCheetahDir", tmp_path / "cheetah.safetensors")
     grid = make_untrained_checkpoint("Gridworld", tmp_path / "grid.safetensors")
     policy = start_policy(ros, cheetah)
@@ -110,6 +111,11 @@ def test_swaps_are_checked_against_the_stream_running_now(ros, tmp_path):
     runs_on(sim, steps=5)
     assert not policy.set_parameters([Parameter("checkpoint", value=str(grid))])[0].successful
     ros.stop(sim)
+    return policy, cheetah, grid
+
+
+def test_swaps_are_checked_against_the_stream_running_now(ros, tmp_path):
+    policy, cheetah, grid = cheetah_loop_stopped(ros, tmp_path)
     sim = start_sim(ros, env="Gridworld")  # the sim restarts with another env
     wait_for(lambda: policy._online.stream == sim.stream_id, 10, "the new stream followed")
     wait_for(lambda: policy.counts["env_mismatch"] + policy.counts["obs_mismatch"] > 0, 10,
@@ -181,12 +187,7 @@ def test_a_repeating_stray_while_the_sim_restarts_gives_way_to_the_restarted_sim
 
 
 def test_a_swap_fits_a_restarted_sim_that_waits_for_subscribers(ros, tmp_path):
-    cheetah = make_untrained_checkpoint("HalfCheetahDir", tmp_path / "cheetah.safetensors")
-    grid = make_untrained_checkpoint("Gridworld", tmp_path / "grid.safetensors")
-    policy = start_policy(ros, cheetah)
-    sim = start_sim(ros, env="HalfCheetahDir")
-    runs_on(sim, steps=5)
-    ros.stop(sim)
+    policy, _, grid = cheetah_loop_stopped(ros, tmp_path)
     waiting = start_sim(ros, env="Gridworld", min_subscribers=5)  # announced, holding its first step
     wait_for(lambda: policy._streams.swap_target(time.monotonic(), 0.3)[1].env_id == "Gridworld", 10,
              "the waiting sim's env_info at the policy node")
