@@ -96,6 +96,9 @@ class Recording:
             elif name == "model":
                 rec.models.append(json.loads(msg.data))
         if not runs.by_stream:
+            if runs.unreadable:  # e.g. a recording from before transitions carried their stream
+                raise RecordingError(f"{rec.path}: none of its {runs.unreadable} transitions is in this build's "
+                                     f"layout: {runs.first_problem}")
             raise RecordingError(f"{rec.path}: no transitions recorded")
         # The run recorded is the stream with the most transitions; a stray message or a second sim
         # has fewer. Its answers are those naming it, or naming no stream.
@@ -154,6 +157,8 @@ class _Runs:
         self.by_stream: dict[int, tuple[str, list[tuple[np.ndarray, Transition]]]] = {}
         self.messages = 0  # every transition message read
         self.resends = 0
+        self.unreadable = 0  # malformed, or in another layout
+        self.first_problem = ""
 
     def add(self, msg) -> None:
         self.messages += 1
@@ -161,7 +166,9 @@ class _Runs:
         data = np.asarray(msg.data, dtype=np.float64)
         try:
             tr = decode_transition(data, len(obs_names_from_label(label)))
-        except WireFormatError:
+        except WireFormatError as e:
+            self.unreadable += 1
+            self.first_problem = self.first_problem or str(e)
             return
         run_label, run = self.by_stream.setdefault(tr.stream, (label, []))
         if label != run_label:

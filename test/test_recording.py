@@ -20,7 +20,7 @@ from fastadapt_ros.online_agent import OnlineAgent
 from fastadapt_ros.policy_node import PolicyNode, default_checkpoint
 from fastadapt_ros.recorder_node import KNOWN_TOPICS, RecorderNode
 from fastadapt_ros import recording_report, replay
-from fastadapt_ros.recording import Recording
+from fastadapt_ros.recording import Recording, RecordingError
 import conftest
 from probe import Probe
 from ros_harness import RosHarness, wait_for
@@ -369,3 +369,23 @@ def test_a_recording_keeps_its_run_and_leaves_out_strays_and_a_restarted_sim(tmp
     assert rec.left_out == 8 and all(a.tolist() == [1.0] for a in rec.actions.values()) and len(rec.actions) == 10
     recording_report.main([str(path), "--plot", str(tmp_path / "two_runs.png")])
     assert "note: 8 transition(s) left out" in capsys.readouterr().out
+
+
+def test_a_recording_in_an_older_transition_layout_is_refused_with_the_reason(tmp_path):
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from fastadapt_ros import ros_interface as ri
+    from fastadapt_ros.mcap_writer import RosMcapWriter
+
+    path = tmp_path / "old.mcap"
+    writer = RosMcapWriter(path)
+    writer.add_channel("/transition", "std_msgs/msg/Float64MultiArray", {"offered_qos_profiles": ""})
+    old_label = "step,task,episode,t,reward,terminated,truncated,episode_start,new_task,x,y"  # no stream
+    for step in range(3):
+        msg = ri.labelled_array(Float64MultiArray, [step, 0, 0, step, 0.0, 0, 0, step == 0, step == 0, 0, 0], old_label)
+        writer.write("/transition", serialize_message(msg), step, step)
+    writer.close()
+    with pytest.raises(RecordingError, match="none of its 3 transitions is in this build's layout: transition label "
+                                             "does not start with stream,step"):
+        Recording.load(path)
