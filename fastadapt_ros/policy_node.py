@@ -286,6 +286,13 @@ class PolicyNode(Node):
                 self._other_env = f"acting on {env.env_id} with a checkpoint trained on {trained_on}"
         self._not_acting = f"env {env.env_id}: " + "; ".join(reasons) if reasons else None
 
+    def _say_fit(self) -> None:
+        """Log what ``_refit`` found, when the model does not simply fit."""
+        if self._not_acting:
+            self.get_logger().error(f"the model cannot act in {self._not_acting}")
+        elif self._other_env:
+            self.get_logger().warn(self._other_env)
+
     def _on_env_info(self, msg: String) -> None:
         try:
             info = json.loads(msg.data)
@@ -301,11 +308,7 @@ class PolicyNode(Node):
             if not self._streams.announce(stream, env):
                 return  # another stream's: it counts once that stream is followed
             self._refit()
-            not_acting, other_env = self._not_acting, self._other_env
-        if not_acting:
-            self.get_logger().error(f"the model cannot act in {not_acting}")
-        elif other_env:
-            self.get_logger().warn(other_env)
+            self._say_fit()
 
     def _admit(self, position) -> bool:
         """Whether a transition's stream is the followed one, now or from now on (under the lock)."""
@@ -318,10 +321,7 @@ class PolicyNode(Node):
             if admission.left is not None:
                 said += f" (stream {admission.left} silent for {admission.quiet_for:.1f} s)"
             self.get_logger().info(said + (": its belief goes on" if admission.resumed else ""))
-            if self._not_acting:
-                self.get_logger().error(f"the model cannot act in {self._not_acting}")
-            elif self._other_env:
-                self.get_logger().warn(self._other_env)
+            self._say_fit()
         elif not admission.admitted:
             self.counts["other_stream"] += 1
             if position.stream != self._refused_stream:

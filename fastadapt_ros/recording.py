@@ -18,7 +18,7 @@ from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
 from fastadapt_ros.wire_format import (
-    Transition, WireFormatError, answered_step, answered_stream, array_label, decode_transition, obs_names_from_label,
+    Transition, WireFormatError, answered, array_label, decode_transition, obs_names_from_label,
 )
 
 
@@ -85,7 +85,8 @@ class Recording:
                 runs.add(msg)
             elif name in ("action", "belief", "surprise"):
                 label = array_label(msg)
-                key = (answered_stream(label), answered_step(label))
+                step, stream = answered(label)
+                key = (stream, step)
                 if name == "action":
                     answers[name].setdefault(key, msg)  # a repeat for a re-sent step is the same action
                 else:

@@ -39,6 +39,9 @@ class Admission:
     resumed: bool = False  # the new stream is one set aside before: its belief goes on
 
 
+SAME_STREAM = Admission(True)
+
+
 class StreamChoice:
     """The followed stream (through its ``OnlineAgent``), its observation names and its env."""
 
@@ -91,9 +94,9 @@ class StreamChoice:
         """Whether a well-formed transition is of the followed stream, now or from now on."""
         followed = self.stream
         quiet_for = None if self._moved_at is None else now - self._moved_at
-        if position.stream == followed:
+        if position.stream == followed:  # every message of the loop: nothing made
             self.obs_names = position.obs_names
-            return Admission(True)
+            return SAME_STREAM
         if followed is None:
             self.online.follow(position.stream)  # the first stream
             admission = Admission(True, switched=True)

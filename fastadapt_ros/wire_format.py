@@ -92,24 +92,25 @@ def step_label(step: int, stream: int | None = None) -> str:
     return f"{ACTION_STEP_PREFIX}{step}" + ("" if stream is None else f",{STREAM_PREFIX}{stream}")
 
 
-def _labelled_int(label: str, prefix: str, position: int) -> int | None:
-    parts = label.split(",")
-    if len(parts) > position and parts[position].startswith(prefix):
+def _labelled_int(part: str, prefix: str) -> int | None:
+    if part.startswith(prefix):
         try:
-            return int(parts[position][len(prefix):])
+            return int(part[len(prefix):])
         except ValueError:
             return None
     return None
 
 
+def answered(label: str) -> tuple[int | None, int | None]:
+    """The step and the stream an action (belief, surprise) says it answers; None where its label names none."""
+    step_part, _, stream_part = label.partition(",")
+    step = _labelled_int(step_part, ACTION_STEP_PREFIX)
+    return step, (_labelled_int(stream_part, STREAM_PREFIX) if step is not None else None)
+
+
 def answered_step(label: str) -> int | None:
     """The step an action (belief, surprise) says it answers, or None when its label names none."""
-    return _labelled_int(label, ACTION_STEP_PREFIX, 0)
-
-
-def answered_stream(label: str) -> int | None:
-    """The stream an action (belief, surprise) says it answers, or None when its label names none."""
-    return _labelled_int(label, STREAM_PREFIX, 1) if answered_step(label) is not None else None
+    return answered(label)[0]
 
 
 def new_stream_id() -> int:

@@ -21,7 +21,7 @@ from std_srvs.srv import Trigger
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
-    SAFE_ACTION_LABEL, Transition, answered_step, answered_stream, array_label, new_stream_id, transition_label,
+    SAFE_ACTION_LABEL, Transition, answered, array_label, new_stream_id, transition_label,
 )
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import ENV_IDS, make_env
@@ -146,11 +146,11 @@ class SimNode(Node):
         if self.finished.is_set():
             return
         label = array_label(msg)
-        answered, stream = answered_step(label), answered_stream(label)
+        step, stream = answered(label)
         if stream is not None and stream != self.stream_id:
             self.other_stream_actions += 1  # a policy node's answer to another sim
             return
-        late = answered is not None and answered != self.steps_published - 1  # for a step already applied
+        late = step is not None and step != self.steps_published - 1  # for a step already applied
         if self._pending is None or label == SAFE_ACTION_LABEL or late:
             self.stale_actions += 1  # nothing to answer yet, a late repeat, or a stall's stand-in
             return

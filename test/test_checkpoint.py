@@ -67,21 +67,11 @@ class Payload:
         return (open, (self.marker, "w"))
 
 
-def _unpickle(path):
-    return pickle.loads(path.read_bytes())
-
-
-def _torch_load(path):
-    with open(path, "rb") as f:  # a file object: torch.load reads a path named .safetensors as safetensors
-        return torch.load(f, weights_only=False)
-
-
-# How each kind of pickle is written, and how it would be loaded by code that trusts it.
+# How each kind of pickle is written.
 PICKLES = {
-    **{f"protocol-{n}": (lambda obj, path, n=n: path.write_bytes(pickle.dumps(obj, protocol=n)), _unpickle)
-       for n in (2, 3, 4, 5)},
-    "torch.save": (torch.save, _torch_load),
-    "torch.save-legacy": (lambda obj, path: torch.save(obj, path, _use_new_zipfile_serialization=False), _torch_load),
+    **{f"protocol-{n}": (lambda obj, path, n=n: path.write_bytes(pickle.dumps(obj, protocol=n))) for n in (2, 3, 4, 5)},
+    "torch.save": torch.save,
+    "torch.save-legacy": lambda obj, path: torch.save(obj, path, _use_new_zipfile_serialization=False),
 }
 
 
@@ -90,15 +80,18 @@ PICKLES = {
 def test_a_pickle_is_named_and_refused_without_running_it(tmp_path, kind, suffix):
     marker = tmp_path / "pwned"
     evil = tmp_path / f"evil{suffix}"
-    write, trusting_load = PICKLES[kind]
-    write({"weights": Payload(marker)}, evil)
+    PICKLES[kind]({"weights": Payload(marker)}, evil)
     with pytest.raises(CheckpointError) as refused:
         load_checkpoint(evil)
     message = str(refused.value)
     assert message.startswith(f"{evil}: a ") and "pickle" in message and "can run any code" in message
     assert ("zip archive holding a pickle" in message) == (kind == "torch.save"), message
     assert not marker.exists()
-    trusting_load(evil)  # the payload is live: unpickling it does create the marker
+    # The file does carry a live payload (shown without unpickling anything): its call is in the
+    # file (torch.save stores its pickle uncompressed), and making that call creates the marker.
+    assert str(marker).encode() in evil.read_bytes()
+    call, args = Payload(marker).__reduce__()
+    call(*args).close()
     assert marker.exists()
 
 

@@ -172,17 +172,10 @@ def test_a_repeating_stray_while_the_sim_restarts_gives_way_to_the_restarted_sim
     ros.stop(sim)
     driver = stray(ros, policy)
     copied = Transition(0, 0, 0, 0, 0.0, False, False, True, True, np.zeros(2), 12345)
-
-    def repeat_stray_until(done, what):  # as `ros2 topic pub -r 10` of one copied transition
-        deadline = time.monotonic() + 20
-        while not done():
-            assert time.monotonic() < deadline, f"timed out waiting for {what}"
-            driver.send(copied, label)
-            time.sleep(0.1)
-
-    repeat_stray_until(lambda: policy._online.stream == 12345, "the stray taken up while no sim runs")
+    driver.create_timer(0.1, lambda: driver.send(copied, label))  # as `ros2 topic pub -r 10` of one transition
+    wait_for(lambda: policy._online.stream == 12345, 20, "the stray taken up while no sim runs")
     restarted = start_sim(ros, seed=2)
-    repeat_stray_until(lambda: restarted.actions_applied >= 30, "the restarted sim followed")
+    wait_for(lambda: restarted.actions_applied >= 30, 20, "the restarted sim followed")
     assert policy._online.stream == restarted.stream_id and policy.counts["repeated"] > 0
 
 

@@ -6,8 +6,8 @@ import pytest
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
-    HEADER, STREAM_ID_LIMIT, Transition, WireFormatError, array_label, decode_transition, new_stream_id,
-    obs_names_from_label, stream_position, transition_label,
+    HEADER, STREAM_ID_LIMIT, Transition, WireFormatError, answered, array_label, decode_transition, new_stream_id,
+    obs_names_from_label, step_label, stream_position, transition_label,
 )
 
 
@@ -63,3 +63,10 @@ def test_belief_and_surprise_messages_say_their_step_and_name_their_rows():
     assert (step.label, step.size, step.stride) == ("step=7", 1, 3)
     assert (names.label, names.size, names.stride) == ("predicted_reward,observed_reward,surprise", 3, 3)
     assert list(msg.data) == [0.5, 2.0, 2.25]
+
+
+@pytest.mark.parametrize("label,expected", [("step=5,stream=7", (5, 7)), ("step=5", (5, None)), ("safe", (None, None)),
+                                            ("step=x,stream=7", (None, None)), ("step=5,stream=y", (5, None))])
+def test_an_answer_label_names_its_step_and_stream(label, expected):
+    assert answered(label) == expected
+    assert answered(step_label(5, 7)) == (5, 7) and answered(step_label(5)) == (5, None)
