@@ -45,6 +45,9 @@ class Agent(nn.Module):
         super().__init__()
         if observation_space.is_discrete:
             raise ValueError("observations must be a box of named real elements")
+        if arch.vae_normalised_states and arch.reward_decoder is not None and arch.reward_decoder.cell_grid:
+            raise ValueError("a decoder with one output per grid cell reads raw states: vae_normalised_states "
+                             "must be off")
         self.arch = arch
         self.observation_space = observation_space
         self.action_space = action_space

@@ -59,6 +59,11 @@ class RewardDecoderArchitecture:
     #: Gaussian only: predict the reward divided by the largest |reward| seen in training, at
     #: least 1 (normalise_rew_targets), so that its error is on the state decoder's scale.
     normalise_targets: bool = False
+    #: For states that are integer cells of a grid of this shape: the latent alone goes through
+    #: the layers to one output per cell, and the next state's cell picks the output (the
+    #: thesis's Gridworld decoder, multihead_for_reward); the state, action and embedding
+    #: settings above then go unused. Empty: one output from the latent and the transition.
+    cell_grid: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -110,13 +115,16 @@ class AgentArchitecture:
 
 _MUJOCO = AgentArchitecture()
 DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
+    # Where table B.4 is silent, as the thesis's code has it: the critic on layers of its own and
+    # the decoder giving every cell's goal probability from the latent alone.
     "Gridworld": AgentArchitecture(
         EncoderArchitecture(latent_dim=5, state_embedding_size=8, action_embedding_size=0,
                             reward_embedding_size=8, gru_hidden_size=64),
         PolicyArchitecture(state_embedding_dim=16, belief_embedding_dim=16, layers=(32,),
-                           squash_action_mean=False),
+                           squash_action_mean=False, separate_critic=True),
         RewardDecoderArchitecture(layers=(32, 32), likelihood="bernoulli", input_prev_state=False,
-                                  input_action=False, state_embedding_size=8, action_embedding_size=0),
+                                  input_action=False, state_embedding_size=8, action_embedding_size=0,
+                                  cell_grid=(5, 5)),
     ),
     "SparsePointRobot": replace(
         _MUJOCO, policy=replace(_MUJOCO.policy, layers=(128, 128, 128), squash_action_mean=False),

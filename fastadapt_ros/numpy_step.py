@@ -170,14 +170,20 @@ class NumpyRewardPrediction:
         decoder = agent.reward_decoder
         self.encoder_action = step.encoder_action
         self.obs_normaliser = step.obs_normaliser if step.vae_normalised_states else None
+        self.trunk, self.head = _Chain(decoder.trunk), _Linear(decoder.head)
+        self.cell_grid = decoder.arch.cell_grid
+        if self.cell_grid:
+            return
         self.state_embedding = _Linear(decoder.state_embedding)
         self.action_embedding = None if decoder.action_embedding is None else _Linear(decoder.action_embedding)
         self.prev_state = decoder.arch.input_prev_state
-        self.trunk, self.head = _Chain(decoder.trunk), _Linear(decoder.head)
 
     def __call__(self, latent, prev_obs, action, next_obs) -> float:
         if self.obs_normaliser is not None:
             prev_obs, next_obs = self.obs_normaliser(prev_obs), self.obs_normaliser(next_obs)
+        if self.cell_grid:
+            cell = np.minimum(np.maximum(np.rint(next_obs), 0), np.array(self.cell_grid) - 1).astype(np.int64)
+            return float(self.head(self.trunk(latent))[np.ravel_multi_index(tuple(cell), self.cell_grid)])
         parts = [latent, _relu(self.state_embedding(next_obs))]
         if self.prev_state:
             parts.append(_relu(self.state_embedding(prev_obs)))

@@ -6,6 +6,8 @@ the surprise of an observed reward).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -38,16 +40,28 @@ class RewardDecoder(nn.Module):
     def __init__(self, arch: RewardDecoderArchitecture, latent_dim: int, obs_size: int, action_size: int):
         super().__init__()
         self.arch = arch
-        self.state_embedding = nn.Linear(obs_size, arch.state_embedding_size)
-        self.action_embedding = nn.Linear(action_size, arch.action_embedding_size) if arch.input_action else None
-        width = latent_dim + arch.state_embedding_size * (2 if arch.input_prev_state else 1)
-        width += arch.action_embedding_size if arch.input_action else 0
+        if arch.cell_grid:
+            if obs_size != len(arch.cell_grid):
+                raise ValueError(f"a decoder with one output per cell of a {arch.cell_grid} grid needs states of "
+                                 f"{len(arch.cell_grid)} coordinates, not {obs_size}")
+            self.state_embedding = self.action_embedding = None
+            width, outputs = latent_dim, math.prod(arch.cell_grid)
+            # Row-major strides: the flat output index of each cell.
+            self.register_buffer("cell_strides", torch.tensor(
+                [math.prod(arch.cell_grid[i + 1:]) for i in range(len(arch.cell_grid))]), persistent=False)
+            self.register_buffer("cell_limits", torch.tensor(arch.cell_grid) - 1, persistent=False)
+        else:
+            self.state_embedding = nn.Linear(obs_size, arch.state_embedding_size)
+            self.action_embedding = nn.Linear(action_size, arch.action_embedding_size) if arch.input_action else None
+            width = latent_dim + arch.state_embedding_size * (2 if arch.input_prev_state else 1)
+            width += arch.action_embedding_size if arch.input_action else 0
+            outputs = 1
         layers: list[nn.Module] = []
         for hidden in arch.layers:
             layers += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
         self.trunk = nn.Sequential(*layers)
-        self.head = nn.Linear(width, 1)
+        self.head = nn.Linear(width, outputs)
         if arch.normalise_targets:
             if arch.likelihood != "gaussian":
                 raise ValueError("normalise_targets applies to a Gaussian reward likelihood only")
@@ -70,12 +84,22 @@ class RewardDecoder(nn.Module):
 
         Inputs broadcast against each other, so one latent can decode many transitions.
         """
+        if self.arch.cell_grid:
+            per_cell = self.head(self.trunk(latent))
+            cell = self.cell_of(next_obs)
+            shape = torch.broadcast_shapes(per_cell.shape[:-1], cell.shape)
+            return per_cell.expand(*shape, per_cell.shape[-1]).gather(-1, cell.expand(shape)[..., None]).squeeze(-1)
         transition = [F.relu(self.state_embedding(next_obs))]
         if self.arch.input_prev_state:
             transition.append(F.relu(self.state_embedding(prev_obs)))
         if self.action_embedding is not None:
             transition.append(F.relu(self.action_embedding(action)))
         return _decode(self.trunk, self.head, latent, transition).squeeze(-1)
+
+    def cell_of(self, obs: torch.Tensor) -> torch.Tensor:
+        """The flat index of the grid cell each state is in (clamped onto the grid)."""
+        coordinates = torch.minimum(obs.round().long().clamp(min=0), self.cell_limits)
+        return (coordinates * self.cell_strides).sum(-1)
 
     def expected_reward_signal(self, prediction: torch.Tensor) -> torch.Tensor:
         """The prediction as a reward (Gaussian) or as a probability of the goal reward (Bernoulli)."""

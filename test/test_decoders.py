@@ -42,6 +42,28 @@ def test_the_reward_decoder_equals_its_mlp_on_broadcast_inputs(agent):
     torch.testing.assert_close(prediction, plain_mlp(d, inputs).squeeze(-1))
 
 
+def test_a_per_cell_decoder_reads_the_next_states_cell_from_the_latents_outputs():
+    arch = default_config("Gridworld").architecture
+    assert arch.reward_decoder.cell_grid == (5, 5)
+    env = make_env("Gridworld")
+    torch.manual_seed(0)
+    d = Agent(arch, env.observation_spec, env.action_spec).reward_decoder
+    latent = torch.randn(7, 1, 3, 5)
+    cells = torch.tensor([[x, y] for x in range(5) for y in range(5)], dtype=torch.float32)
+    next_obs = cells[None, :, None].expand(1, 25, 3, 2)
+    prediction = d(latent, None, None, next_obs)
+    assert prediction.shape == (7, 25, 3)
+    # Cell (x, y) is output 5x + y, whatever the previous state or action.
+    torch.testing.assert_close(prediction, d.head(d.trunk(latent)).squeeze(1).transpose(1, 2))
+    # Off-grid or fractional states fall on the nearest cell.
+    off_grid = torch.tensor([[-1.0, 0.2], [7.0, 3.6], [2.4, 5.0]])
+    assert d.cell_of(off_grid).tolist() == [0, 24, 14]
+    with pytest.raises(ValueError, match=r"one output per cell of a \(5, 5\) grid needs states of 2 coordinates"):
+        RewardDecoder(arch.reward_decoder, 5, 3, 5)
+    with pytest.raises(ValueError, match="reads raw states: vae_normalised_states must be off"):
+        Agent(replace(arch, vae_normalised_states=True), env.observation_spec, env.action_spec)
+
+
 def test_the_state_decoder_equals_its_mlp_on_broadcast_inputs(agent):
     d = agent.state_decoder
     g = torch.Generator().manual_seed(1)

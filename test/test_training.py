@@ -17,7 +17,7 @@ from torch.distributions import Normal, kl_divergence
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
 from training.meta_train import RunSetupError, Trainer, train
-from training.ppo import compute_gae, ppo_loss
+from training.ppo import PPO, compute_gae, ppo_loss
 from training.vae import elbo_loss, gaussian_kl
 
 
@@ -117,7 +117,7 @@ def test_ppo_loss_against_hand_computed_values():
     new_log_probs = Normal(policy.mean, 1.0).log_prob(actions)
     old_log_probs = new_log_probs - torch.log(torch.tensor([1.5, 0.5]))  # ratios 1.5 and 0.5
     advantages, returns = torch.tensor([1.0, -2.0]), torch.tensor([2.0, 2.0])
-    loss, stats = ppo_loss(policy, None, None, actions, old_log_probs, returns, advantages, config)
+    loss, stats = ppo_loss(policy, None, None, actions, old_log_probs, policy.values, returns, advantages, config)
     # clip 0.1: min(1.5 * 1, 1.1 * 1) = 1.1 and min(0.5 * -2, 0.9 * -2) = -1.8
     policy_loss = -(1.1 - 1.8) / 2
     value_loss = 0.5 * ((2 - 1) ** 2 + 0) / 2
@@ -126,6 +126,32 @@ def test_ppo_loss_against_hand_computed_values():
     assert stats["ppo/value_loss"] == pytest.approx(value_loss)
     assert loss.item() == pytest.approx(policy_loss + 0.5 * value_loss - config.entropy_coef * entropy)
     assert stats["ppo/clip_fraction"] == 1.0
+
+
+def test_huber_value_loss_clipped_near_the_rollouts_values():
+    config = replace(default_config("Gridworld").ppo, entropy_coef=0.0)
+    assert (config.value_loss, config.clip_value_loss, config.clip) == ("huber", True, 0.05)
+    actions = torch.zeros(3)
+    policy = FixedPolicy(torch.zeros(3), torch.tensor([1.0, 2.0, 0.0]))
+    log_probs = Normal(policy.mean, 1.0).log_prob(actions)
+    old_values = torch.tensor([0.0, 2.02, -0.5])
+    returns = torch.tensor([3.0, 2.5, 0.2])
+    _, stats = ppo_loss(policy, None, None, actions, log_probs, old_values, returns, torch.zeros(3), config)
+    # Huber (smooth L1, beta 1): |e| - 0.5 beyond 1, e^2 / 2 within. Clipped predictions 0.05, 2.0 (within
+    # 0.05 of 2.02), -0.45.
+    unclipped = [3 - 1 - 0.5, 0.5 * 0.5 ** 2, 0.5 * 0.2 ** 2]
+    clipped = [2.95 - 0.5, 0.5 * 0.5 ** 2, 0.5 * 0.65 ** 2]
+    assert stats["ppo/value_loss"] == pytest.approx(sum(0.5 * max(u, c) for u, c in zip(unclipped, clipped)) / 3)
+    # Unclipped, the Huber loss is linear past 1 where the squared error is not.
+    for value_loss, expected in (("huber", unclipped), ("mse", [0.5 * 2 ** 2, 0.5 * 0.5 ** 2, 0.5 * 0.2 ** 2])):
+        plain = replace(config, value_loss=value_loss, clip_value_loss=False)
+        _, stats = ppo_loss(policy, None, None, actions, log_probs, old_values, returns, torch.zeros(3), plain)
+        assert stats["ppo/value_loss"] == pytest.approx(sum(expected) / 3)
+
+
+def test_an_unknown_value_loss_is_refused_in_one_line():
+    with pytest.raises(ValueError, match="ppo.value_loss must be one of mse, huber, got 'l1'"):
+        PPO(FixedPolicy(torch.zeros(1), torch.zeros(1)), replace(default_config("Gridworld").ppo, value_loss="l1"))
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),

@@ -43,6 +43,12 @@ class PPOConfig:
     lr: float = 7e-4
     eps: float = 1e-8
     value_loss_coef: float = 0.5
+    #: "mse" (half the squared error) or "huber" (smooth L1), which the thesis's code uses for
+    #: every environment (ppo_use_huberloss) though its tables do not list it.
+    value_loss: str = "mse"
+    #: Keep each value prediction within ``clip`` of the rollout's, taking the larger of the
+    #: clipped and unclipped losses (ppo_use_clipped_value_loss, likewise on in the thesis's code).
+    clip_value_loss: bool = False
     entropy_coef: float = 0.01
     gamma: float = 0.97
     gae_lambda: float = 0.9
@@ -257,7 +263,7 @@ def _thesis_settings(base: TrainConfig, table: str) -> TrainConfig:
         return replace(
             base, num_frames=20_000_000, episodes_per_task=4,
             ppo=PPOConfig(num_steps=60, epochs=2, num_minibatch=4, clip=0.05, entropy_coef=0.01, gamma=0.95,
-                          gae_lambda=0.95, use_proper_time_limits=False),
+                          gae_lambda=0.95, use_proper_time_limits=False, value_loss="huber", clip_value_loss=True),
             vae=VAEConfig(buffer_size=100_000, batch_num_trajs=25, num_updates=3, kl_weight=0.01,
                           subsample_elbos=0, subsample_decodes=0, encoder_max_grad_norm=0.0,
                           decoder_max_grad_norm=0.0),

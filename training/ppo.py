@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from fastadapt_ros.actor_critic import ActorCritic
 from training.config import PPOConfig
@@ -59,14 +60,25 @@ def compute_gae(rewards, values, last_value, masks, bad_masks, gamma: float, lam
     return returns
 
 
-def ppo_loss(policy: ActorCritic, obs, beliefs, actions, old_log_probs, returns, advantages,
+#: PPOConfig.value_loss: the loss of each value prediction against its target.
+VALUE_LOSSES = {"mse": lambda values, returns: 0.5 * (values - returns).pow(2),
+                "huber": lambda values, returns: F.smooth_l1_loss(values, returns, reduction="none")}
+
+
+def ppo_loss(policy: ActorCritic, obs, beliefs, actions, old_log_probs, old_values, returns, advantages,
              config: PPOConfig) -> tuple[torch.Tensor, dict[str, float]]:
     dist, values = policy(obs, beliefs)
     log_probs = dist.log_prob(actions)
     ratio = torch.exp(log_probs - old_log_probs)
     clipped = torch.clamp(ratio, 1.0 - config.clip, 1.0 + config.clip)
     policy_loss = -torch.min(ratio * advantages, clipped * advantages).mean()
-    value_loss = 0.5 * (returns - values).pow(2).mean()
+    value_loss_of = VALUE_LOSSES[config.value_loss]
+    value_losses = value_loss_of(values, returns)
+    if config.clip_value_loss:
+        kept_near = old_values + (values - old_values).clamp(-config.clip, config.clip)
+        # As the thesis's code weighs it: half of the larger loss, for the Huber loss as well.
+        value_losses = 0.5 * torch.max(value_losses, value_loss_of(kept_near, returns))
+    value_loss = value_losses.mean()
     entropy = dist.entropy().mean()
     loss = policy_loss + config.value_loss_coef * value_loss - config.entropy_coef * entropy
     clip_fraction = ((ratio - 1).abs() > config.clip).float().mean()
@@ -76,6 +88,8 @@ def ppo_loss(policy: ActorCritic, obs, beliefs, actions, old_log_probs, returns,
 class PPO:
     def __init__(self, policy: ActorCritic, config: PPOConfig, encoder: nn.Module | None = None):
         """``encoder``: also trained by the RL loss (RL², or variBAD's RL-through-encoder ablation)."""
+        if config.value_loss not in VALUE_LOSSES:
+            raise ValueError(f"ppo.value_loss must be one of {', '.join(VALUE_LOSSES)}, got {config.value_loss!r}")
         self.policy = policy
         self.config = config
         self.parameters = [*policy.parameters(), *(encoder.parameters() if encoder is not None else ())]
@@ -108,12 +122,12 @@ class PPO:
             for start in range(0, size * batches, size):
                 idx = order[start:start + size]
                 by_env = recompute_beliefs is not None
-                obs, actions, old_log_probs, targets, advantage = (
-                    _select(x, idx, by_env) for x in (rollout.obs, rollout.actions, rollout.log_probs, returns,
-                                                      advantages))
+                obs, actions, old_log_probs, old_values, targets, advantage = (
+                    _select(x, idx, by_env) for x in (rollout.obs, rollout.actions, rollout.log_probs, rollout.values,
+                                                      returns, advantages))
                 beliefs = _flat(recompute_beliefs(idx)) if by_env else _select(rollout.beliefs, idx, False)
                 loss, stats = ppo_loss(self.policy, normalise_obs(obs), normalise_belief(beliefs), actions,
-                                       old_log_probs, targets, advantage, c)
+                                       old_log_probs, old_values, targets, advantage, c)
                 self.optimiser.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.parameters, c.max_grad_norm)
