@@ -2,8 +2,8 @@
 
 Layout as in variBAD: tanh embeddings of the state and of the belief, a tanh trunk, then a
 Gaussian (continuous) or categorical (discrete) action head; the value head sits on the same
-trunk or, with ``separate_critic``, on tanh layers of its own. Linear
-layers use the "normc" initialisation of the thesis (columns of unit norm, zero bias).
+trunk or, with ``separate_critic``, on tanh layers of its own. Linear layers start "normc"
+(columns of unit norm, zero bias), or as the thesis's code starts them (``initialisation``).
 """
 from __future__ import annotations
 
@@ -38,6 +38,11 @@ class DiagonalGaussian(Normal):
         return self.mean
 
 
+#: PolicyArchitecture.initialisation: the normc gain of the tanh layers, and how the embeddings
+#: and the value head start (PyTorch's default leaves a new nn.Linear as it is).
+INITIALISATIONS = {"normc": (1.0, normc_), "varibad_code": (5.0 / 3.0, lambda linear: linear)}
+
+
 @dataclass
 class PolicyOutput:
     action: torch.Tensor
@@ -49,28 +54,32 @@ class ActorCritic(nn.Module):
     def __init__(self, arch: PolicyArchitecture, obs_size: int, belief_size: int,
                  action_size: int, discrete: bool):
         super().__init__()
+        if arch.initialisation not in INITIALISATIONS:
+            raise ValueError(f"policy initialisation must be one of {', '.join(INITIALISATIONS)}, "
+                             f"got {arch.initialisation!r}")
         self.arch = arch
         self.discrete = discrete
-        self.state_embedding = self._embedding(obs_size, arch.state_embedding_dim)
-        self.belief_embedding = self._embedding(belief_size, arch.belief_embedding_dim)
+        hidden_gain, other = INITIALISATIONS[arch.initialisation]
+        self.state_embedding = self._embedding(obs_size, arch.state_embedding_dim, other)
+        self.belief_embedding = self._embedding(belief_size, arch.belief_embedding_dim, other)
         inputs = (arch.state_embedding_dim or obs_size) + (arch.belief_embedding_dim or belief_size)
-        self.trunk, width = self._tanh_layers(inputs, arch.layers)
-        self.critic_trunk = self._tanh_layers(inputs, arch.layers)[0] if arch.separate_critic else None
-        self.value_head = normc_(nn.Linear(width, 1))
+        self.trunk, width = self._tanh_layers(inputs, arch.layers, hidden_gain)
+        self.critic_trunk = self._tanh_layers(inputs, arch.layers, hidden_gain)[0] if arch.separate_critic else None
+        self.value_head = other(nn.Linear(width, 1))
         self.action_head = normc_(nn.Linear(width, action_size), gain=0.01)
         self.log_std = None if discrete else nn.Parameter(torch.full((action_size,), arch.initial_log_std))
 
     @staticmethod
-    def _tanh_layers(width: int, sizes: tuple[int, ...]) -> tuple[nn.Sequential, int]:
+    def _tanh_layers(width: int, sizes: tuple[int, ...], gain: float) -> tuple[nn.Sequential, int]:
         layers: list[nn.Module] = []
         for hidden in sizes:
-            layers += [normc_(nn.Linear(width, hidden)), nn.Tanh()]
+            layers += [normc_(nn.Linear(width, hidden), gain), nn.Tanh()]
             width = hidden
         return nn.Sequential(*layers), width
 
     @staticmethod
-    def _embedding(size: int, dim: int) -> nn.Module:
-        return nn.Sequential(normc_(nn.Linear(size, dim)), nn.Tanh()) if dim else nn.Identity()
+    def _embedding(size: int, dim: int, initialise) -> nn.Module:
+        return nn.Sequential(initialise(nn.Linear(size, dim)), nn.Tanh()) if dim else nn.Identity()
 
     def forward(self, obs: torch.Tensor, belief_features: torch.Tensor) -> tuple[Distribution, torch.Tensor]:
         x = torch.cat((self.state_embedding(obs), self.belief_embedding(belief_features)), dim=-1)

@@ -21,6 +21,9 @@ class EncoderArchitecture:
     layers_before_gru: tuple[int, ...] = ()
     gru_hidden_size: int = 128
     layers_after_gru: tuple[int, ...] = ()
+    #: The GRU's weights orthogonal and biases 0, as the thesis's code starts them (else
+    #: PyTorch's default, uniform).
+    orthogonal_gru: bool = False
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,10 @@ class PolicyArchitecture:
     #: as in the thesis's code, where actor and critic share only the embeddings: with one trunk
     #: the value loss's gradients shape the features the actions are computed from.
     separate_critic: bool = False
+    #: How new weights are drawn. "normc": every layer normc (columns of unit norm). "varibad_code":
+    #: as the thesis's code, hidden layers normc with tanh's gain 5/3, the embeddings and the value
+    #: head PyTorch's default, the action head normc scaled by 0.01 in both.
+    initialisation: str = "normc"
 
 
 @dataclass(frozen=True)
@@ -115,13 +122,13 @@ class AgentArchitecture:
 
 _MUJOCO = AgentArchitecture()
 DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
-    # Where table B.4 is silent, as the thesis's code has it: the critic on layers of its own and
-    # the decoder giving every cell's goal probability from the latent alone.
+    # Where table B.4 is silent, as the thesis's code has it: the critic on layers of its own, the
+    # decoder giving every cell's goal probability from the latent alone, and its initialisation.
     "Gridworld": AgentArchitecture(
         EncoderArchitecture(latent_dim=5, state_embedding_size=8, action_embedding_size=0,
-                            reward_embedding_size=8, gru_hidden_size=64),
+                            reward_embedding_size=8, gru_hidden_size=64, orthogonal_gru=True),
         PolicyArchitecture(state_embedding_dim=16, belief_embedding_dim=16, layers=(32,),
-                           squash_action_mean=False, separate_critic=True),
+                           squash_action_mean=False, separate_critic=True, initialisation="varibad_code"),
         RewardDecoderArchitecture(layers=(32, 32), likelihood="bernoulli", input_prev_state=False,
                                   input_action=False, state_embedding_size=8, action_embedding_size=0,
                                   cell_grid=(5, 5)),

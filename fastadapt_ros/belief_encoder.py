@@ -54,6 +54,12 @@ class BeliefEncoder(nn.Module):
         self.before_gru = _mlp([embedded, *arch.layers_before_gru])
         gru_input = arch.layers_before_gru[-1] if arch.layers_before_gru else embedded
         self.gru = nn.GRU(gru_input, arch.gru_hidden_size)
+        if arch.orthogonal_gru:
+            for name, parameter in self.gru.named_parameters():
+                if name.startswith("weight"):
+                    nn.init.orthogonal_(parameter)
+                else:
+                    nn.init.zeros_(parameter)
         self.after_gru = _mlp([arch.gru_hidden_size, *arch.layers_after_gru])
         head_input = arch.layers_after_gru[-1] if arch.layers_after_gru else arch.gru_hidden_size
         self.mean_head = nn.Linear(head_input, arch.latent_dim)

@@ -17,14 +17,18 @@ import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from torch import nn
+
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.architecture import AgentArchitecture
+from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture
+from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from fastadapt_ros.spaces import SpaceSpec
 
 FORMAT = "fastadapt_ros.agent"
@@ -40,7 +44,8 @@ class CheckpointError(Exception):
 class CheckpointInfo:
     env_id: str
     algorithm: str
-    architecture: AgentArchitecture
+    #: A belief agent's (variBAD and the others) or, for CAVIA and MAML, a context policy's.
+    architecture: AgentArchitecture | ContextPolicyArchitecture
     observation_space: SpaceSpec
     action_space: SpaceSpec
     frames: int = 0
@@ -70,12 +75,13 @@ class CheckpointInfo:
                 f"checkpoint format version {data.get('format_version')} is not supported "
                 f"(this build reads version {FORMAT_VERSION})"
             )
-        return cls(data["env_id"], data["algorithm"], AgentArchitecture.from_dict(data["architecture"]),
+        architecture = (ContextPolicyArchitecture if data["algorithm"] in GRADIENT_METHODS else AgentArchitecture)
+        return cls(data["env_id"], data["algorithm"], architecture.from_dict(data["architecture"]),
                    SpaceSpec.from_dict(data["observation_space"]), SpaceSpec.from_dict(data["action_space"]),
                    int(data["frames"]), data["training_config"], data.get("extra", {}))
 
 
-def save_checkpoint(path, agent: Agent, info: CheckpointInfo) -> Path:
+def save_checkpoint(path, agent: nn.Module, info: CheckpointInfo) -> Path:
     """Write atomically: a crash mid-write leaves the previous file at ``path`` intact."""
     tensors = {k: v.detach().contiguous().cpu() for k, v in agent.state_dict().items()}
     return write_safetensors_atomically(path, tensors, {METADATA_KEY: json.dumps(info.to_dict())})
@@ -114,17 +120,34 @@ def read_checkpoint_info(path) -> CheckpointInfo:
 
 
 def load_checkpoint(path) -> tuple[Agent, CheckpointInfo]:
-    """Rebuild the agent from a checkpoint; raise CheckpointError with the reason if unusable."""
+    """Rebuild a belief agent from a checkpoint; raise CheckpointError with the reason if unusable."""
     tensors, info = _open(path, with_tensors=True)
+    if info.algorithm in GRADIENT_METHODS:
+        raise CheckpointError(f"{path}: a {info.algorithm} checkpoint, which adapts by gradient steps rather "
+                              "than a belief (load_context_policy reads it)")
+    return _build(path, lambda: Agent(info.architecture, info.observation_space, info.action_space), tensors), info
+
+
+def load_context_policy(path) -> tuple[ContextPolicy, CheckpointInfo]:
+    """Rebuild a CAVIA or MAML policy from a checkpoint; raise CheckpointError if unusable."""
+    tensors, info = _open(path, with_tensors=True)
+    if info.algorithm not in GRADIENT_METHODS:
+        raise CheckpointError(f"{path}: a {info.algorithm} checkpoint, not CAVIA's or MAML's")
+    return _build(path, lambda: ContextPolicy(info.architecture, info.observation_space.size,
+                                              info.action_space.network_size), tensors), info
+
+
+def _build(path, make: Callable[[], nn.Module], tensors: dict[str, torch.Tensor]):
+    """The module ``make`` builds, with ``tensors`` as its weights."""
     try:
-        agent = Agent(info.architecture, info.observation_space, info.action_space)
-        agent.load_state_dict(tensors, strict=True)
+        module = make()
+        module.load_state_dict(tensors, strict=True)
     except (RuntimeError, ValueError, TypeError, KeyError) as e:
         raise CheckpointError(f"{path}: weights do not match the described architecture: {e}") from e
-    for name, value in agent.state_dict().items():
+    for name, value in module.state_dict().items():
         if value.is_floating_point() and not torch.isfinite(value).all():
             raise CheckpointError(f"{path}: tensor {name} holds NaN or infinite values")
-    return agent.eval(), info
+    return module.eval()
 
 
 def load_deployable(path) -> tuple[Agent, CheckpointInfo]:

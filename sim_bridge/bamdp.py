@@ -80,9 +80,10 @@ class MultiEpisodeEnv:
     def task(self) -> np.ndarray:
         return self.env.get_task()
 
-    def start_task(self) -> StepResult:
-        """Begin a new task (sampled or fixed) at its first episode."""
-        task = self.fixed_task if self.fixed_task is not None else self.env.sample_task(self._task_rng)
+    def start_task(self, task=None) -> StepResult:
+        """Begin a new task at its first episode: ``task``, else the fixed one, else one drawn."""
+        if task is None:
+            task = self.fixed_task if self.fixed_task is not None else self.env.sample_task(self._task_rng)
         self.env.set_task(task, self._check_support)
         self._task_index += 1
         self._episode = 0

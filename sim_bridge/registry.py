@@ -8,7 +8,8 @@ from sim_bridge.task_env import TaskEnv
 # Each module is imported only when one of its distributions is made: a Gridworld user never
 # loads MuJoCo, nor a MuJoCo user Meta-World.
 _MODULES = {
-    "Gridworld": "gridworld", "SparsePointRobot": "point_robot", "HalfCheetahDir": "half_cheetah",
+    "Gridworld": "gridworld", "SparsePointRobot": "point_robot", "Navigation2D": "point_robot",
+    "HalfCheetahDir": "half_cheetah",
     "HalfCheetahVel": "half_cheetah", "AntDir": "ant", "AntGoal": "ant", "TreasureMountain": "treasure_mountain",
     "MultiStageGridworld": "multi_stage_gridworld", "SparseHalfCheetahDir": "half_cheetah", "SparseAntGoal": "ant",
     "ML1Reach": "meta_world", "ML1Push": "meta_world", "ML1PickPlace": "meta_world",

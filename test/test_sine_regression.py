@@ -9,14 +9,14 @@ import pytest
 import torch
 
 from training.sine_regression import (
-    AMPLITUDE, PHASE, ContextNetwork, SineTasks, adapt, default_sine_config, evaluate, load_model, main, train,
+    AMPLITUDE, PHASE, SineTasks, adapt_to, default_sine_config, evaluate, load_model, main, make_network, train,
 )
 
 
 def tiny(method: str, context: int, **changes):
     config = replace(default_sine_config(method, context), hidden=(6,), **changes)
     torch.manual_seed(0)
-    return ContextNetwork(config).double(), config
+    return make_network(config).double(), config
 
 
 def task_data(tasks=3, points=4, seed=0):
@@ -33,7 +33,7 @@ def mse_per_task(model, weights, x, y, context):
 def test_the_inner_step_follows_the_finite_difference_gradient_of_each_tasks_loss(method):
     model, config = tiny(method, 2, inner_lr=0.3)
     x, y = task_data()
-    weights, context = adapt(model, config, x, y, steps=1, create_graph=False)
+    weights, context = adapt_to(model, config, x, y, steps=1, create_graph=False)
     weights, context = [w.detach() for w in weights], context.detach()
     start = torch.zeros(3, 2, dtype=torch.float64) if method == "cavia" else model.context_init.detach().expand(3, -1)
     shared = [w.detach() for w in model.weights()]
@@ -60,7 +60,7 @@ def test_cavia_adapts_only_the_context():
     model, config = tiny("cavia", 3)
     before = [w.detach().clone() for w in model.weights()]
     x, y = task_data()
-    weights, context = adapt(model, config, x, y, steps=3, create_graph=True)
+    weights, context = adapt_to(model, config, x, y, steps=3, create_graph=True)
     assert all(w is p for w, p in zip(weights, model.weights()))  # the shared tensors themselves
     assert all(torch.equal(w, b) for w, b in zip(model.weights(), before))
     assert context.shape == (3, 3) and bool((context != 0).all())
@@ -76,7 +76,7 @@ def test_the_outer_gradient_is_the_derivative_through_the_inner_step(method, fir
     x_query, y_query = task_data(seed=1)
 
     def outer_loss():
-        weights, context = adapt(model, config, x, y, steps=2, create_graph=not config.first_order)
+        weights, context = adapt_to(model, config, x, y, steps=2, create_graph=not config.first_order)
         return mse_per_task(model, weights, x_query, y_query, context).mean()
 
     parameter = model.layers[0].weight
@@ -98,9 +98,9 @@ def test_the_outer_gradient_is_the_derivative_through_the_inner_step(method, fir
 def test_batched_maml_equals_adapting_each_task_alone():
     model, config = tiny("maml", 1, inner_lr=0.1)
     x, y = task_data()
-    weights, context = adapt(model, config, x, y, steps=2, create_graph=False)
+    weights, context = adapt_to(model, config, x, y, steps=2, create_graph=False)
     for task in range(3):
-        alone, alone_context = adapt(model, config, x[task:task + 1], y[task:task + 1], steps=2, create_graph=False)
+        alone, alone_context = adapt_to(model, config, x[task:task + 1], y[task:task + 1], steps=2, create_graph=False)
         for batched, single in zip(weights, alone):
             torch.testing.assert_close(batched[task], single[0])
         torch.testing.assert_close(context[task], alone_context[0])
@@ -120,7 +120,7 @@ def test_meta_training_lowers_the_test_error_and_keeps_the_best_model(tmp_path):
     config = replace(default_sine_config("cavia", 2), iterations=200, validate_interval=50, validate_tasks=50)
     generator = torch.Generator().manual_seed(3)
     torch.manual_seed(config.seed)
-    untrained = evaluate(ContextNetwork(config), config, 300, generator).summary(1)[0]
+    untrained = evaluate(make_network(config), config, 300, generator).summary(1)[0]
     model = train(config, tmp_path / "run", log=lambda line: None)
     trained = evaluate(model, config, 300, torch.Generator().manual_seed(3)).summary(1)[0]
     assert trained < 0.7 * untrained

@@ -36,7 +36,7 @@ def test_sampling_is_seeded_and_valid(envs, env_id):
 
 @pytest.mark.parametrize("env_id,bad", [
     ("Gridworld", [0, 0]), ("Gridworld", [1, 1]), ("Gridworld", [5, 2]), ("Gridworld", [2.5, 3]),
-    ("SparsePointRobot", [0, -1]), ("SparsePointRobot", [0.5, 0.5]),
+    ("SparsePointRobot", [0, -1]), ("SparsePointRobot", [0.5, 0.5]), ("Navigation2D", [0.2, -0.6]),
     ("HalfCheetahDir", [0.5]), ("HalfCheetahVel", [2.5]), ("HalfCheetahVel", [-0.1]),
     ("AntDir", [0.0]), ("AntGoal", [3.0, 0.5]), ("AntGoal", [1.0]), ("HalfCheetahDir", [float("nan")]),
     ("TreasureMountain", [0.0, 0.5]), ("MultiStageGridworld", [8, 0, 0, 2, 6, 0]),
@@ -104,6 +104,22 @@ def run_actions(env, task, actions, seed=5):
     env.set_task(task)
     env.reset(seed=seed)
     return [env.step(a) for a in actions]
+
+
+def test_navigation_2d_dense_reward_and_goal_square(envs):
+    env = envs["Navigation2D"]
+    goals = tasks(env, 3, n=2000)
+    assert np.all(np.abs(goals) <= 0.5) and goals.min() < -0.49 and goals.max() > 0.49
+    assert abs(goals.mean()) < 0.02  # uniform over the square
+    env.set_task([0.3, -0.4])
+    obs, _ = env.reset()
+    assert obs.tolist() == [0, 0]
+    obs, r, terminated, truncated, _ = env.step([0.5, -0.05])  # clipped to 0.1 per axis
+    assert obs == pytest.approx([0.1, -0.05]) and r == pytest.approx(-np.hypot(0.2, 0.35))
+    for _ in range(3):
+        obs, r, terminated, truncated, _ = env.step([0.1, -0.2])
+    assert obs == pytest.approx([0.4, -0.35]) and r == pytest.approx(-np.hypot(0.1, 0.05))
+    assert not terminated and not truncated  # every episode runs its 100 steps
 
 
 @pytest.mark.parametrize("env_id", ["HalfCheetahDir", "HalfCheetahVel"])

@@ -335,9 +335,10 @@ def test_a_run_started_from_a_snapshot_takes_its_agent_and_nothing_else(tmp_path
     assert agent.obs_normaliser.count.item() == pytest.approx(2 * taken["obs_normaliser.count"].item())
     assert any(not torch.equal(value, taken[f"policy.{name}"]) for name, value in agent.policy.state_dict().items())
     with pytest.raises(ValueError, match="architecture differs"):
-        Trainer(apply_overrides(config, ["architecture.policy.separate_critic=true"])).start_from(snapshot)
+        flipped = str(not config.architecture.policy.separate_critic).lower()
+        Trainer(apply_overrides(config, [f"architecture.policy.separate_critic={flipped}"])).start_from(snapshot)
     with pytest.raises(ValueError, match="other observations or actions"):
-        Trainer(replace(config, env_id="TreasureMountain")).start_from(snapshot)
+        Trainer(replace(config, env_id="SparsePointRobot")).start_from(snapshot)
     with pytest.raises(CheckpointError):
         Trainer(config).start_from(tmp_path / "hyperx" / "config.json")
 

@@ -369,8 +369,9 @@ def _table_b4_meta_world_settings(base: TrainConfig) -> TrainConfig:
     )
 
 
-def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """Apply ``section.field=value`` strings; values are parsed as JSON when they can be."""
+def apply_overrides(config, overrides: list[str]):
+    """Apply ``section.field=value`` strings to a config (``TrainConfig`` or
+    ``GradientMetaConfig``); values are parsed as JSON when they can be."""
     data = config.to_dict()
     for item in overrides:
         key, sep, raw = item.partition("=")
@@ -396,4 +397,4 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
                                                                  and isinstance(value, list)):
             raise ValueError(f"{key} must be of type {type(old).__name__}, got {value!r}")
         node[last] = value
-    return TrainConfig.from_dict(data)
+    return type(config).from_dict(data)

@@ -16,8 +16,6 @@ import argparse
 import json
 import math
 import shutil
-import signal
-import threading
 import time
 from collections import defaultdict
 from dataclasses import replace
@@ -29,15 +27,18 @@ from torch import nn
 
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint, save_checkpoint
+from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import ENV_IDS
 from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides, default_config
-from training import exploration, ppo, vae
+from training import exploration, gradient_meta_rl, ppo, vae
 from training.allocator import keep_freed_memory
 from training.exploration import ExplorationBonuses
+from training.gradient_meta_rl import GradientMetaConfig, default_gradient_config
 from training.evaluate import default_eval_episodes, oracle_input, task_set_size, test_rollout
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
+from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
 from training.vae import TrajectoryBuffer, elbo_loss
@@ -299,48 +300,6 @@ class Trainer:
         return save_checkpoint(path, self.agent, info)
 
 
-class TrainingStopped(Exception):
-    """A signal stopped the run after an iteration; its state was saved there."""
-
-    def __init__(self, signum: int, frames: int):
-        super().__init__(f"stopped by {signal.Signals(signum).name} at {frames:,} frames, saved")
-        self.signum, self.frames = signum, frames
-
-
-class _StopOnSignal:
-    """While active, SIGINT and SIGTERM ask the training loop to stop after its current iteration;
-    a second signal gets the handler that was there before (Ctrl-C's KeyboardInterrupt). A signal
-    the process ignores (SIGINT in a shell's background job) stays ignored."""
-
-    def __init__(self, log):
-        self.signum, self._log, self._previous = None, log, {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():  # only there can Python take signals
-            for signum in (signal.SIGINT, signal.SIGTERM):
-                if signal.getsignal(signum) is not signal.SIG_IGN:
-                    self._previous[signum] = signal.signal(signum, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.signum is not None:
-            self.__exit__()
-            signal.raise_signal(signum)
-            return
-        self.signum = signum
-        self._log(f"{signal.Signals(signum).name}: stopping after this iteration, with a save "
-                  "(again to stop at once, from the last save)")
-
-    def __exit__(self, *exc_info):
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-        self._previous = {}
-
-
-class RunSetupError(Exception):
-    """The run cannot start: a bad config, checkpoint or training state. Nothing was written."""
-
-
 def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, resume: bool = False) -> Trainer:
     """Train into ``run_dir``; with ``resume``, continue the run saved there. Raises
     ``TrainingStopped`` when SIGINT or SIGTERM stopped it early (saved, to be resumed), and
@@ -383,7 +342,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                             {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
         trainer.save(run_dir / "agent.safetensors")
 
-    with _StopOnSignal(log) as stop:
+    with StopOnSignal(log) as stop:
         try:
             while trainer.iteration < iterations:
                 stats = trainer.iterate()
@@ -424,16 +383,17 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
 RUN_FILES = ("config.json", "progress.csv", "agent.safetensors", TRAINING_STATE, "tensorboard", "snapshots")
 
 
-def parse_arguments(argv=None) -> tuple[TrainConfig, Path, bool]:
+def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, bool]:
     """The run's config and directory and whether it resumes; a user's mistake exits with one line."""
     parser = argparse.ArgumentParser(
         prog="python -m training.meta_train", description=__doc__.splitlines()[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=f"environments: {', '.join(ENV_IDS)}\nalgorithms: {', '.join(ALGORITHMS)}\n"
+        epilog=f"environments: {', '.join(ENV_IDS)}\nalgorithms: {', '.join(ALGORITHMS + GRADIENT_METHODS)}\n"
                "config keys: --show-config prints the resolved config; each of its fields can be --set, "
                "e.g. --set ppo.lr=3e-4")
     parser.add_argument("--env", metavar="ENV", help="task distribution to start a run on (listed below)")
-    parser.add_argument("--algorithm", default="varibad", choices=ALGORITHMS, help="(default: varibad)")
+    parser.add_argument("--algorithm", default="varibad", choices=ALGORITHMS + GRADIENT_METHODS,
+                        help="(default: varibad; cavia and maml adapt by gradient steps, training.gradient_meta_rl)")
     parser.add_argument("--table", choices=TABLES,
                         help="for Meta-World ML1, which thesis table a new run's defaults come from: the HyperX "
                              f"table's ML1 columns or variBAD's table B.4 (default: {TABLES[0]})")
@@ -457,12 +417,18 @@ def parse_arguments(argv=None) -> tuple[TrainConfig, Path, bool]:
         if not (args.resume / "config.json").is_file():
             parser.error(f"no run to resume in {args.resume} (no config.json there)")
         try:
-            config = TrainConfig.from_dict(json.loads((args.resume / "config.json").read_text()))
+            data = json.loads((args.resume / "config.json").read_text())
+            config = (GradientMetaConfig if data.get("algorithm") in GRADIENT_METHODS else TrainConfig).from_dict(data)
         except (ValueError, TypeError, KeyError) as error:
             parser.error(f"{args.resume / 'config.json'} is not a run's config: {error}")
     elif args.env:
+        gradient = args.algorithm in GRADIENT_METHODS
+        for option, given in (("--table", args.table), ("--init-from", args.init_from)):
+            if gradient and given:
+                parser.error(f"{option} is for the PPO-trained algorithms, not {args.algorithm}")
         try:
-            config = default_config(args.env, args.algorithm, args.table or TABLES[0])
+            config = (default_gradient_config(args.env, args.algorithm) if gradient
+                      else default_config(args.env, args.algorithm, args.table or TABLES[0]))
         except ValueError as error:
             parser.error(str(error))
     else:
@@ -492,7 +458,10 @@ def parse_arguments(argv=None) -> tuple[TrainConfig, Path, bool]:
 def main(argv=None) -> None:
     config, run_dir, resume = parse_arguments(argv)
     try:
-        train(config, run_dir, resume=resume)
+        if isinstance(config, GradientMetaConfig):
+            gradient_meta_rl.train(config, run_dir, resume=resume)
+        else:
+            train(config, run_dir, resume=resume)
     except RunSetupError as error:
         raise SystemExit(f"python -m training.meta_train: error: {error}") from None
     except TrainingStopped as stopped:

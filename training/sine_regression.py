@@ -30,12 +30,12 @@ from pathlib import Path
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
-from torch import nn
+
+from fastadapt_ros.gradient_adaptation import METHODS, ContextNetwork, adapt
 
 AMPLITUDE = (0.1, 5.0)
 PHASE = (0.0, math.pi)
 INPUT_RANGE = (-5.0, 5.0)
-METHODS = ("cavia", "maml")
 
 
 @dataclass(frozen=True)
@@ -61,10 +61,7 @@ class SineConfig:
 
 
 def default_sine_config(method: str, context: int) -> SineConfig:
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    if context < (1 if method == "cavia" else 0):
-        raise ValueError(f"{method} needs a context of at least {1 if method == 'cavia' else 0}, got {context}")
+    make_network(SineConfig(method=method, context=context))  # refuses a method or context size it cannot take
     return SineConfig(method=method, context=context, inner_lr=1.0 if method == "cavia" else 0.1)
 
 
@@ -94,63 +91,27 @@ class SineTasks:
         return torch.linspace(*INPUT_RANGE, points).expand(len(self.amplitude), points)[..., None]
 
 
-class ContextNetwork(nn.Module):
-    """An MLP on [x, context]; ``forward`` takes the weights and context explicitly, per task or
-    shared, so that the inner loop can adapt them without touching the module's own."""
-
-    def __init__(self, config: SineConfig):
-        super().__init__()
-        sizes = [1 + config.context, *config.hidden, 1]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes, sizes[1:]))
-        # MAML learns where its extra inputs start; CAVIA's context starts at 0 for every task.
-        self.context_init = nn.Parameter(torch.zeros(config.context)) if config.method == "maml" else None
-        self.context_size = config.context
-
-    def weights(self) -> list[torch.Tensor]:
-        return [p for layer in self.layers for p in (layer.weight, layer.bias)]
-
-    @staticmethod
-    def apply(weights: list[torch.Tensor], x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """y [B, K, 1] for x [B, K, 1] and context [B, C]; a weight is [out, in] (shared) or
-        [B, out, in] (one per task), a bias [out] or [B, out]."""
-        h = torch.cat((x, context[:, None].expand(-1, x.shape[1], -1)), dim=-1)
-        pairs = list(zip(weights[0::2], weights[1::2]))
-        for i, (weight, bias) in enumerate(pairs):
-            h = h @ weight.transpose(-1, -2) + (bias if bias.dim() == 1 else bias[:, None])
-            if i < len(pairs) - 1:
-                h = torch.relu(h)
-        return h
+def make_network(config: SineConfig) -> ContextNetwork:
+    return ContextNetwork(config.method, 1, config.context, config.hidden, 1)
 
 
-def adapt(model: ContextNetwork, config: SineConfig, x: torch.Tensor, y: torch.Tensor, steps: int,
-          create_graph: bool) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """The inner loop: ``steps`` gradient steps on each task's MSE over (x, y) [B, K, 1].
+def adapt_to(network: ContextNetwork, config: SineConfig, x: torch.Tensor, y: torch.Tensor, steps: int,
+             create_graph: bool) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The inner loop on each task's MSE over its shots (x, y) [B, K, 1]."""
+    def task_losses(weights, context):
+        return ((network.apply(weights, x, context) - y) ** 2).mean(dim=(1, 2))
 
-    Returns the weights (shared for CAVIA, [B, ...] per task for MAML) and contexts [B, C].
-    Summing the tasks' losses gives each task's gradient in its own copy of the parameters.
-    Without ``create_graph`` the steps are constants to the outer loss (first order).
-    """
-    tasks, maml = x.shape[0], config.method == "maml"
-    weights = [w.expand(tasks, *w.shape) for w in model.weights()] if maml else model.weights()
-    context = model.context_init.expand(tasks, -1) if maml else torch.zeros(
-        tasks, model.context_size, dtype=x.dtype, requires_grad=True)
-    for _ in range(steps):
-        loss = ((model.apply(weights, x, context) - y) ** 2).mean(dim=(1, 2)).sum()
-        adapted = (weights if maml else []) + ([context] if model.context_size else [])
-        grads = list(torch.autograd.grad(loss, adapted, create_graph=create_graph))
-        if maml:
-            weights = [w - config.inner_lr * grads.pop(0) for w in weights]
-        if model.context_size:
-            context = context - config.inner_lr * grads.pop(0)
-    return weights, context
+    weights, context = network.start(x.shape[0], x.dtype)
+    return adapt(task_losses, weights, context, config.inner_lr, steps, adapt_weights=config.method == "maml",
+                 create_graph=create_graph)
 
 
 def meta_loss(model: ContextNetwork, config: SineConfig, tasks: SineTasks, generator: torch.Generator) -> torch.Tensor:
     """The adapted models' mean error on query points of the tasks they adapted to."""
     x_shots = tasks.sample_inputs(config.shots, generator)
     x_query = tasks.sample_inputs(config.query_points, generator)
-    weights, context = adapt(model, config, x_shots, tasks(x_shots), config.inner_steps,
-                             create_graph=not config.first_order)
+    weights, context = adapt_to(model, config, x_shots, tasks(x_shots), config.inner_steps,
+                                create_graph=not config.first_order)
     return ((model.apply(weights, x_query, context) - tasks(x_query)) ** 2).mean()
 
 
@@ -179,7 +140,7 @@ def evaluate(model: ContextNetwork, config: SineConfig, tasks: int, generator: t
     x_test = batch.evenly_spaced_inputs()
     mse = {}
     for steps in range(1, max_steps + 1):
-        weights, context = adapt(model, config, x, y, steps, create_graph=False)
+        weights, context = adapt_to(model, config, x, y, steps, create_graph=False)
         with torch.no_grad():
             mse[steps] = ((model.apply(weights, x_test, context) - batch(x_test)) ** 2).mean(dim=(1, 2))
     return Evaluation(mse, context.detach(), batch)
@@ -205,7 +166,7 @@ def load_model(path: Path) -> tuple[ContextNetwork, SineConfig]:
         raise ValueError(f"{path}: not a sine-regression model (no sine_config in its metadata)")
     data = json.loads(metadata["sine_config"])
     config = SineConfig(**{**data, "hidden": tuple(data["hidden"])})
-    model = ContextNetwork(config)
+    model = make_network(config)
     model.load_state_dict(state)
     return model, config
 
@@ -216,7 +177,7 @@ def train(config: SineConfig, out: Path, log=print) -> ContextNetwork:
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     validation = torch.Generator().manual_seed(10_000 + config.seed)
-    model = ContextNetwork(config)
+    model = make_network(config)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.outer_lr)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")

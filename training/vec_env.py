@@ -40,8 +40,11 @@ class VecBAMDP:
     def __len__(self) -> int:
         return len(self.envs)
 
-    def start_tasks(self) -> tuple[torch.Tensor, torch.Tensor]:
-        return self._starts([env.start_task() for env in self.envs])
+    def start_tasks(self, tasks: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A new task in every env: its own draw, or env i on ``tasks[i]`` (in the support)."""
+        if tasks is None:
+            return self._starts([env.start_task() for env in self.envs])
+        return self._starts([env.start_task(task) for env, task in zip(self.envs, tasks)])
 
     def next_episodes(self) -> tuple[torch.Tensor, torch.Tensor]:
         return self._starts([env.next_episode() for env in self.envs])

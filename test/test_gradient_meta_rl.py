@@ -1,0 +1,197 @@
+"""CAVIA and MAML in RL: the linear baseline, the inner policy-gradient step, TRPO's trust region,
+the outer gradient through the inner step, and a short run through ``training.meta_train``."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from fastadapt_ros import linear_baseline
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, load_context_policy
+from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture, Episodes
+from training.gradient_meta_rl import GradientMetaConfig, GradientMetaTrainer, default_gradient_config
+from training.trpo import TRPOConfig, conjugate_gradient, trpo_step
+
+
+def random_episodes(tasks=2, rollouts=3, steps=5, obs_size=2, action_size=2, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    return Episodes(torch.randn(tasks, rollouts, steps, obs_size, generator=g, dtype=dtype),
+                    torch.randn(tasks, rollouts, steps, action_size, generator=g, dtype=dtype),
+                    torch.randn(tasks, rollouts, steps, generator=g, dtype=dtype))
+
+
+def tiny_policy(method: str, context: int, **changes) -> ContextPolicy:
+    torch.manual_seed(0)
+    arch = ContextPolicyArchitecture(method=method, context_size=context, hidden=(8,), inner_lr=0.5, **changes)
+    return ContextPolicy(arch, 2, 2).double()
+
+
+def test_the_baseline_is_each_tasks_least_squares_fit_of_its_returns():
+    episodes = random_episodes(steps=7)
+    values = linear_baseline.fitted_values(episodes.obs, episodes.rewards, 0.9)
+    for task in range(2):
+        phi = linear_baseline.features(episodes.obs[task]).reshape(-1, 8).numpy()
+        returns = linear_baseline.discounted_returns(episodes.rewards[task], 0.9).reshape(-1).numpy()
+        coefficients = np.linalg.solve(phi.T @ phi + 1e-5 * np.eye(8), phi.T @ returns)
+        np.testing.assert_allclose(values[task].reshape(-1).numpy(), phi @ coefficients, rtol=1e-6, atol=1e-8)
+    rewards = torch.tensor([1.0, 2.0, 3.0])
+    assert linear_baseline.discounted_returns(rewards, 0.5).tolist() == [1 + 0.5 * 2 + 0.25 * 3, 2 + 1.5, 3]
+    values = torch.tensor([0.5, 1.0, 2.0])
+    # λ = 1: the advantage is the return minus the value; λ = 0: the one-step TD error.
+    assert linear_baseline.gae(rewards, values, 0.5, 1.0).tolist() == pytest.approx([2.75 - 0.5, 3.5 - 1, 3 - 2])
+    assert linear_baseline.gae(rewards, values, 0.5, 0.0).tolist() == pytest.approx([1 + 0.5 - 0.5, 2 + 1 - 1, 1])
+
+
+@pytest.mark.parametrize("method,context", [("cavia", 3), ("maml", 1)])
+def test_the_inner_step_follows_the_finite_difference_gradient_of_the_policy_gradient_loss(method, context):
+    policy = tiny_policy(method, context)
+    episodes = random_episodes()
+    start, start_context = policy.start(2)
+    parameters, adapted = policy.adapted_parameters(episodes, start, start_context)
+    adapted = adapted.detach()
+    losses = policy.task_losses(episodes)
+    eps = 1e-6
+    base = start_context.detach()
+    for task in range(2):
+        bump = torch.zeros_like(base)
+        bump[task, 0] = eps
+        with torch.no_grad():
+            slope = (losses(start, base + bump) - losses(start, base - bump))[task] / (2 * eps)
+        assert float(adapted[task, 0]) == pytest.approx(float(base[task, 0] - 0.5 * slope), abs=1e-7)
+    if method == "cavia":  # the weights and the standard deviation are the policy's own, untouched
+        assert all(p is q for p, q in zip(parameters, [*policy.network.weights(), policy.log_std]))
+    else:  # every task moved its own copy of every weight, the log standard deviation included
+        assert parameters[0].shape == (2, *policy.network.layers[0].weight.shape)
+        assert parameters[-1].shape == (2, 2) and not torch.equal(parameters[-1][0], parameters[-1][1])
+
+
+def test_the_outer_gradient_goes_through_the_inner_policy_gradient_step():
+    policy = tiny_policy("cavia", 2)
+    before, after = random_episodes(seed=1), random_episodes(seed=2)
+
+    def outer():
+        start, context = policy.start(2)
+        parameters, context = policy.adapted_parameters(before, start, context, create_graph=True)
+        return policy.distribution(parameters, context, after.obs.flatten(1, 2)).log_prob(
+            after.actions.flatten(1, 2)).sum(-1).mean()
+
+    weight = policy.network.layers[0].weight
+    column = weight.shape[1] - 1  # a weight from the context into the network
+    gradient = torch.autograd.grad(outer(), weight)[0][3, column]
+    eps = 1e-6
+    with torch.no_grad():
+        weight[3, column] += eps
+    up = outer().detach()
+    with torch.no_grad():
+        weight[3, column] -= 2 * eps
+    down = outer().detach()
+    assert abs(float(gradient)) > 1e-6
+    assert float(gradient) == pytest.approx(float((up - down) / (2 * eps)), rel=1e-5)
+
+
+def test_conjugate_gradient_solves_a_positive_definite_system():
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    matrix = a @ a.T + 0.5 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(6, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(conjugate_gradient(lambda v: matrix @ v, b, iterations=6), torch.linalg.solve(matrix, b))
+
+
+def test_trpo_improves_the_surrogate_within_the_kl_constraint():
+    torch.manual_seed(0)
+    mean = torch.nn.Parameter(torch.zeros(3, dtype=torch.float64))
+    target = torch.tensor([3.0, -2.0, 1.0], dtype=torch.float64)
+    old = torch.distributions.Normal(mean.detach().clone(), 1.0)
+
+    def surrogate():
+        return ((mean - target) ** 2).sum()
+
+    def kl():
+        return torch.distributions.kl_divergence(torch.distributions.Normal(mean, 1.0), old).sum()
+
+    before = float(surrogate().detach())
+    config = TRPOConfig(max_kl=0.01)
+    step = trpo_step([mean], surrogate, kl, config)
+    assert 0 < step.kl <= config.max_kl and step.step_fraction > 0
+    assert float(surrogate().detach()) == pytest.approx(before - step.improvement) and step.improvement > 0
+    # The full step sits on the trust region's edge: for unit Gaussians KL = |Δμ|² / 2.
+    assert float((mean.detach() ** 2).sum() / 2) == pytest.approx(step.kl)
+    assert step.kl == pytest.approx(config.max_kl * step.step_fraction ** 2, rel=1e-3)
+
+
+def test_the_thesis_settings():
+    nav = default_gradient_config("Navigation2D", "cavia")
+    assert (nav.tasks_per_batch, nav.policy.rollouts_per_step, nav.policy.context_size, nav.policy.hidden,
+            nav.policy.inner_lr, nav.iterations) == (20, 20, 5, (100, 100), 1.0, 500)
+    cheetah = default_gradient_config("HalfCheetahVel", "cavia")
+    assert (cheetah.tasks_per_batch, cheetah.policy.context_size, cheetah.policy.inner_lr) == (40, 50, 10.0)
+    maml = default_gradient_config("HalfCheetahDir", "maml")
+    assert (maml.policy.method, maml.policy.context_size, maml.policy.inner_lr) == ("maml", 0, 0.1)
+    assert GradientMetaConfig.from_dict(json.loads(nav.to_json())) == nav
+    with pytest.raises(ValueError, match="unknown env"):
+        default_gradient_config("Nowhere", "cavia")
+
+
+def small(config: GradientMetaConfig, **changes) -> GradientMetaConfig:
+    return replace(config, tasks_per_batch=3, eval_tasks=3, eval_steps=2, eval_interval=2, num_threads=1,
+                   policy=replace(config.policy, rollouts_per_step=4, hidden=(16,)), **changes)
+
+
+def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(tmp_path, capsys):
+    from training.meta_train import main
+
+    run = tmp_path / "run"
+    sets = ["tasks_per_batch=3", "eval_tasks=3", "eval_steps=2", "eval_interval=2", "num_threads=1",
+            "policy.rollouts_per_step=4", "policy.hidden=[16]", "save_period_s=0"]
+    main(["--env", "Navigation2D", "--algorithm", "cavia", "--out", str(run), "--set", "iterations=2",
+          *sum((["--set", s] for s in sets), [])])
+    rows = (run / "progress.csv").read_text().splitlines()
+    assert len(rows) == 3 and "eval/after_2_steps" in rows[0]
+    policy, info = load_context_policy(run / "agent.safetensors")
+    assert info.algorithm == "cavia" and info.architecture.rollouts_per_step == 4 and info.frames == 2 * 2 * 3 * 4 * 100
+    with pytest.raises(CheckpointError, match="a cavia checkpoint, which adapts by gradient steps"):
+        load_checkpoint(run / "agent.safetensors")
+    main(["--resume", str(run), "--set", "iterations=3"])
+    rows = (run / "progress.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
+    assert "resuming" in capsys.readouterr().out
+    for argv, message in ((["--env", "Navigation2D", "--algorithm", "maml", "--table", "b4"], "--table is for"),
+                          (["--env", "Navigation2D", "--algorithm", "cavia", "--set", "policy.width=3"],
+                           "unknown config field")):
+        with pytest.raises(SystemExit) as stop:
+            main(argv + ["--out", str(tmp_path / "other")])
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["cavia", "maml"])
+def test_the_trainers_outer_step_is_second_order_unless_asked_otherwise(method):
+    """One iteration from the same seed moves the policy differently at first and second order:
+    the surrogate and KL the trainer hands TRPO go through the inner step."""
+    config = small(default_gradient_config("Navigation2D", method), iterations=1)
+    moved = {}
+    for first_order in (False, True):
+        trainer = GradientMetaTrainer(replace(config, first_order=first_order))
+        start = [p.detach().clone() for p in trainer.policy.parameters()]
+        stats = trainer.iterate()
+        assert stats["trpo/step_fraction"] > 0
+        moved[first_order] = torch.cat([(p.detach() - s).flatten() for p, s in zip(trainer.policy.parameters(), start)])
+    assert not torch.allclose(moved[False], moved[True])
+    returns = trainer.evaluate(steps=2)
+    assert returns.shape == (3, 3) and np.isfinite(returns).all()
+
+
+def test_meta_training_makes_the_inner_step_pay_more():
+    """After a few iterations on 2D navigation the inner step on the test tasks gains more return
+    than the same step gains for the untrained policy."""
+    config = small(default_gradient_config("Navigation2D", "cavia"), iterations=6)
+    config = replace(config, policy=replace(config.policy, rollouts_per_step=10), tasks_per_batch=10, eval_tasks=10)
+    trainer = GradientMetaTrainer(config)
+    untrained = trainer.evaluate(steps=1)
+    for _ in range(config.iterations):
+        trainer.iterate()
+    trained = trainer.evaluate(steps=1)
+    assert trained[1].mean() - trained[0].mean() > untrained[1].mean() - untrained[0].mean()
+    assert trained[1].mean() > untrained[1].mean()

@@ -1,0 +1,298 @@
+"""Meta-train CAVIA or MAML in RL (thesis section 5.3), as Finn et al.'s protocol does.
+
+    python -m training.meta_train --env Navigation2D --algorithm cavia [--set policy.context_size=2]
+
+Each iteration draws ``tasks_per_batch`` tasks and, for each, rolls out ``rollouts_per_step``
+episodes with the starting parameters (CAVIA: context 0), takes one policy-gradient step on them
+(``ContextPolicy.adapted_parameters``, the step the policy node takes) and rolls out as many
+episodes again with the adapted parameters. The outer update is a TRPO step on the adapted
+policy's surrogate loss, differentiated through the inner step (second order unless
+``first_order``), with GAE over a linear baseline fitted per task. The agent kept in
+``agent.safetensors`` is the one whose adapted training return was best (as the thesis keeps
+its best model); ``last.safetensors`` is the latest. Evaluations report the mean episode return
+on ``eval_tasks`` fixed new tasks after 0 .. ``eval_steps`` inner steps.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.distributions import kl_divergence
+
+from fastadapt_ros import linear_baseline
+from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
+from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture, Episodes
+from fastadapt_ros.gradient_adaptation import METHODS
+from sim_bridge.registry import make_env
+from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
+from training.run_logger import RunLogger
+from training.training_state import load_training_state, save_training_state
+from training.trpo import TRPOConfig, trpo_step
+from training.vec_env import VecBAMDP
+
+TRAINING_STATE = "training_state.safetensors"
+
+
+@dataclass(frozen=True)
+class GradientMetaConfig:
+    env_id: str = "Navigation2D"
+    algorithm: str = "cavia"
+    seed: int = 0
+    #: Meta-iterations (outer updates); the thesis trains for 500.
+    iterations: int = 500
+    tasks_per_batch: int = 20
+    policy: ContextPolicyArchitecture = field(default_factory=ContextPolicyArchitecture)
+    trpo: TRPOConfig = field(default_factory=TRPOConfig)
+    #: Treat the inner step as a constant in the outer gradient.
+    first_order: bool = False
+    #: Iterations between evaluations on the fixed test tasks, after 0 .. eval_steps inner steps.
+    eval_interval: int = 25
+    eval_tasks: int = 40
+    eval_steps: int = 3
+    #: Wall-clock seconds between saves of the training state (and at the end and on a signal).
+    save_period_s: float = 120.0
+    num_threads: int = 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "GradientMetaConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown config fields {', '.join(sorted(unknown))}")
+        values = dict(data)
+        if "policy" in values:
+            values["policy"] = ContextPolicyArchitecture.from_dict(values["policy"])
+        if "trpo" in values:
+            values["trpo"] = TRPOConfig(**values["trpo"])
+        return cls(**values)
+
+
+def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
+    """The thesis's settings (section 5.3): 2D navigation with 5 context parameters, 20 tasks of
+    20 rollouts; HalfCheetahDir/Vel with 50 context parameters and inner lr 10, 40 tasks of 20
+    rollouts of 200 steps. MAML's inner lr is Finn et al.'s 0.1; the discount is the thesis's
+    code's 0.95 for navigation and Finn et al.'s 0.99 for the cheetah; 2 x 100 ReLU policies."""
+    if algorithm not in METHODS:
+        raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(METHODS)}")
+    make_env(env_id)  # an unknown env is refused here, with the choices
+    cheetah = env_id in ("HalfCheetahDir", "HalfCheetahVel")
+    maml = algorithm == "maml"
+    policy = ContextPolicyArchitecture(
+        method=algorithm, context_size=0 if maml else (50 if cheetah else 5),
+        inner_lr=0.1 if maml else (10.0 if cheetah else 1.0), gamma=0.99 if cheetah else 0.95)
+    return GradientMetaConfig(env_id=env_id, algorithm=algorithm, policy=policy,
+                              tasks_per_batch=40 if cheetah else 20)
+
+
+class EpisodeSampler:
+    """Episodes of given tasks, ``rollouts`` per task, stepped together in one process."""
+
+    def __init__(self, env_id: str, tasks: int, rollouts: int, seed: int):
+        self.tasks, self.rollouts = tasks, rollouts
+        self.envs = VecBAMDP(env_id, tasks * rollouts, 1, seed)
+        space = self.envs.action_spec
+        self.low, self.high = (torch.as_tensor(b, dtype=torch.float32) for b in (space.low, space.high))
+        self.horizon = self.envs.horizon
+
+    def sample(self, policy: ContextPolicy, tasks: np.ndarray, parameters: list[torch.Tensor],
+               context: torch.Tensor, generator: torch.Generator) -> Episodes:
+        """One episode per rollout of each task, acting by sampling from the policy under each
+        task's (parameters, context); actions are kept as sampled and applied clipped to the box."""
+        b, r = self.tasks, self.rollouts
+        obs, _ = self.envs.start_tasks(np.repeat(tasks, r, axis=0))
+        observations, actions, rewards = [], [], []
+        with torch.no_grad():
+            for _ in range(self.horizon):
+                distribution = policy.distribution(parameters, context, obs.reshape(b, r, -1))
+                action = distribution.mean + distribution.stddev * torch.randn(
+                    distribution.mean.shape, generator=generator)
+                next_obs, reward, _ = self.envs.step(torch.maximum(torch.minimum(action.reshape(b * r, -1),
+                                                                                 self.high), self.low))
+                observations.append(obs.reshape(b, r, -1))
+                actions.append(action)
+                rewards.append(reward.reshape(b, r))
+                obs = next_obs
+        return Episodes(torch.stack(observations, 2), torch.stack(actions, 2), torch.stack(rewards, 2))
+
+
+class GradientMetaTrainer:
+    def __init__(self, config: GradientMetaConfig):
+        self.config = config
+        torch.manual_seed(config.seed)
+        torch.set_num_threads(config.num_threads)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.task_rng = np.random.default_rng(config.seed)
+        arch = config.policy
+        self.sampler = EpisodeSampler(config.env_id, config.tasks_per_batch, arch.rollouts_per_step, config.seed)
+        spec = self.sampler.envs
+        self.observation_spec, self.action_spec = spec.observation_spec, spec.action_spec
+        self.policy = ContextPolicy(arch, self.observation_spec.size, self.action_spec.network_size)
+        self.env = make_env(config.env_id)
+        # The same new tasks at every evaluation (their own seed), so that the curve compares.
+        test_rng = np.random.default_rng(1_000_003 + config.seed)
+        self.test_tasks = np.stack([self.env.sample_task(test_rng) for _ in range(config.eval_tasks)])
+        self.iteration, self.frames, self.wall_s = 0, 0, 0.0
+        self.best_return, self.best_state = -math.inf, None
+
+    @property
+    def frames_per_iteration(self) -> int:
+        return 2 * self.config.tasks_per_batch * self.config.policy.rollouts_per_step * self.sampler.horizon
+
+    def iterate(self) -> dict[str, float]:
+        config, policy = self.config, self.policy
+        tasks = np.stack([self.env.sample_task(self.task_rng) for _ in range(config.tasks_per_batch)])
+        start, context = policy.start(config.tasks_per_batch)
+        before = self.sampler.sample(policy, tasks, start, context, self.generator)
+        adapted, adapted_context = policy.adapted_parameters(before, start, context)
+        after = self.sampler.sample(policy, tasks, [p.detach() for p in adapted], adapted_context.detach(),
+                                    self.generator)
+        obs, actions = after.obs.flatten(1, 2), after.actions.flatten(1, 2)
+        with torch.no_grad():  # the outer advantages' baseline is fitted to the episodes they score
+            values = linear_baseline.fitted_values(after.obs, after.rewards, config.policy.gamma)
+            advantages = linear_baseline.gae(after.rewards, values, config.policy.gamma,
+                                             config.policy.gae_lambda).flatten(1)
+            advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
+            old = policy.distribution([p.detach() for p in adapted], adapted_context.detach(), obs)
+            old_log_probs = old.log_prob(actions).sum(-1)
+
+        def adapted_distribution():
+            parameters, context = policy.start(config.tasks_per_batch)
+            parameters, context = policy.adapted_parameters(before, parameters, context,
+                                                            create_graph=not config.first_order)
+            return policy.distribution(parameters, context, obs)
+
+        def surrogate():
+            ratio = torch.exp(adapted_distribution().log_prob(actions).sum(-1) - old_log_probs)
+            return -(ratio * advantages).mean()
+
+        def kl():
+            # Averaged over the action's dimensions too, as the thesis's code does: its max_kl
+            # bounds the KL per dimension.
+            return kl_divergence(adapted_distribution(), old).mean()
+
+        step = trpo_step(list(policy.parameters()), surrogate, kl, config.trpo)
+        self.iteration += 1
+        self.frames += self.frames_per_iteration
+        returns_before, returns_after = (float(e.rewards.sum(-1).mean()) for e in (before, after))
+        if returns_after > self.best_return:
+            self.best_return = returns_after
+            self.best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        return {"return/before": returns_before, "return/after": returns_after, "trpo/improvement": step.improvement,
+                "trpo/kl": step.kl, "trpo/step_fraction": step.step_fraction}
+
+    def evaluate(self, policy: ContextPolicy | None = None, steps: int | None = None) -> np.ndarray:
+        """Mean episode return per test task after 0 .. steps inner steps, [steps + 1, tasks].
+
+        Each step adapts on the episodes just collected with the parameters of the step before,
+        as a deployed agent does; the test tasks and the actions' noise are the same every time.
+        """
+        policy = policy or self.policy
+        steps = self.config.eval_steps if steps is None else steps
+        config = self.config
+        sampler = EpisodeSampler(config.env_id, config.eval_tasks, config.policy.rollouts_per_step, config.seed + 1)
+        generator = torch.Generator().manual_seed(config.seed + 1)
+        parameters, context = policy.start(config.eval_tasks)
+        returns = []
+        for step in range(steps + 1):
+            episodes = sampler.sample(policy, self.test_tasks, parameters, context, generator)
+            returns.append(episodes.rewards.sum(-1).mean(1).numpy())
+            if step < steps:
+                parameters, context = policy.adapted_parameters(episodes, parameters, context)
+                parameters, context = [p.detach() for p in parameters], context.detach().requires_grad_()
+                if policy.adapts_weights:
+                    parameters = [p.requires_grad_() for p in parameters]
+        return np.stack(returns)
+
+    def checkpoint_info(self) -> CheckpointInfo:
+        return CheckpointInfo(self.config.env_id, self.config.algorithm, self.config.policy, self.observation_spec,
+                              self.action_spec, self.frames, self.config.to_dict(),
+                              {"best_adapted_training_return": self.best_return})
+
+    def best_policy(self) -> ContextPolicy:
+        best = ContextPolicy(self.config.policy, self.observation_spec.size, self.action_spec.network_size)
+        best.load_state_dict(self.best_state if self.best_state is not None else self.policy.state_dict())
+        return best
+
+    def training_state(self) -> dict:
+        return {"config": self.config.to_dict(), "iteration": self.iteration, "frames": self.frames,
+                "wall_s": self.wall_s,
+                "policy": self.policy.state_dict(), "best_return": self.best_return, "best_state": self.best_state,
+                "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state(),
+                        "tasks": self.task_rng.bit_generator.state},
+                "envs": [env.rng_state() for env in self.sampler.envs.envs]}
+
+    def load_training_state(self, state: dict) -> None:
+        if GradientMetaConfig.from_dict(state["config"]).policy != self.config.policy:
+            raise ValueError("the run's saved policy architecture differs from the config's")
+        self.iteration, self.frames, self.wall_s = state["iteration"], state["frames"], state["wall_s"]
+        self.policy.load_state_dict(state["policy"])
+        self.best_return, self.best_state = state["best_return"], state["best_state"]
+        torch.set_rng_state(state["rng"]["torch"])
+        self.generator.set_state(state["rng"]["generator"])
+        self.task_rng.bit_generator.state = state["rng"]["tasks"]
+        for env, env_state in zip(self.sampler.envs.envs, state["envs"]):
+            env.set_rng_state(env_state)
+
+
+def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = False) -> GradientMetaTrainer:
+    """Train into ``run_dir``; with ``resume``, continue the run saved there. Raises
+    ``TrainingStopped`` when SIGINT or SIGTERM stopped it (saved, to be resumed) and
+    ``RunSetupError`` before writing anything when it cannot start."""
+    try:
+        trainer = GradientMetaTrainer(config)
+        if resume:
+            trainer.load_training_state(load_training_state(run_dir / TRAINING_STATE))
+    except ValueError as error:
+        raise RunSetupError(str(error)) from error
+    if resume:
+        log(f"resuming {run_dir} at iteration {trainer.iteration}, {trainer.frames:,} frames")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(config.to_json())
+    columns = ["iteration", "frames", "fps", "wall_s", "return/before", "return/after", "trpo/improvement",
+               "trpo/kl", "trpo/step_fraction"] + [f"eval/after_{k}_steps" for k in range(config.eval_steps + 1)]
+    logger = RunLogger(run_dir, columns, config.iterations * trainer.frames_per_iteration,
+                       resume_after=trainer.iteration if resume else None, echo=log)
+    start, start_frames, last_save = time.monotonic(), trainer.frames, time.monotonic()
+    previous_wall = trainer.wall_s
+
+    def save():
+        trainer.wall_s = previous_wall + time.monotonic() - start
+        save_training_state(run_dir / TRAINING_STATE, trainer.training_state())
+        save_checkpoint(run_dir / "agent.safetensors", trainer.best_policy(), trainer.checkpoint_info())
+        save_checkpoint(run_dir / "last.safetensors", trainer.policy, trainer.checkpoint_info())
+
+    with StopOnSignal(log) as stop:
+        try:
+            while trainer.iteration < config.iterations:
+                stats = trainer.iterate()
+                last = trainer.iteration == config.iterations
+                elapsed = time.monotonic() - start
+                row = {"iteration": trainer.iteration, "frames": trainer.frames,
+                       "fps": round((trainer.frames - start_frames) / elapsed, 1),
+                       "wall_s": round(previous_wall + elapsed, 1), **stats}
+                if trainer.iteration % config.eval_interval == 0 or last:
+                    row.update({f"eval/after_{k}_steps": float(r.mean()) for k, r in enumerate(trainer.evaluate())})
+                logger.log(row)
+                if last or stop.signum is not None or time.monotonic() - last_save >= config.save_period_s:
+                    save()
+                    last_save = time.monotonic()
+                if stop.signum is not None:
+                    break
+        finally:
+            logger.close()
+    if stop.signum is not None:
+        raise TrainingStopped(stop.signum, trainer.frames)
+    return trainer
