@@ -195,3 +195,48 @@ def test_meta_training_makes_the_inner_step_pay_more():
     trained = trainer.evaluate(steps=1)
     assert trained[1].mean() - trained[0].mean() > untrained[1].mean() - untrained[0].mean()
     assert trained[1].mean() > untrained[1].mean()
+
+
+@pytest.mark.parametrize("method", ["cavia", "maml"])
+def test_the_deployed_adaptation_takes_the_trainers_step_on_the_same_episodes(method):
+    """Fed one step at a time, as a policy node feeds it, each task's episodes give the context
+    (and MAML's weights) that the trainer's batched inner step gives."""
+    from fastadapt_ros.context_adaptation import ContextAdaptation
+
+    config = small(default_gradient_config("Navigation2D", method))
+    config = replace(config, policy=replace(config.policy, inner_steps=1, context_size=2))
+    trainer = GradientMetaTrainer(config)
+    policy, sampler = trainer.policy, trainer.sampler
+    start, context = policy.start(config.tasks_per_batch)
+    tasks = trainer.test_tasks[:config.tasks_per_batch]
+    episodes = sampler.sample(policy, tasks, start, context, torch.Generator().manual_seed(5))
+    batched, batched_context = policy.adapted_parameters(episodes, start, context)
+    for task in range(config.tasks_per_batch):
+        deployed = ContextAdaptation(policy, sampler.horizon, deterministic_after_adapting=True)
+        deployed.record(episodes.obs[task, 0, 0].numpy(), episodes.actions[task, 0, 0].numpy(), 0.0)
+        assert deployed.end_episode() is None  # a cut episode is dropped, not learnt from
+        updates = []
+        for rollout in range(config.policy.rollouts_per_step):
+            for t in range(sampler.horizon):
+                deployed.record(episodes.obs[task, rollout, t].numpy(), episodes.actions[task, rollout, t].numpy(),
+                                float(episodes.rewards[task, rollout, t]))
+            updates.append(deployed.end_episode())
+        assert updates[:-1] == [None] * (config.policy.rollouts_per_step - 1)
+        update = updates[-1]
+        np.testing.assert_allclose(update.context, batched_context[task].detach().numpy(), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(update.returns_before, episodes.rewards[task].sum(-1).numpy(), rtol=1e-6)
+        if method == "maml":
+            for mine, theirs in zip(deployed.parameters, batched):
+                np.testing.assert_allclose(mine[0].numpy(), theirs[task].detach().numpy(), rtol=1e-5, atol=1e-6)
+            assert update.weight_change > 0
+        else:
+            assert update.weight_change == 0.0
+        assert deployed.done_adapting
+        obs = episodes.obs[task, 0, 3].numpy()
+        mean = policy.distribution(deployed.parameters, deployed.context, torch.as_tensor(obs)[None, None]).mean
+        np.testing.assert_array_equal(deployed.act(obs), mean.detach().reshape(-1).numpy())
+        for t in range(sampler.horizon):  # after the last inner step nothing more is collected
+            deployed.record(obs, np.zeros(2), 0.0)
+        assert deployed.end_episode() is None and deployed.steps_taken == 1
+        deployed.new_task()
+        assert deployed.steps_taken == 0 and not deployed.context.any()
