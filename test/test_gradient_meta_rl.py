@@ -151,9 +151,18 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
     rows = (run / "progress.csv").read_text().splitlines()
     assert len(rows) == 3 and "eval/after_2_steps" in rows[0]
     policy, info = load_context_policy(run / "agent.safetensors")
-    assert info.algorithm == "cavia" and info.architecture.rollouts_per_step == 4 and info.frames == 2 * 2 * 3 * 4 * 100
+    assert info.algorithm == "cavia" and info.architecture.rollouts_per_step == 4
+    per_iteration = 2 * 3 * 4 * 100  # before and after, 3 tasks, 4 rollouts, 100 steps
+    best = max((1, 2), key=lambda i: float(rows[i].split(",")[5]))  # return/after
+    assert info.frames == best * per_iteration
+    assert load_context_policy(run / "last.safetensors")[1].frames == 2 * per_iteration
     with pytest.raises(CheckpointError, match="a cavia checkpoint, which adapts by gradient steps"):
         load_checkpoint(run / "agent.safetensors")
+    from training.evaluate import main as evaluate
+
+    evaluate([str(run / "agent.safetensors"), "--tasks", "2", "--steps", "1"])
+    out = capsys.readouterr().out
+    assert "2 new tasks, 4 episodes" in out and "after 1 step(s): return" in out
     main(["--resume", str(run), "--set", "iterations=3"])
     rows = (run / "progress.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, load_context_policy, read_checkpoint_info
+from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import make_env
 from training.vec_env import VecBAMDP
 
@@ -219,9 +220,13 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=positive_int,
                         help="episodes per task (default: 1.5 x trained, at least +1)")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean/mode")
+    parser.add_argument("--steps", type=positive_int, default=3,
+                        help="CAVIA and MAML: inner gradient steps to adapt by, each on fresh episodes (default 3)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
+        if read_checkpoint_info(args.checkpoint).algorithm in GRADIENT_METHODS:
+            return report_gradient_adaptation(args, parser)
         agent, info = load_checkpoint(args.checkpoint)
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
@@ -237,6 +242,23 @@ def main(argv=None) -> None:
     print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {describe_tasks(tasks, args.train_tasks)}, "
           f"{'deterministic' if deterministic else 'sampled'} actions; trained on {trained} episode(s) per task")
     report(rollout, trained, exact=tasks is None and deterministic, task_names=make_env(info.env_id).task_names)
+
+
+def report_gradient_adaptation(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    """A CAVIA or MAML checkpoint: the return after 0 .. --steps inner steps, each on fresh episodes."""
+    from training.gradient_meta_rl import evaluate_checkpoint
+
+    if args.each_task or args.train_tasks or args.episodes:
+        parser.error("--each-task, --train-tasks and --episodes are for belief agents; a CAVIA or MAML "
+                     "agent is evaluated by --steps on --tasks new tasks")
+    policy, info = load_context_policy(args.checkpoint)
+    tasks = args.tasks or info.training_config["eval_tasks"]
+    returns = evaluate_checkpoint(policy, info, tasks, args.steps, args.seed)
+    print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {tasks} new tasks, "
+          f"{info.architecture.rollouts_per_step} episodes with sampled actions before each step")
+    for step, per_task in enumerate(returns):
+        mean, low, high = confidence_interval(per_task)
+        print(f"  after {step} step(s): return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import dataclasses
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -145,7 +145,7 @@ class GradientMetaTrainer:
         test_rng = np.random.default_rng(1_000_003 + config.seed)
         self.test_tasks = np.stack([self.env.sample_task(test_rng) for _ in range(config.eval_tasks)])
         self.iteration, self.frames, self.wall_s = 0, 0, 0.0
-        self.best_return, self.best_state = -math.inf, None
+        self.best_return, self.best_frames, self.best_state = -math.inf, 0, None
 
     @property
     def frames_per_iteration(self) -> int:
@@ -188,7 +188,7 @@ class GradientMetaTrainer:
         self.frames += self.frames_per_iteration
         returns_before, returns_after = (float(e.rewards.sum(-1).mean()) for e in (before, after))
         if returns_after > self.best_return:
-            self.best_return = returns_after
+            self.best_return, self.best_frames = returns_after, self.frames
             self.best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         return {"return/before": returns_before, "return/after": returns_after, "trpo/improvement": step.improvement,
                 "trpo/kl": step.kl, "trpo/step_fraction": step.step_fraction}
@@ -216,9 +216,10 @@ class GradientMetaTrainer:
                     parameters = [p.requires_grad_() for p in parameters]
         return np.stack(returns)
 
-    def checkpoint_info(self) -> CheckpointInfo:
+    def checkpoint_info(self, best: bool) -> CheckpointInfo:
+        """Of the kept agent (``best``: trained for ``best_frames``) or of the latest."""
         return CheckpointInfo(self.config.env_id, self.config.algorithm, self.config.policy, self.observation_spec,
-                              self.action_spec, self.frames, self.config.to_dict(),
+                              self.action_spec, self.best_frames if best else self.frames, self.config.to_dict(),
                               {"best_adapted_training_return": self.best_return})
 
     def best_policy(self) -> ContextPolicy:
@@ -229,7 +230,8 @@ class GradientMetaTrainer:
     def training_state(self) -> dict:
         return {"config": self.config.to_dict(), "iteration": self.iteration, "frames": self.frames,
                 "wall_s": self.wall_s,
-                "policy": self.policy.state_dict(), "best_return": self.best_return, "best_state": self.best_state,
+                "policy": self.policy.state_dict(), "best_return": self.best_return, "best_frames": self.best_frames,
+                "best_state": self.best_state,
                 "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state(),
                         "tasks": self.task_rng.bit_generator.state},
                 "envs": [env.rng_state() for env in self.sampler.envs.envs]}
@@ -239,12 +241,22 @@ class GradientMetaTrainer:
             raise ValueError("the run's saved policy architecture differs from the config's")
         self.iteration, self.frames, self.wall_s = state["iteration"], state["frames"], state["wall_s"]
         self.policy.load_state_dict(state["policy"])
-        self.best_return, self.best_state = state["best_return"], state["best_state"]
+        self.best_return, self.best_frames, self.best_state = (state["best_return"], state["best_frames"],
+                                                               state["best_state"])
         torch.set_rng_state(state["rng"]["torch"])
         self.generator.set_state(state["rng"]["generator"])
         self.task_rng.bit_generator.state = state["rng"]["tasks"]
         for env, env_state in zip(self.sampler.envs.envs, state["envs"]):
             env.set_rng_state(env_state)
+
+
+def evaluate_checkpoint(policy: ContextPolicy, info: CheckpointInfo, tasks: int, steps: int,
+                        seed: int) -> np.ndarray:
+    """Mean episode return on ``tasks`` new tasks after 0 .. ``steps`` inner steps, [steps + 1, tasks],
+    as the run's evaluations measure it (sampled actions, ``rollouts_per_step`` episodes per step)."""
+    config = replace(GradientMetaConfig.from_dict(info.training_config), eval_tasks=tasks, eval_steps=steps,
+                     seed=seed, tasks_per_batch=1, num_threads=1)
+    return GradientMetaTrainer(config).evaluate(policy=policy)
 
 
 def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = False) -> GradientMetaTrainer:
@@ -271,8 +283,8 @@ def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = F
     def save():
         trainer.wall_s = previous_wall + time.monotonic() - start
         save_training_state(run_dir / TRAINING_STATE, trainer.training_state())
-        save_checkpoint(run_dir / "agent.safetensors", trainer.best_policy(), trainer.checkpoint_info())
-        save_checkpoint(run_dir / "last.safetensors", trainer.policy, trainer.checkpoint_info())
+        save_checkpoint(run_dir / "agent.safetensors", trainer.best_policy(), trainer.checkpoint_info(best=True))
+        save_checkpoint(run_dir / "last.safetensors", trainer.policy, trainer.checkpoint_info(best=False))
 
     with StopOnSignal(log) as stop:
         try:
