@@ -143,3 +143,20 @@ def test_the_command_line_refuses_bad_input_in_one_line(tmp_path, capsys):
     (tmp_path / "bad.safetensors").write_bytes(b"not a model")
     with pytest.raises(ValueError, match="not a readable safetensors file"):
         load_model(tmp_path / "bad.safetensors")
+
+
+def test_the_table_trains_every_row_once_and_reuses_finished_runs(tmp_path):
+    from training.sine_regression import run_table
+
+    lines = []
+    table = run_table(tmp_path, iterations=20, log=lines.append, tasks=50)
+    rows = table.strip().splitlines()[2:]
+    assert [r.split(" | ")[0:2] for r in rows] == [["| CAVIA", c] for c in ("1", "2", "3", "4", "5", "50")] + \
+        [["| MAML", c] for c in ("0", "1", "2", "3", "4", "5", "50")]
+    assert all((tmp_path / name).stat().st_size > 0 for name in ("table.md", "steps.md", "sine_steps.png",
+                                                                  "sine_context.png"))
+    lines.clear()
+    assert run_table(tmp_path, iterations=20, log=lines.append, tasks=50) == table  # nothing trained again
+    assert sum("finished, reused" in line for line in lines) == 13
+    with pytest.raises(ValueError, match="holds a run of other settings"):
+        run_table(tmp_path, iterations=30, tasks=50)

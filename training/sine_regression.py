@@ -208,10 +208,10 @@ THESIS_TABLE = {"cavia": {1: 0.84, 2: 0.21, 3: 0.20, 4: 0.19, 5: 0.19, 50: 0.19}
 TEST_TASKS, TEST_SEED = 1000, 12345
 
 
-def run_table(out: Path, iterations: int, log=print) -> str:
+def run_table(out: Path, iterations: int, log=print, tasks: int = TEST_TASKS) -> str:
     """Train (or reuse the finished runs under ``out/runs``) every row of table 5.1, evaluate each
     on the same 1000 new tasks, and write ``table.md`` and the figures; returns the table."""
-    lines = ["| method | extra inputs | MSE (95% CI), 1000 new tasks | thesis | iterations | train time |",
+    lines = [f"| method | extra inputs | MSE (95% CI), {tasks} new tasks | thesis | iterations | train time |",
              "| --- | --- | --- | --- | --- | --- |"]
     curves = {}
     for method, rows in THESIS_TABLE.items():
@@ -219,7 +219,7 @@ def run_table(out: Path, iterations: int, log=print) -> str:
             run_dir = out / "runs" / f"{method}-{context}"
             config = replace(default_sine_config(method, context), iterations=iterations)
             model = _finished_run(run_dir, config, log) or train(config, run_dir, log)
-            evaluation = evaluate(model, config, TEST_TASKS, torch.Generator().manual_seed(TEST_SEED), max_steps=10)
+            evaluation = evaluate(model, config, tasks, torch.Generator().manual_seed(TEST_SEED), max_steps=10)
             mean, half_width = evaluation.summary(1)
             seconds = float(_last_row(run_dir)["seconds"])
             lines.append(f"| {method.upper() if method == 'maml' else 'CAVIA'} | {context} | {mean:.3f} ± "
@@ -229,8 +229,13 @@ def run_table(out: Path, iterations: int, log=print) -> str:
     (out / "table.md").write_text(table)
     model, config = load_model(out / "runs" / "cavia-2" / MODEL_FILE)
     # Figure 5.3: the 2-d context after 5 inner steps on each new task.
-    context = evaluate(model, replace(config, inner_steps=5), TEST_TASKS, torch.Generator().manual_seed(TEST_SEED))
+    context = evaluate(model, replace(config, inner_steps=5), tasks, torch.Generator().manual_seed(TEST_SEED))
     write_figures({m: curves[(m, 5)] for m in METHODS}, context, out)
+    steps = ["| extra inputs 5 | " + " | ".join(str(k) for k in range(1, 11)) + " |", "| --- " * 11 + "|"]
+    for method in METHODS:
+        means = (f"{curves[(method, 5)].summary(k)[0]:.3g}" for k in range(1, 11))
+        steps.append(f"| {'CAVIA' if method == 'cavia' else 'MAML'} | " + " | ".join(means) + " |")
+    (out / "steps.md").write_text("\n".join(steps) + "\n")
     return table
 
 
@@ -248,7 +253,8 @@ def write_figures(by_method: dict[str, Evaluation], context_2d: Evaluation, out:
         means, widths = zip(*(evaluation.summary(k) for k in steps))
         ax.errorbar(steps, means, yerr=widths, label=f"{'CAVIA' if method == 'cavia' else 'MAML'} (5 extra inputs)",
                     marker="o", capsize=3)
-    ax.set(xlabel="gradient steps at test time", ylabel="test MSE", xticks=steps)
+    # Log scale: a step size that diverges after a few steps would hide the rest on a linear one.
+    ax.set(xlabel="gradient steps at test time", ylabel="test MSE", xticks=steps, yscale="log")
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
