@@ -44,7 +44,8 @@ class SineConfig:
     #: CAVIA's context parameters; MAML's extra input biases (0: plain MAML).
     context: int = 5
     hidden: tuple[int, ...] = (40, 40)
-    #: Inner-loop step size: 1.0 for CAVIA, 0.1 for MAML (the thesis's code).
+    #: Inner-loop step size: 1.0 for CAVIA (the thesis's code), 0.01 for MAML (Finn et al.'s; the
+    #: 0.1 the thesis's code suggests diverges from the second step and scores 0.67 at 0 inputs).
     inner_lr: float = 1.0
     inner_steps: int = 1
     outer_lr: float = 1e-3
@@ -62,7 +63,7 @@ class SineConfig:
 
 def default_sine_config(method: str, context: int) -> SineConfig:
     make_network(SineConfig(method=method, context=context))  # refuses a method or context size it cannot take
-    return SineConfig(method=method, context=context, inner_lr=1.0 if method == "cavia" else 0.1)
+    return SineConfig(method=method, context=context, inner_lr=1.0 if method == "cavia" else 0.01)
 
 
 @dataclass
