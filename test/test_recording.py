@@ -99,7 +99,9 @@ def test_every_message_carries_its_publishers_sequence_number(recorded_run):
     for topic, numbers in sequences.items():
         assert numbers[0] > 0 and all(a < b for a, b in zip(numbers, numbers[1:])), topic
     # Recorded from the publishers' first message on, none lost (the fixture waits for every belief).
-    assert sequences["/belief"] == sequences["/action"] == list(range(1, steps + 1))
+    # A step the sim re-sent (its action late) is answered with a second action but no new belief.
+    assert sequences["/belief"] == list(range(1, steps + 1))
+    assert sequences["/action"] == list(range(1, len(sequences["/action"]) + 1)) and len(sequences["/action"]) >= steps
     assert sequences["/transition"] == list(range(1, len(sequences["/transition"]) + 1))
     assert Recording.load(path).new_publishers == {}
 
