@@ -83,12 +83,9 @@ class ContextPolicy(nn.Module):
     def task_losses(self, episodes: Episodes):
         """The inner loop's loss of each task, -mean(log π(a|s) · advantage), as a function of
         the parameters; the advantages are fixed by the episodes."""
-        tasks, rollouts, steps = episodes.rewards.shape
         with torch.no_grad():
-            values = linear_baseline.fitted_values(episodes.obs, episodes.rewards, self.arch.gamma)
-            advantages = linear_baseline.gae(episodes.rewards, values, self.arch.gamma, self.arch.gae_lambda)
-            flat = advantages.flatten(1)
-            advantages = (flat - flat.mean(1, keepdim=True)) / (flat.std(1, keepdim=True) + 1e-8)
+            advantages = linear_baseline.normalised_advantages(episodes.obs, episodes.rewards, self.arch.gamma,
+                                                               self.arch.gae_lambda)
         obs, actions = episodes.obs.flatten(1, 2), episodes.actions.flatten(1, 2)
 
         def losses(parameters, context):

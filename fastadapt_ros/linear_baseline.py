@@ -64,3 +64,9 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, gamma: float, lam: float) -
         advantages[..., t] = running
         next_value = values[..., t]
     return advantages
+
+
+def normalised_advantages(obs: torch.Tensor, rewards: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """Each task's GAE over its own fitted baseline, normalised over the task: [B, R * T]."""
+    advantages = gae(rewards, fitted_values(obs, rewards, gamma), gamma, lam).flatten(1)
+    return (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)

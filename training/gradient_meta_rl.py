@@ -161,10 +161,8 @@ class GradientMetaTrainer:
                                     self.generator)
         obs, actions = after.obs.flatten(1, 2), after.actions.flatten(1, 2)
         with torch.no_grad():  # the outer advantages' baseline is fitted to the episodes they score
-            values = linear_baseline.fitted_values(after.obs, after.rewards, config.policy.gamma)
-            advantages = linear_baseline.gae(after.rewards, values, config.policy.gamma,
-                                             config.policy.gae_lambda).flatten(1)
-            advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
+            advantages = linear_baseline.normalised_advantages(after.obs, after.rewards, config.policy.gamma,
+                                                               config.policy.gae_lambda)
             old = policy.distribution([p.detach() for p in adapted], adapted_context.detach(), obs)
             old_log_probs = old.log_prob(actions).sum(-1)
 
