@@ -150,8 +150,11 @@ def _build(path, make: Callable[[], nn.Module], tensors: dict[str, torch.Tensor]
     return module.eval()
 
 
-def load_deployable(path) -> tuple[Agent, CheckpointInfo]:
-    """``load_checkpoint`` for an agent that acts on its own observations: not an oracle."""
+def load_deployable(path) -> tuple[Agent | ContextPolicy, CheckpointInfo]:
+    """The agent of a checkpoint that acts on its own observations: a belief agent but not an
+    oracle, or a CAVIA or MAML policy."""
+    if read_checkpoint_info(path).algorithm in GRADIENT_METHODS:
+        return load_context_policy(path)
     agent, info = load_checkpoint(path)
     if agent.is_oracle:
         raise CheckpointError(f"{path}: a multi-task oracle acts on the true task, which a deployed "

@@ -5,6 +5,11 @@ episodes, takes an inner gradient step on them (``ContextPolicy.adapted_paramete
 training takes), acts with the adapted parameters for as many episodes again, and so on until
 it has taken ``inner_steps`` steps; from then on it keeps its parameters until the next task.
 A policy node feeds it one step at a time; a recording replays through it the same way.
+
+The inner step learns from whole episodes of one length (the baseline's time features and the
+batched loss need them): an episode must begin with ``begin_episode`` (one joined mid-way is
+dropped), and the first whole episode after a step fixes the length of the batch, unless
+``horizon`` fixes it for good; an episode of another length is dropped and counted.
 """
 from __future__ import annotations
 
@@ -29,24 +34,28 @@ class Update:
 
 
 class ContextAdaptation:
-    def __init__(self, policy: ContextPolicy, horizon: int, deterministic_after_adapting: bool = False,
+    def __init__(self, policy: ContextPolicy, horizon: int | None = None, deterministic_after_adapting: bool = False,
                  seed: int = 0):
-        """``horizon``: the steps of every episode (the baseline's time features need whole
-        episodes). Adaptation episodes sample their actions, as the policy gradient needs; once all
-        inner steps are taken, ``deterministic_after_adapting`` acts with the mean instead."""
+        """Adaptation episodes sample their actions, as the policy gradient needs; once all inner
+        steps are taken, ``deterministic_after_adapting`` acts with the mean instead."""
         self.policy, self.horizon = policy, horizon
         self.deterministic_after_adapting = deterministic_after_adapting
         self.generator = torch.Generator().manual_seed(seed)
+        self.dropped_episodes = 0
         self.new_task()
 
-    def new_task(self) -> None:
-        """Forget the task: the starting parameters, no episodes collected, no steps taken."""
+    def new_task(self, seed: int | None = None) -> None:
+        """Forget the task: the starting parameters, no episodes collected, no steps taken. With
+        ``seed`` the actions' noise restarts from it, so that a task replays alike on its own."""
+        if seed is not None:
+            self.generator.manual_seed(seed)
         parameters, context = self.policy.start(1)
         self.parameters = [p.detach() for p in parameters]
         self.context = context.detach()
         self.steps_taken = 0
         self._episodes: list[tuple[list, list, list]] = []
         self._current: tuple[list, list, list] = ([], [], [])
+        self._whole = False  # whether the episode under way began at its start
 
     @property
     def done_adapting(self) -> bool:
@@ -64,6 +73,10 @@ class ContextAdaptation:
                                                                                generator=self.generator)
         return action.reshape(-1).numpy()
 
+    def begin_episode(self) -> None:
+        """An episode starts (from its reset state): what was under way is dropped."""
+        self._current, self._whole = ([], [], []), True
+
     def record(self, obs: np.ndarray, action: np.ndarray, reward: float) -> None:
         """One step of the episode under way: the state acted in, the action as output, the reward."""
         obs_list, actions, rewards = self._current
@@ -74,11 +87,15 @@ class ContextAdaptation:
     def end_episode(self) -> Update | None:
         """Close the episode under way; after the last episode of a batch, take the inner step.
 
-        An episode of other than ``horizon`` steps (joined or cut mid-way) is dropped: the step
-        learns from whole episodes only. Once all inner steps are taken nothing more is collected.
+        Once all inner steps are taken nothing more is collected.
         """
-        current, self._current = self._current, ([], [], [])
-        if self.done_adapting or len(current[2]) != self.horizon:
+        current, whole = self._current, self._whole
+        self._current, self._whole = ([], [], []), False
+        if self.done_adapting or not current[2]:
+            return None
+        length = self.horizon or (len(self._episodes[0][2]) if self._episodes else len(current[2]))
+        if not whole or len(current[2]) != length:
+            self.dropped_episodes += 1
             return None
         self._episodes.append(current)
         if len(self._episodes) < self.policy.arch.rollouts_per_step:

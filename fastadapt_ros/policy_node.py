@@ -1,7 +1,10 @@
 """ROS 2 node that runs a trained (or untrained) agent online.
 
 At every incoming ``transition`` it updates the belief, publishes an ``action``, the
-``belief`` and the reward decoder's ``surprise``. Transitions it cannot use are rejected,
+``belief`` and the reward decoder's ``surprise``. A CAVIA or MAML agent instead collects each
+task's adaptation episodes, takes its inner gradient step(s) on them once the episode that
+completes a batch has had its last action, and publishes its context on ``belief`` at each task
+start and after each step, logging each step with the return of the episodes it learnt from. Transitions it cannot use are rejected,
 logged (throttled) and counted on ``/diagnostics``; when transitions stop it publishes nothing,
 or a configured safe action, until they come back.
 
@@ -36,7 +39,9 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_deployable
-from fastadapt_ros.online_agent import REJECTION_REASONS, OnlineAgent, TransitionRejected
+from fastadapt_ros.context_adaptation import Update
+from fastadapt_ros.context_policy import ContextPolicy
+from fastadapt_ros.online_agent import REJECTION_REASONS, StreamFollower, TransitionRejected, follower_for
 from fastadapt_ros.package_files import shipped_file
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
 from fastadapt_ros.stream_choice import StreamChoice, StreamEnv
@@ -66,13 +71,32 @@ class LoadedModel:
 
     path: str
     sha256: str
-    agent: Agent
+    agent: Agent | ContextPolicy
     info: CheckpointInfo
 
     @classmethod
     def load(cls, path: str) -> "LoadedModel":
         agent, info = load_deployable(path)
         return cls(path, hashlib.sha256(Path(path).read_bytes()).hexdigest(), agent, info)
+
+    @property
+    def adapts_by_gradient(self) -> bool:
+        return isinstance(self.agent, ContextPolicy)
+
+    def follower(self, deterministic: bool, seed: int) -> StreamFollower:
+        return follower_for(self.agent, self.info, deterministic, seed)
+
+    def too_few_episodes(self, env) -> str | None:
+        """Why the stream's tasks end before a CAVIA or MAML agent acts adapted, if they do."""
+        if not self.adapts_by_gradient or env is None or env.episodes_per_task is None:
+            return None
+        arch = self.info.architecture
+        adapting = arch.rollouts_per_step * arch.inner_steps
+        if env.episodes_per_task > adapting:
+            return None
+        return (f"the sim runs {env.episodes_per_task} episode(s) per task, and this {self.info.algorithm} agent "
+                f"adapts on the first {adapting} ({arch.inner_steps} inner step(s) of {arch.rollouts_per_step}): "
+                f"set the sim's episodes_per_task above {adapting} for it to act adapted")
 
     def mismatches(self, obs_names, action_space: SpaceSpec | None) -> list[str]:
         reasons = []
@@ -83,11 +107,14 @@ class LoadedModel:
             reasons += self.info.action_space.mismatches(action_space, "action")
         return reasons
 
-    def description(self, deterministic: bool) -> dict:
+    def description(self, deterministic: bool, seed: int) -> dict:
         """What ``~/model`` publishes, so a recording says which agent acted, and how."""
         info = self.info
-        return {"checkpoint": self.path, "sha256": self.sha256, "env_id": info.env_id,
-                "algorithm": info.algorithm, "frames": info.frames, "deterministic": deterministic}
+        described = {"checkpoint": self.path, "sha256": self.sha256, "env_id": info.env_id,
+                     "algorithm": info.algorithm, "frames": info.frames, "deterministic": deterministic}
+        if self.adapts_by_gradient:  # its adaptation episodes sample: the seed replays them
+            described["seed"] = seed
+        return described
 
 
 class PolicyNode(Node):
@@ -98,7 +125,12 @@ class PolicyNode(Node):
             ri.described("agent checkpoint (.safetensors); set at runtime to swap models"),
         ).value
         deterministic = self.declare_parameter(
-            "deterministic", True, ri.described("act with the mean action instead of sampling")
+            "deterministic", True, ri.described("act with the mean action instead of sampling (CAVIA, MAML: once "
+                                                "adapted; their adaptation episodes sample)")
+        ).value
+        self._seed = self.declare_parameter(
+            "seed", 0, ri.described("seed of a CAVIA or MAML agent's action noise, with each task's index",
+                                    True, within=(0, 2**31 - 1)),
         ).value
         self._log_period = self.declare_parameter(
             "belief_log_period", 0,
@@ -127,13 +159,14 @@ class PolicyNode(Node):
         self._model = LoadedModel.load(path)  # a node without a usable model has nothing to do
         self._check_safe_action(self._safe_action, self._model)
         self._lock = threading.Lock()
-        self._streams = StreamChoice(OnlineAgent(self._model.agent, deterministic))
+        self._streams = StreamChoice(self._model.follower(deterministic, self._seed))
         self._not_acting: str | None = None  # why the model does not act on the followed stream
-        self._other_env: str | None = None  # the followed stream's env, where the model was trained on another
+        self._fit_warning: str | None = None  # how the model acts on the followed stream but not as trained
         self._rejected_label: str | None = None
         self._refused_stream: int | None = None
         self.counts = dict.fromkeys(("processed", "repeated", *REJECTED, "safe_actions", "swaps", "swaps_rejected",
-                                     "streams_followed"), 0)
+                                     "streams_followed", "inner_steps"), 0)
+        self._inner_step_ms: deque[float] = deque(maxlen=1000)  # each inner step's compute time
         self._reported_counts = dict(self.counts)
         self._latencies_us: deque[float] = deque(maxlen=10_000)
         self._last_transition_at: float | None = None  # monotonic time of the last accepted one
@@ -157,7 +190,7 @@ class PolicyNode(Node):
         self._log_model("loaded")
 
     @property
-    def _online(self) -> OnlineAgent:
+    def _online(self) -> StreamFollower:
         """The agent on the followed stream."""
         return self._streams.online
 
@@ -221,7 +254,7 @@ class PolicyNode(Node):
         except ValueError as e:
             return self._refuse(str(e)) if "model" in staged else SetParametersResult(successful=False, reason=str(e))
         # Built outside the lock: the loop keeps acting meanwhile.
-        online = OnlineAgent(model.agent) if "model" in staged else None
+        online = model.follower(self._online.deterministic, self._seed) if "model" in staged else None
         with self._lock:
             if online is not None and self._streams.stream != stream:
                 self.counts["swaps_rejected"] += 1
@@ -253,7 +286,8 @@ class PolicyNode(Node):
         return SetParametersResult(successful=False, reason=reason)
 
     def _announce_model(self) -> None:
-        self.model_pub.publish(String(data=json.dumps(self._model.description(self._online.deterministic))))
+        description = self._model.description(self._online.deterministic, self._seed)
+        self.model_pub.publish(String(data=json.dumps(description)))
 
     def _log_model(self, verb: str) -> None:
         info = self._model.info
@@ -262,16 +296,18 @@ class PolicyNode(Node):
             f"{verb} {self._model.path}: {info.algorithm} agent for {info.env_id} "
             f"({info.observation_space.size} observations, {info.action_space.kind} actions "
             f"of size {info.action_space.size}, trained for {info.frames} frames)"
+            + (self._adaptation_said() if self._model.adapts_by_gradient else "")
         )
-        if self._other_env:
-            self.get_logger().warn(self._other_env)
+        if self._fit_warning:
+            self.get_logger().warn(self._fit_warning)
 
     # -- the stream ----------------------------------------------------------------------------
 
     def _refit(self) -> None:
         """Say again whether, and how, the model fits the followed stream's env (under the lock)."""
         env = self._streams.env()
-        self._not_acting = self._other_env = None
+        self._not_acting = None
+        self._fit_warning = self._model.too_few_episodes(env)
         if env is None:
             if self._require_same_env and self._streams.stream is not None:
                 self._not_acting = (f"stream {self._streams.stream}, whose env is not known: no env_info "
@@ -283,21 +319,25 @@ class PolicyNode(Node):
             if self._require_same_env:
                 reasons.append(f"the model was trained on {trained_on} (require_same_env is set)")
             else:
-                self._other_env = f"acting on {env.env_id} with a checkpoint trained on {trained_on}"
+                other = f"acting on {env.env_id} with a checkpoint trained on {trained_on}"
+                self._fit_warning = "; ".join(filter(None, (other, self._fit_warning)))
         self._not_acting = f"env {env.env_id}: " + "; ".join(reasons) if reasons else None
 
     def _say_fit(self) -> None:
         """Log what ``_refit`` found, when the model does not simply fit."""
         if self._not_acting:
             self.get_logger().error(f"the model cannot act in {self._not_acting}")
-        elif self._other_env:
-            self.get_logger().warn(self._other_env)
+        elif self._fit_warning:
+            self.get_logger().warn(self._fit_warning)
 
     def _on_env_info(self, msg: String) -> None:
         try:
             info = json.loads(msg.data)
+            episodes = info.get("episodes_per_task")
+            if episodes is not None and (not isinstance(episodes, int) or isinstance(episodes, bool)):
+                raise TypeError(f"episodes_per_task {episodes!r} is not an integer")
             env = StreamEnv(str(info["env_id"]), SpaceSpec.from_dict(info["observation_space"]).names,
-                            SpaceSpec.from_dict(info["action_space"]))
+                            SpaceSpec.from_dict(info["action_space"]), episodes)
             stream = info.get("stream")
             if stream is not None and not isinstance(stream, int):
                 raise TypeError(f"stream {stream!r} is not an integer")
@@ -349,15 +389,48 @@ class PolicyNode(Node):
                 return
             self._stream_watchdog.reset()
             mean, logvar = out.belief_mean, out.belief_logvar
-            self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream))
+            if mean is not None:
+                self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream))
+            elif out.context is not None:
+                self._publish_context(tr, out.context, 0.0)
             surprise = self._online.last_surprise() if self._publish_surprise else None
             if surprise is not None:
                 self.surprise_pub.publish(ri.surprise_msg(tr.step, surprise.values(), tr.stream))
-        if self._log_period and tr.step % self._log_period == 0:
+            update = self._online.finish_step()  # after the action: the sim resets meanwhile
+            if update is not None:
+                self._inner_step_ms.append(update.wall_s * 1e3)
+                self.counts["inner_steps"] += 1
+                self._publish_context(tr, update.context, update.weight_change)
+        if update is not None:
+            self._log_update(tr, update)
+        if mean is not None and self._log_period and tr.step % self._log_period == 0:
             self.get_logger().info(
                 f"step {tr.step} (task {tr.task} episode {tr.episode} t {tr.t}): belief mean "
                 f"{np.array2string(mean, precision=2)} logvar {np.array2string(logvar, precision=2)}"
             )
+
+    def _adaptation_said(self) -> str:
+        arch = self._model.info.architecture
+        return (f"; each task it takes {arch.inner_steps} inner step(s) of lr {arch.inner_lr:g}, each on "
+                f"{arch.rollouts_per_step} episodes")
+
+    def _publish_context(self, tr, context: np.ndarray, weight_change: float) -> None:
+        maml = self._model.info.algorithm == "maml"
+        self.belief_pub.publish(ri.context_msg(tr.step, context, weight_change if maml else None, tr.stream))
+
+    def _log_update(self, tr, update: Update) -> None:
+        arch = self._model.info.architecture
+        returns = update.returns_before
+        said = []
+        if update.context.size:
+            said.append(f"context {np.array2string(update.context, precision=3)}" if update.context.size <= 8
+                        else f"context of norm {np.linalg.norm(update.context):.3f}")
+        if self._model.info.algorithm == "maml":
+            said.append(f"weights moved {update.weight_change:.4f}")
+        self.get_logger().info(
+            f"task {tr.task}: inner step {update.step}/{arch.inner_steps} on {returns.size} episodes "
+            f"(mean return {returns.mean():.2f}, from {returns.min():.2f} to {returns.max():.2f}) in "
+            f"{update.wall_s * 1e3:.1f} ms: " + ", ".join(said))
 
     def _process(self, msg: Float64MultiArray):
         """Check and apply one transition: the agent's output, or None (rejected and counted)."""
@@ -430,8 +503,8 @@ class PolicyNode(Node):
         with self._lock:
             counts, previous = dict(self.counts), self._reported_counts
             self._reported_counts = counts
-            latencies = np.array(self._latencies_us)
-            stalled, not_acting, other_env, model = self._stalled, self._not_acting, self._other_env, self._model
+            latencies, inner_ms = np.array(self._latencies_us), np.array(self._inner_step_ms)
+            stalled, not_acting, other_env, model = self._stalled, self._not_acting, self._fit_warning, self._model
             last_step, since, stream, env = (self._online.last_step, self._last_transition_at, self._streams.stream,
                                              self._streams.env())
         new = {k: counts[k] - previous[k] for k in counts}
@@ -454,6 +527,8 @@ class PolicyNode(Node):
                   "last_step": last_step,
                   "seconds_since_transition": "" if since is None else f"{time.monotonic() - since:.3f}",
                   **counts}
+        if inner_ms.size:
+            values.update(last_inner_step_ms=f"{inner_ms[-1]:.1f}", max_inner_step_ms=f"{inner_ms.max():.1f}")
         if latencies.size:
             p50, p99 = np.percentile(latencies, [50, 99])
             values.update(latency_p50_us=f"{p50:.0f}", latency_p99_us=f"{p99:.0f}", latency_samples=latencies.size)

@@ -18,7 +18,7 @@ from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
 from fastadapt_ros.wire_format import (
-    Transition, WireFormatError, answered, array_label, decode_transition, obs_names_from_label,
+    Transition, WireFormatError, answered, array_label, decode_transition, is_context_message, obs_names_from_label,
 )
 
 
@@ -55,6 +55,7 @@ class Recording:
     left_out: int = 0
     actions: dict[int, np.ndarray] = field(default_factory=dict)
     beliefs: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    contexts: dict[int, np.ndarray] = field(default_factory=dict)  # a CAVIA or MAML agent's, on ``belief``
     surprises: dict[int, np.ndarray] = field(default_factory=dict)
     env_info: dict | None = None
     models: list[dict] = field(default_factory=list)  # every ~/model announcement, in order
@@ -110,8 +111,11 @@ class Recording:
                 rec.actions.setdefault(step, np.asarray(msg.data, dtype=np.float64))
         for (stream, step), msg in answers["belief"].items():
             if stream in (None, rec.stream):
-                rows = np.asarray(msg.data, dtype=np.float32).reshape(2, -1)
-                rec.beliefs[step] = (rows[0], rows[1])
+                values = np.asarray(msg.data, dtype=np.float32)
+                if is_context_message(msg):
+                    rec.contexts[step] = values
+                else:
+                    rec.beliefs[step] = (values[: values.size // 2], values[values.size // 2:])
         for (stream, step), msg in answers["surprise"].items():
             if stream in (None, rec.stream):
                 rec.surprises[step] = np.asarray(msg.data, dtype=np.float64)
@@ -128,12 +132,13 @@ class Recording:
 
         The sim numbers its transitions from 0, the policy node answers each with an action and a
         belief, and each with a reward (not an episode start) with a surprise where the agent
-        publishes surprises at all (RL² has no reward decoder).
+        publishes surprises at all (RL² has no reward decoder). A CAVIA or MAML agent publishes a
+        context only at task starts and inner steps, so no step lacks a belief there.
         """
         steps = range(self.transitions[-1][1].step + 1)
         rewarded = [tr.step for _, tr in self.transitions if not tr.episode_start] if self.surprises else []
         expected = {"transition": ({tr.step for _, tr in self.transitions}, steps), "action": (self.actions, steps),
-                    "belief": (self.beliefs, steps), "surprise": (self.surprises, rewarded)}
+                    "belief": (self.beliefs, [] if self.contexts else steps), "surprise": (self.surprises, rewarded)}
         missing = {name: [s for s in wanted if s not in have] for name, (have, wanted) in expected.items()}
         return {name: gaps for name, gaps in missing.items() if gaps}
 

@@ -9,6 +9,8 @@ the prior), each with the action the sim applied before it, through the same ``O
 the policy node runs. With the checkpoint that made the recording the beliefs and (for a
 deterministic policy) the actions must come out as recorded; with another checkpoint A it shows
 how A's belief behaves on B's behaviour (thesis §9.3): its surprise and what A would have done.
+A CAVIA or MAML run replays with the recorded seed of its action noise: its contexts, inner steps
+and actions, sampled ones included, must come out as recorded.
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from fastadapt_ros.checkpoint import CheckpointError, load_deployable
-from fastadapt_ros.online_agent import OnlineAgent, TransitionRejected
+from fastadapt_ros.online_agent import ContextOnlineAgent, StreamFollower, TransitionRejected, follower_for
 from fastadapt_ros.recording import Recording, RecordingError, recording_parser
 from fastadapt_ros.recording_report import BeliefTrace, plot_recording
 
@@ -33,7 +35,8 @@ class ReplayResult:
     logvars: list[np.ndarray] = field(default_factory=list)
     actions: dict[int, np.ndarray] = field(default_factory=dict)
     surprises: dict[int, float] = field(default_factory=dict)
-    belief_error: float = 0.0  # largest |replayed - recorded| over the compared beliefs
+    contexts: dict[int, np.ndarray] = field(default_factory=dict)  # a CAVIA or MAML agent's, as published
+    belief_error: float = 0.0  # largest |replayed - recorded| over the compared beliefs (or contexts)
     action_error: float = 0.0
     compared_beliefs: int = 0
     compared_actions: int = 0
@@ -45,7 +48,18 @@ class ReplayResult:
                            np.array(steps, dtype=int), np.array([self.surprises[s] for s in steps]))
 
 
-def replay(rec: Recording, online: OnlineAgent) -> ReplayResult:
+def _published_context(online: ContextOnlineAgent, out, update) -> np.ndarray | None:
+    """What the policy node publishes on ``belief`` for a context agent's step, if anything."""
+    if update is not None:
+        context, change = update.context, update.weight_change
+    elif out.context is not None:
+        context, change = out.context, 0.0
+    else:
+        return None
+    return np.append(context, [change] if online.policy.adapts_weights else []).astype(np.float32)
+
+
+def replay(rec: Recording, online: StreamFollower) -> ReplayResult:
     starts = [i for i, (_, tr) in enumerate(rec.transitions) if tr.new_task]
     if not starts:
         raise RecordingError(f"{rec.path}: no task starts in the recording, so the belief at its first step "
@@ -60,11 +74,24 @@ def replay(rec: Recording, online: OnlineAgent) -> ReplayResult:
             out = online.step(rec.label, data, prev_action=prev)
         except TransitionRejected as e:
             raise RecordingError(f"{rec.path}: step {tr.step}: {e}") from None
-        mean, logvar = out.belief_mean, out.belief_logvar
+        update = online.finish_step()
         result.steps.append(tr.step)
+        result.actions[tr.step] = out.action
+        if tr.step in rec.actions:
+            result.action_error = max(result.action_error, float(np.abs(out.action - rec.actions[tr.step]).max()))
+            result.compared_actions += 1
+        if isinstance(online, ContextOnlineAgent):
+            context = _published_context(online, out, update)
+            if context is not None:
+                result.contexts[tr.step] = context
+                if tr.step in rec.contexts and rec.contexts[tr.step].shape == context.shape:
+                    error = float(np.abs(context - rec.contexts[tr.step]).max())
+                    result.belief_error = max(result.belief_error, error)
+                    result.compared_beliefs += 1
+            continue
+        mean, logvar = out.belief_mean, out.belief_logvar
         result.means.append(mean)
         result.logvars.append(logvar)
-        result.actions[tr.step] = out.action
         surprise = online.last_surprise()
         if surprise is not None:
             result.surprises[tr.step] = surprise.surprise
@@ -73,9 +100,6 @@ def replay(rec: Recording, online: OnlineAgent) -> ReplayResult:
             error = max(np.abs(mean - rec_mean).max(), np.abs(logvar - rec_logvar).max())
             result.belief_error = max(result.belief_error, float(error))
             result.compared_beliefs += 1
-        if tr.step in rec.actions:
-            result.action_error = max(result.action_error, float(np.abs(out.action - rec.actions[tr.step]).max()))
-            result.compared_actions += 1
     return result
 
 
@@ -101,7 +125,11 @@ def main(argv=None) -> None:
         if info.observation_space.names != rec.obs_names:
             raise CheckpointError(f"{path} is for {info.env_id}; the recording's observations differ")
         deterministic = bool((recorded or {}).get("deterministic", True))
-        result = replay(rec, OnlineAgent(agent, deterministic))
+        online = follower_for(agent, info, deterministic, int((recorded or {}).get("seed", 0)))
+        if args.plot and isinstance(online, ContextOnlineAgent):
+            raise CheckpointError(f"{path}: a {info.algorithm} agent has a context, not a belief, to plot; "
+                                  "leave out --plot")
+        result = replay(rec, online)
     except (RecordingError, CheckpointError) as e:
         raise SystemExit(f"error: {e}") from None
 
@@ -116,14 +144,16 @@ def main(argv=None) -> None:
     surprises = np.array(list(result.surprises.values()))
     action_gap = np.mean([np.abs(result.actions[s] - rec.actions[s]).mean() for s in result.actions
                           if s in rec.actions])
-    print(f"belief: {result.compared_beliefs} compared, max |replayed - recorded| {result.belief_error:.2e}")
+    kind = "context" if result.contexts else "belief"
+    print(f"{kind}: {result.compared_beliefs} compared, max |replayed - recorded| {result.belief_error:.2e}")
     print(f"action: {result.compared_actions} compared, max |replayed - recorded| {result.action_error:.2e}, "
           f"mean {action_gap:.3g}")
     if surprises.size:
         print(f"surprise: mean {surprises.mean():.4g}, median {np.median(surprises):.4g}, max {surprises.max():.4g}")
     if same:
-        reproduced = result.belief_error <= TOLERANCE and (not deterministic or result.action_error <= TOLERANCE)
-        print("reproduced: the recorded beliefs and actions" if reproduced else
+        sampled_alike = not deterministic and not result.contexts  # a belief agent's samples are not seeded
+        reproduced = result.belief_error <= TOLERANCE and (sampled_alike or result.action_error <= TOLERANCE)
+        print(f"reproduced: the recorded {kind}s and actions" if reproduced else
               f"NOT reproduced (tolerance {TOLERANCE})")
         if not reproduced:
             raise SystemExit(1)

@@ -114,6 +114,15 @@ def belief_msg(step: int, mean: np.ndarray, logvar: np.ndarray, stream: int | No
                          (wire_format.BELIEF_ROWS_LABEL, wire_format.BELIEF_COLUMNS_LABEL), stream)
 
 
+def context_msg(step: int, context: np.ndarray, weight_change: float | None = None,
+                stream: int | None = None) -> Float32MultiArray:
+    """A CAVIA context (or MAML's extra inputs and ``weight_change``) as a ``belief`` message."""
+    values = np.append(np.asarray(context, dtype=np.float32), [] if weight_change is None else [weight_change])
+    return stepped_array(Float32MultiArray, step, values[None].astype(np.float32),
+                         (wire_format.CONTEXT_ROW_LABEL, wire_format.context_names(len(context), weight_change is not None)),
+                         stream)
+
+
 def surprise_msg(step: int, values, stream: int | None = None) -> Float64MultiArray:
     return stepped_array(Float64MultiArray, step, np.asarray(values, dtype=np.float64),
                          (wire_format.SURPRISE_LABEL,), stream)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fastadapt_ros.online_agent import OnlineAgent
+from fastadapt_ros.online_agent import StreamFollower
 from fastadapt_ros.spaces import SpaceSpec
 from fastadapt_ros.wire_format import StreamPosition
 
@@ -28,6 +28,7 @@ class StreamEnv:
     env_id: str
     obs_names: tuple[str, ...]
     action_space: SpaceSpec
+    episodes_per_task: int | None = None  # None: not said
 
 
 @dataclass(frozen=True)
@@ -43,12 +44,12 @@ SAME_STREAM = Admission(True)
 
 
 class StreamChoice:
-    """The followed stream (through its ``OnlineAgent``), its observation names and its env."""
+    """The followed stream (through its ``StreamFollower``), its observation names and its env."""
 
-    def __init__(self, online: OnlineAgent):
+    def __init__(self, online: StreamFollower):
         self.online = online
         self.obs_names: tuple[str, ...] | None = None  # the followed stream's, once it has sent
-        self._set_aside: OnlineAgent | None = None
+        self._set_aside: StreamFollower | None = None
         self._envs: dict[int | None, StreamEnv] = {}  # by stream id (None: a sim that names none)
         self._moved_at: float | None = None  # when the followed stream last gave a step the agent acted on
 
@@ -56,7 +57,7 @@ class StreamChoice:
     def stream(self) -> int | None:
         return self.online.stream
 
-    def replace_online(self, online: OnlineAgent) -> None:
+    def replace_online(self, online: StreamFollower) -> None:
         """Another model goes on with the followed stream (a swap); a stream set aside is forgotten."""
         self.online, self._set_aside = online, None
 
@@ -102,12 +103,12 @@ class StreamChoice:
             admission = Admission(True, switched=True)
         elif quiet_for is not None and quiet_for > quiet_after_s:
             previous, back = self.online, self._set_aside
-            resumed = back is not None and back.stream == position.stream and back.agent is previous.agent
+            resumed = back is not None and back.stream == position.stream and back.model is previous.model
             if resumed:
                 back.deterministic = previous.deterministic
                 self.online = back
             else:
-                self.online = OnlineAgent(previous.agent, previous.deterministic, previous.surprise_enabled)
+                self.online = previous.fresh()
                 self.online.follow(position.stream)
             self._set_aside = previous
             admission = Admission(True, True, followed, quiet_for, resumed)

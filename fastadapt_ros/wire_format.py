@@ -31,6 +31,11 @@ Belief (``std_msgs/Float32MultiArray`` on ``belief``): a 1 x 2 x L array whose d
 labelled ``step=<step>,stream=<stream>`` (the transition it has seen), ``mean,logvar`` and
 ``latent``: row 0 the mean, row 1 the log-variance.
 
+A CAVIA or MAML agent publishes its context on ``belief`` instead, at each task start and
+after each inner step: a 1 x 1 x N array labelled ``step=<step>,stream=<stream>``, ``context``
+and the element names, ``context_0,...,context_{C-1}``, followed for MAML by ``weight_change``
+(the L2 norm of the change of every adapted weight since the task began).
+
 Surprise (``std_msgs/Float64MultiArray`` on ``surprise``): a 1 x 3 array labelled
 ``step=<step>,stream=<stream>`` and ``predicted_reward,observed_reward,surprise``: the reward decoder's
 prediction for the step's transition from the belief before it, the reward observed, and the
@@ -51,6 +56,8 @@ ACTION_STEP_PREFIX = "step="
 STREAM_PREFIX = "stream="
 BELIEF_ROWS_LABEL = "mean,logvar"
 BELIEF_COLUMNS_LABEL = "latent"
+CONTEXT_ROW_LABEL = "context"
+WEIGHT_CHANGE_LABEL = "weight_change"
 SAFE_ACTION_LABEL = "safe"
 SURPRISE_LABEL = "predicted_reward,observed_reward,surprise"
 STREAM_ID_LIMIT = 2 ** 48
@@ -111,6 +118,16 @@ def answered(label: str) -> tuple[int | None, int | None]:
 def answered_step(label: str) -> int | None:
     """The step an action (belief, surprise) says it answers, or None when its label names none."""
     return answered(label)[0]
+
+
+def context_names(size: int, weight_change: bool) -> str:
+    """The element names of a context message: ``context_0,...`` and, for MAML, ``weight_change``."""
+    return ",".join([f"context_{i}" for i in range(size)] + ([WEIGHT_CHANGE_LABEL] if weight_change else []))
+
+
+def is_context_message(msg) -> bool:
+    """Whether a ``belief`` message carries a context (CAVIA, MAML) rather than a mean and log-variance."""
+    return len(msg.layout.dim) > 1 and msg.layout.dim[1].label == CONTEXT_ROW_LABEL
 
 
 def new_stream_id() -> int:

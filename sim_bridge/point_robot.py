@@ -86,8 +86,8 @@ class SparsePointRobot(_PointRobot):
 
 class Navigation2D(_PointRobot):
     env_id = "Navigation2D"
-    #: One episode before and one after each of CAVIA's or MAML's two gradient steps.
-    default_episodes_per_task = 3
+    #: As the thesis evaluates CAVIA and MAML: 20 episodes before the inner step, 20 after it.
+    default_episodes_per_task = 40
     GOAL_RANGE = 0.5
 
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:

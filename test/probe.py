@@ -11,7 +11,8 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray, String
 
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
-    SAFE_ACTION_LABEL, Transition, answered_step, array_label, decode_transition, obs_names_from_label, step_label,
+    SAFE_ACTION_LABEL, Transition, answered_step, array_label, decode_transition, is_context_message,
+    obs_names_from_label, step_label,
 )
 
 
@@ -31,6 +32,8 @@ class Probe(Node):
         self.safe_actions: list[np.ndarray] = []
         self.beliefs: list[tuple[np.ndarray, np.ndarray]] = []
         self.belief_by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.contexts: dict[int, np.ndarray] = {}  # a CAVIA or MAML agent's, by step
+        self.context_labels: set[str] = set()
         self.surprise_by_step: dict[int, np.ndarray] = {}
         self.diagnostics: list[dict] = []  # the policy node's status: level, message and values
         self.task_msgs: list[np.ndarray] = []
@@ -61,6 +64,11 @@ class Probe(Node):
             self.action_count[step] = self.action_count.get(step, 0) + 1
 
     def _on_belief(self, msg):
+        if is_context_message(msg):
+            with self.lock:
+                self.contexts[answered_step(array_label(msg))] = np.asarray(msg.data)
+                self.context_labels.add(msg.layout.dim[2].label)
+            return
         step, mean, logvar = ri.belief_from_msg(msg)
         with self.lock:
             self.beliefs.append((mean, logvar))

@@ -221,11 +221,16 @@ def test_the_deployed_adaptation_takes_the_trainers_step_on_the_same_episodes(me
     episodes = sampler.sample(policy, tasks, start, context, torch.Generator().manual_seed(5))
     batched, batched_context = policy.adapted_parameters(episodes, start, context)
     for task in range(config.tasks_per_batch):
-        deployed = ContextAdaptation(policy, sampler.horizon, deterministic_after_adapting=True)
+        deployed = ContextAdaptation(policy, deterministic_after_adapting=True)
         deployed.record(episodes.obs[task, 0, 0].numpy(), episodes.actions[task, 0, 0].numpy(), 0.0)
-        assert deployed.end_episode() is None  # a cut episode is dropped, not learnt from
+        assert deployed.end_episode() is None  # an episode joined mid-way is dropped, not learnt from
         updates = []
         for rollout in range(config.policy.rollouts_per_step):
+            if rollout == 1:  # one of another length than the batch's first is dropped too
+                deployed.begin_episode()
+                deployed.record(episodes.obs[task, 0, 0].numpy(), episodes.actions[task, 0, 0].numpy(), 0.0)
+                assert deployed.end_episode() is None
+            deployed.begin_episode()
             for t in range(sampler.horizon):
                 deployed.record(episodes.obs[task, rollout, t].numpy(), episodes.actions[task, rollout, t].numpy(),
                                 float(episodes.rewards[task, rollout, t]))
@@ -244,8 +249,120 @@ def test_the_deployed_adaptation_takes_the_trainers_step_on_the_same_episodes(me
         obs = episodes.obs[task, 0, 3].numpy()
         mean = policy.distribution(deployed.parameters, deployed.context, torch.as_tensor(obs)[None, None]).mean
         np.testing.assert_array_equal(deployed.act(obs), mean.detach().reshape(-1).numpy())
+        deployed.begin_episode()
         for t in range(sampler.horizon):  # after the last inner step nothing more is collected
             deployed.record(obs, np.zeros(2), 0.0)
-        assert deployed.end_episode() is None and deployed.steps_taken == 1
+        assert deployed.end_episode() is None and deployed.steps_taken == 1 and deployed.dropped_episodes == 2
         deployed.new_task()
         assert deployed.steps_taken == 0 and not deployed.context.any()
+
+
+def stream_of(env, tasks: int, episodes: int, act):
+    """Run ``act(label, data) -> applied action`` on a Navigation2D BAMDP as a sim node would:
+    the wire messages, each with the action applied before it (None at an episode start)."""
+    from sim_bridge.bamdp import MultiEpisodeEnv
+    from fastadapt_ros.wire_format import Transition, encode_transition, transition_label
+
+    bamdp, label, messages, step = MultiEpisodeEnv(env, episodes, seed=3), transition_label(env.observation_spec.names), [], 0
+    result = bamdp.start_task()
+    for _ in range(tasks * episodes):
+        prev = None
+        while True:
+            tr = Transition(step, result.task_index, result.episode, result.t, result.reward, result.terminated,
+                            result.truncated, result.episode_start, result.new_task, result.obs, stream=7)
+            data = encode_transition(tr)
+            messages.append((data, prev))
+            action = act(label, data, prev)
+            step += 1
+            if result.done:
+                break
+            result, prev = bamdp.step(action), action
+        result = bamdp.next_episode()
+    return label, messages
+
+
+def context_agent(method: str, seed: int = 4):
+    from fastadapt_ros.online_agent import ContextOnlineAgent
+    from sim_bridge.registry import make_env
+
+    env = make_env("Navigation2D")
+    torch.manual_seed(0)
+    arch = ContextPolicyArchitecture(method=method, context_size=2 if method == "cavia" else 1, hidden=(16,),
+                                     inner_lr=0.5, rollouts_per_step=3)
+    policy = ContextPolicy(arch, 2, 2)
+    return env, ContextOnlineAgent(policy, env.observation_spec, env.action_spec, deterministic=True, seed=seed)
+
+
+@pytest.mark.parametrize("method", ["cavia", "maml"])
+def test_a_context_agent_on_a_stream_takes_the_trainers_inner_step_on_its_episodes(method):
+    """Fed wire transitions and the actions applied before them (a behaviour not its own), the
+    agent takes, at the end of each task's third episode, the inner step the trainer takes on
+    those episodes; it starts each task from the initial context and acts adapted after."""
+    env, online = context_agent(method)
+    rng = np.random.default_rng(0)
+    taken, outputs, episodes = [], [], {}
+
+    def act(label, data, prev):
+        out = online.step(label, data, prev_action=prev)
+        update = online.finish_step()
+        outputs.append((out, update))
+        tr = out.transition
+        if not tr.episode_start and tr.episode < 3:
+            episodes.setdefault((tr.task, tr.episode), []).append((last_obs[0], prev, tr.reward))
+        last_obs[0] = tr.obs.astype(np.float32)
+        action = rng.uniform(-0.1, 0.1, size=2).astype(np.float32)
+        taken.append(action)
+        return action
+
+    last_obs = [None]
+    stream_of(env, tasks=2, episodes=4, act=act)
+    policy = online.policy
+    updates = [(out.transition, update) for out, update in outputs if update is not None]
+    assert [(tr.task, tr.episode, tr.truncated) for tr, _ in updates] == [(0, 2, True), (1, 2, True)]
+    starts = [out for out, _ in outputs if out.transition.new_task]
+    assert len(starts) == 2 and all(out.context is not None and not out.context.any() for out in starts)
+    adapted = {}
+    for task, (tr, update) in enumerate(updates):
+        batch = [episodes[(task, e)] for e in range(3)]
+        recorded = Episodes(*(torch.as_tensor(np.array([[[step[i] for step in episode] for episode in batch]]),
+                                              dtype=torch.float32) for i in range(3)))
+        start, context = policy.start(1)
+        expected, expected_context = policy.adapted_parameters(recorded, start, context)
+        np.testing.assert_allclose(update.context, expected_context[0].detach().numpy(), rtol=1e-5, atol=1e-6)
+        assert (update.weight_change > 0) == (method == "maml")
+        np.testing.assert_allclose(update.returns_before, recorded.rewards.sum(-1)[0].numpy(), rtol=1e-6)
+        adapted[task] = (expected, expected_context)
+    # After each task's step, its fourth episode acts with the adapted mean (clipped to the box).
+    for task in (0, 1):
+        after = next(out for out, _ in outputs if out.transition.task == task and out.transition.episode == 3)
+        obs = torch.as_tensor(after.transition.obs, dtype=torch.float32)[None, None]
+        mean = policy.distribution(*adapted[task], obs).mean.detach().reshape(-1).numpy()
+        np.testing.assert_allclose(after.action, np.clip(mean, -0.1, 0.1), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(online.adaptation.act(after.transition.obs), mean, rtol=1e-5, atol=1e-7)
+
+
+def test_a_context_agents_run_replays_alike_from_its_seed_even_from_a_later_task():
+    """The agent acts on its own sampled actions; a fresh agent with the same seed, fed the
+    recorded transitions and applied actions (as ``fastadapt_ros.replay`` does), samples the
+    same actions and takes the same inner steps, also when it starts at the second task."""
+    env, online = context_agent("cavia", seed=11)
+    run = []
+
+    def act(label, data, prev):
+        out = online.step(label, data)
+        run.append((out.action, online.finish_step()))
+        return out.action
+
+    label, messages = stream_of(env, tasks=2, episodes=4, act=act)
+    assert sum(update is not None for _, update in run) == 2
+    for first in (0, next(i for i, (data, _) in enumerate(messages) if data[2] == 1)):  # task 1's start
+        _, replayed = context_agent("cavia", seed=11)
+        for (data, prev), (action, update) in list(zip(messages, run))[first:]:
+            out = replayed.step(label, data, prev_action=prev)
+            again = replayed.finish_step()
+            np.testing.assert_array_equal(out.action, action)
+            assert (again is None) == (update is None)
+            if update is not None:
+                np.testing.assert_array_equal(again.context, update.context)
+    _, other_seed = context_agent("cavia", seed=12)
+    assert not np.array_equal(other_seed.step(label, messages[0][0]).action, run[0][0])
