@@ -30,14 +30,17 @@ def discounted_returns(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
     return returns
 
 
-def fitted_values(obs: torch.Tensor, rewards: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Each task's baseline fitted to its episodes and evaluated on them.
+def fitted_values(obs: torch.Tensor, rewards: torch.Tensor, gamma: float,
+                  fit_to: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Each task's baseline, fitted to its episodes and evaluated on them.
 
     obs [B, R, T, D] and rewards [B, R, T] for B tasks of R episodes; returns values [B, R, T].
+    With ``fit_to`` (obs, rewards) the baseline is fitted to those episodes of each task instead.
     The ridge grows tenfold until the normal equations solve to finite numbers (at most four times).
     """
-    phi = features(obs).flatten(1, 2)  # [B, R*T, F]
-    targets = discounted_returns(rewards, gamma).flatten(1, 2)[..., None]
+    fit_obs, fit_rewards = fit_to if fit_to is not None else (obs, rewards)
+    phi = features(fit_obs).flatten(1, 2)  # [B, R*T, F]
+    targets = discounted_returns(fit_rewards, gamma).flatten(1, 2)[..., None]
     gram = phi.transpose(1, 2) @ phi
     moment = phi.transpose(1, 2) @ targets
     eye = torch.eye(gram.shape[-1], dtype=gram.dtype)
@@ -50,7 +53,7 @@ def fitted_values(obs: torch.Tensor, rewards: torch.Tensor, gamma: float) -> tor
         if bool(torch.isfinite(coefficients).all()):
             break
         ridge *= 10
-    return (phi @ coefficients).reshape(rewards.shape)
+    return (features(obs).flatten(1, 2) @ coefficients).reshape(rewards.shape)
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
@@ -66,7 +69,8 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, gamma: float, lam: float) -
     return advantages
 
 
-def normalised_advantages(obs: torch.Tensor, rewards: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
-    """Each task's GAE over its own fitted baseline, normalised over the task: [B, R * T]."""
-    advantages = gae(rewards, fitted_values(obs, rewards, gamma), gamma, lam).flatten(1)
+def normalised_advantages(obs: torch.Tensor, rewards: torch.Tensor, gamma: float, lam: float,
+                          fit_to: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Each task's GAE over its fitted baseline (see ``fitted_values``), normalised over the task: [B, R * T]."""
+    advantages = gae(rewards, fitted_values(obs, rewards, gamma, fit_to), gamma, lam).flatten(1)
     return (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)

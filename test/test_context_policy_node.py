@@ -135,7 +135,9 @@ def per_task_of(sim) -> int:
 
 
 def test_a_sim_whose_tasks_end_before_the_agent_acts_adapted_is_said(tmp_path):
-    model = LoadedModel.load(str(context_checkpoint(tmp_path / "cavia.safetensors", "cavia", rollouts=20)))
+    # make_checkpoint's untrained CAVIA agent has the thesis's 20 rollouts per step.
+    model = LoadedModel.load(str(make_untrained_checkpoint(ENV, tmp_path / "cavia.safetensors", algorithm="cavia")))
+    assert model.adapts_by_gradient and model.info.architecture.context_size == 5
     env = make_env(ENV)
     stream = StreamEnv(ENV, env.observation_spec.names, env.action_spec, episodes_per_task=20)
     assert "set the sim's episodes_per_task above 20" in model.too_few_episodes(stream)

@@ -12,7 +12,9 @@ import torch
 from fastadapt_ros import linear_baseline
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, load_context_policy
 from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture, Episodes
-from training.gradient_meta_rl import GradientMetaConfig, GradientMetaTrainer, default_gradient_config
+from training.gradient_meta_rl import (
+    GradientMetaConfig, GradientMetaTrainer, default_gradient_config, evaluation_trainer,
+)
 from training.trpo import TRPOConfig, conjugate_gradient, trpo_step
 
 
@@ -37,6 +39,15 @@ def test_the_baseline_is_each_tasks_least_squares_fit_of_its_returns():
         returns = linear_baseline.discounted_returns(episodes.rewards[task], 0.9).reshape(-1).numpy()
         coefficients = np.linalg.solve(phi.T @ phi + 1e-5 * np.eye(8), phi.T @ returns)
         np.testing.assert_allclose(values[task].reshape(-1).numpy(), phi @ coefficients, rtol=1e-6, atol=1e-8)
+    # Fitted to other episodes of each task (the outer loss's baseline is the inner step's), evaluated on these.
+    other = random_episodes(steps=7, seed=9)
+    values = linear_baseline.fitted_values(episodes.obs, episodes.rewards, 0.9, (other.obs, other.rewards))
+    for task in range(2):
+        phi = linear_baseline.features(other.obs[task]).reshape(-1, 8).numpy()
+        returns = linear_baseline.discounted_returns(other.rewards[task], 0.9).reshape(-1).numpy()
+        coefficients = np.linalg.solve(phi.T @ phi + 1e-5 * np.eye(8), phi.T @ returns)
+        on = linear_baseline.features(episodes.obs[task]).reshape(-1, 8).numpy()
+        np.testing.assert_allclose(values[task].reshape(-1).numpy(), on @ coefficients, rtol=1e-6, atol=1e-8)
     rewards = torch.tensor([1.0, 2.0, 3.0])
     assert linear_baseline.discounted_returns(rewards, 0.5).tolist() == [1 + 0.5 * 2 + 0.25 * 3, 2 + 1.5, 3]
     values = torch.tensor([0.5, 1.0, 2.0])
@@ -146,16 +157,22 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
     run = tmp_path / "run"
     sets = ["tasks_per_batch=3", "eval_tasks=3", "eval_steps=2", "eval_interval=2", "num_threads=1",
             "policy.rollouts_per_step=4", "policy.hidden=[16]", "save_period_s=0"]
-    main(["--env", "Navigation2D", "--algorithm", "cavia", "--out", str(run), "--set", "iterations=2",
+    main(["--env", "Navigation2D", "--algorithm", "cavia", "--out", str(run), "--set", "iterations=4",
           *sum((["--set", s] for s in sets), [])])
-    rows = (run / "progress.csv").read_text().splitlines()
-    assert len(rows) == 3 and "eval/after_2_steps" in rows[0]
+    rows = [row.split(",") for row in (run / "progress.csv").read_text().splitlines()]
+    assert len(rows) == 5 and "eval/after_2_steps" in rows[0]
     policy, info = load_context_policy(run / "agent.safetensors")
     assert info.algorithm == "cavia" and info.architecture.rollouts_per_step == 4
     per_iteration = 2 * 3 * 4 * 100  # before and after, 3 tasks, 4 rollouts, 100 steps
-    best = max((1, 2), key=lambda i: float(rows[i].split(",")[5]))  # return/after
-    assert info.frames == best * per_iteration
-    assert load_context_policy(run / "last.safetensors")[1].frames == 2 * per_iteration
+    # Kept: the evaluated iteration (2 or 4) whose return after its one trained inner step was best.
+    after_one_step = rows[0].index("eval/after_1_steps")
+    best = max((2, 4), key=lambda i: float(rows[i][after_one_step]))
+    assert rows[1][after_one_step] == "" and info.frames == best * per_iteration
+    assert info.extra["best_adapted_eval_return"] == pytest.approx(float(rows[best][after_one_step]))
+    assert load_context_policy(run / "last.safetensors")[1].frames == 4 * per_iteration
+    # training.evaluate reports on other new tasks than those that chose the kept agent.
+    chose = GradientMetaTrainer(GradientMetaConfig.from_dict(info.training_config)).test_tasks
+    assert not np.isin(evaluation_trainer(info, 3, 1, 0).test_tasks, chose).any()
     with pytest.raises(CheckpointError, match="a cavia checkpoint, which adapts by gradient steps"):
         load_checkpoint(run / "agent.safetensors")
     from training.evaluate import main as evaluate
@@ -163,9 +180,9 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
     evaluate([str(run / "agent.safetensors"), "--tasks", "2", "--steps", "1"])
     out = capsys.readouterr().out
     assert "2 new tasks, 4 episodes" in out and "after 1 step(s): return" in out
-    main(["--resume", str(run), "--set", "iterations=3"])
+    main(["--resume", str(run), "--set", "iterations=5"])
     rows = (run / "progress.csv").read_text().splitlines()
-    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3", "4", "5"]
     assert "resuming" in capsys.readouterr().out
     for argv, message in ((["--env", "Navigation2D", "--algorithm", "maml", "--table", "b4"], "--table is for"),
                           (["--env", "Navigation2D", "--algorithm", "cavia", "--set", "policy.width=3"],

@@ -7,10 +7,12 @@ episodes with the starting parameters (CAVIA: context 0), takes one policy-gradi
 (``ContextPolicy.adapted_parameters``, the step the policy node takes) and rolls out as many
 episodes again with the adapted parameters. The outer update is a TRPO step on the adapted
 policy's surrogate loss, differentiated through the inner step (second order unless
-``first_order``), with GAE over a linear baseline fitted per task. The agent kept in
-``agent.safetensors`` is the one whose adapted training return was best (as the thesis keeps
-its best model); ``last.safetensors`` is the latest. Evaluations report the mean episode return
-on ``eval_tasks`` fixed new tasks after 0 .. ``eval_steps`` inner steps.
+``first_order``), with GAE over a linear baseline fitted per task to the episodes before
+adapting (the inner step's), as the thesis's code does. Every ``eval_interval`` iterations the
+policy adapts to ``eval_tasks`` fixed new tasks for 0 .. ``eval_steps`` inner steps; the agent
+kept in ``agent.safetensors`` is the one that did best there after the inner steps it was
+trained for (as the thesis keeps its best model; ``training.evaluate`` then reports on other new
+tasks), ``last.safetensors`` the latest.
 """
 from __future__ import annotations
 
@@ -38,6 +40,8 @@ from training.trpo import TRPOConfig, trpo_step
 from training.vec_env import VecBAMDP
 
 TRAINING_STATE = "training_state.safetensors"
+#: Seeds the tasks ``training.evaluate`` reports on, with its --seed.
+REPORT_TASK_STREAM = 2_000_003
 
 
 @dataclass(frozen=True)
@@ -129,7 +133,8 @@ class EpisodeSampler:
 
 
 class GradientMetaTrainer:
-    def __init__(self, config: GradientMetaConfig):
+    def __init__(self, config: GradientMetaConfig, test_tasks: np.ndarray | None = None):
+        """``test_tasks``: the evaluations' tasks, instead of ``eval_tasks`` drawn for the run."""
         self.config = config
         torch.manual_seed(config.seed)
         torch.set_num_threads(config.num_threads)
@@ -142,8 +147,10 @@ class GradientMetaTrainer:
         self.policy = ContextPolicy(arch, self.observation_spec.size, self.action_spec.network_size)
         self.env = make_env(config.env_id)
         # The same new tasks at every evaluation (their own seed), so that the curve compares.
-        test_rng = np.random.default_rng(1_000_003 + config.seed)
-        self.test_tasks = np.stack([self.env.sample_task(test_rng) for _ in range(config.eval_tasks)])
+        if test_tasks is None:
+            test_rng = np.random.default_rng(1_000_003 + config.seed)
+            test_tasks = np.stack([self.env.sample_task(test_rng) for _ in range(config.eval_tasks)])
+        self.test_tasks = test_tasks
         self.iteration, self.frames, self.wall_s = 0, 0, 0.0
         self.best_return, self.best_frames, self.best_state = -math.inf, 0, None
 
@@ -160,9 +167,9 @@ class GradientMetaTrainer:
         after = self.sampler.sample(policy, tasks, [p.detach() for p in adapted], adapted_context.detach(),
                                     self.generator)
         obs, actions = after.obs.flatten(1, 2), after.actions.flatten(1, 2)
-        with torch.no_grad():  # the outer advantages' baseline is fitted to the episodes they score
+        with torch.no_grad():  # the outer advantages' baseline is the inner step's, fitted before adapting
             advantages = linear_baseline.normalised_advantages(after.obs, after.rewards, config.policy.gamma,
-                                                               config.policy.gae_lambda)
+                                                               config.policy.gae_lambda, (before.obs, before.rewards))
             old = policy.distribution([p.detach() for p in adapted], adapted_context.detach(), obs)
             old_log_probs = old.log_prob(actions).sum(-1)
 
@@ -185,14 +192,27 @@ class GradientMetaTrainer:
         self.iteration += 1
         self.frames += self.frames_per_iteration
         returns_before, returns_after = (float(e.rewards.sum(-1).mean()) for e in (before, after))
-        if returns_after > self.best_return:
-            self.best_return, self.best_frames = returns_after, self.frames
-            self.best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         return {"return/before": returns_before, "return/after": returns_after, "trpo/improvement": step.improvement,
-                "trpo/kl": step.kl, "trpo/step_fraction": step.step_fraction}
+                "trpo/kl": step.kl, "trpo/step_fraction": step.step_fraction,
+                "policy/log_std": float(policy.log_std.detach().mean())}
+
+    def evaluate_and_keep(self) -> np.ndarray:
+        """``evaluate`` the policy; keep it as the best if it adapts better than any before it."""
+        returns = self.evaluate()
+        adapted = float(returns[min(self.config.policy.inner_steps, len(returns) - 1)].mean())
+        if adapted > self.best_return:
+            self.best_return, self.best_frames = adapted, self.frames
+            self.best_state = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+        return returns
 
     def evaluate(self, policy: ContextPolicy | None = None, steps: int | None = None) -> np.ndarray:
-        """Mean episode return per test task after 0 .. steps inner steps, [steps + 1, tasks].
+        """Mean episode return per test task after 0 .. steps inner steps, [steps + 1, tasks]."""
+        return self.adapt_to_test_tasks(policy, steps)[0]
+
+    def adapt_to_test_tasks(self, policy: ContextPolicy | None = None,
+                            steps: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Each test task's mean episode return [steps + 1, tasks] and context [steps + 1, tasks, C]
+        after 0 .. steps inner steps.
 
         Each step adapts on the episodes just collected with the parameters of the step before,
         as a deployed agent does; the test tasks and the actions' noise are the same every time.
@@ -200,25 +220,27 @@ class GradientMetaTrainer:
         policy = policy or self.policy
         steps = self.config.eval_steps if steps is None else steps
         config = self.config
-        sampler = EpisodeSampler(config.env_id, config.eval_tasks, config.policy.rollouts_per_step, config.seed + 1)
+        sampler = EpisodeSampler(config.env_id, len(self.test_tasks), config.policy.rollouts_per_step,
+                                 config.seed + 1)
         generator = torch.Generator().manual_seed(config.seed + 1)
-        parameters, context = policy.start(config.eval_tasks)
-        returns = []
+        parameters, context = policy.start(len(self.test_tasks))
+        returns, contexts = [], []
         for step in range(steps + 1):
             episodes = sampler.sample(policy, self.test_tasks, parameters, context, generator)
             returns.append(episodes.rewards.sum(-1).mean(1).numpy())
+            contexts.append(context.detach().numpy().copy())
             if step < steps:
                 parameters, context = policy.adapted_parameters(episodes, parameters, context)
                 parameters, context = [p.detach() for p in parameters], context.detach().requires_grad_()
                 if policy.adapts_weights:
                     parameters = [p.requires_grad_() for p in parameters]
-        return np.stack(returns)
+        return np.stack(returns), np.stack(contexts)
 
     def checkpoint_info(self, best: bool) -> CheckpointInfo:
         """Of the kept agent (``best``: trained for ``best_frames``) or of the latest."""
         return CheckpointInfo(self.config.env_id, self.config.algorithm, self.config.policy, self.observation_spec,
                               self.action_spec, self.best_frames if best else self.frames, self.config.to_dict(),
-                              {"best_adapted_training_return": self.best_return})
+                              {"best_adapted_eval_return": self.best_return})
 
     def best_policy(self) -> ContextPolicy:
         best = ContextPolicy(self.config.policy, self.observation_spec.size, self.action_spec.network_size)
@@ -248,13 +270,21 @@ class GradientMetaTrainer:
             env.set_rng_state(env_state)
 
 
+def evaluation_trainer(info: CheckpointInfo, tasks: int, steps: int, seed: int) -> GradientMetaTrainer:
+    """A trainer of a checkpoint's training config whose test tasks are ``tasks`` new ones (drawn
+    from ``seed``, apart from those any run evaluates on, which chose its kept agent) and whose
+    evaluations take ``steps`` inner steps."""
+    config = replace(GradientMetaConfig.from_dict(info.training_config), eval_tasks=tasks, eval_steps=steps,
+                     seed=seed, tasks_per_batch=1, num_threads=1)
+    env, rng = make_env(config.env_id), np.random.default_rng([REPORT_TASK_STREAM, seed])
+    return GradientMetaTrainer(config, np.stack([env.sample_task(rng) for _ in range(tasks)]))
+
+
 def evaluate_checkpoint(policy: ContextPolicy, info: CheckpointInfo, tasks: int, steps: int,
                         seed: int) -> np.ndarray:
     """Mean episode return on ``tasks`` new tasks after 0 .. ``steps`` inner steps, [steps + 1, tasks],
     as the run's evaluations measure it (sampled actions, ``rollouts_per_step`` episodes per step)."""
-    config = replace(GradientMetaConfig.from_dict(info.training_config), eval_tasks=tasks, eval_steps=steps,
-                     seed=seed, tasks_per_batch=1, num_threads=1)
-    return GradientMetaTrainer(config).evaluate(policy=policy)
+    return evaluation_trainer(info, tasks, steps, seed).evaluate(policy=policy)
 
 
 def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = False) -> GradientMetaTrainer:
@@ -272,7 +302,7 @@ def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = F
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config.to_json())
     columns = ["iteration", "frames", "fps", "wall_s", "return/before", "return/after", "trpo/improvement",
-               "trpo/kl", "trpo/step_fraction"] + [f"eval/after_{k}_steps" for k in range(config.eval_steps + 1)]
+               "trpo/kl", "trpo/step_fraction", "policy/log_std"] + [f"eval/after_{k}_steps" for k in range(config.eval_steps + 1)]
     logger = RunLogger(run_dir, columns, config.iterations * trainer.frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
     start, start_frames, last_save = time.monotonic(), trainer.frames, time.monotonic()
@@ -294,7 +324,8 @@ def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = F
                        "fps": round((trainer.frames - start_frames) / elapsed, 1),
                        "wall_s": round(previous_wall + elapsed, 1), **stats}
                 if trainer.iteration % config.eval_interval == 0 or last:
-                    row.update({f"eval/after_{k}_steps": float(r.mean()) for k, r in enumerate(trainer.evaluate())})
+                    row.update({f"eval/after_{k}_steps": float(r.mean())
+                                for k, r in enumerate(trainer.evaluate_and_keep())})
                 logger.log(row)
                 if last or stop.signum is not None or time.monotonic() - last_save >= config.save_period_s:
                     save()
