@@ -110,7 +110,8 @@ class ContextAdaptation:
         maml = self.policy.adapts_weights
         parameters = [p.clone().requires_grad_() for p in self.parameters] if maml else self.parameters
         parameters, context = self.policy.adapted_parameters(episodes, parameters,
-                                                             self.context.clone().requires_grad_())
+                                                             self.context.clone().requires_grad_(),
+                                                             step=self.steps_taken)
         self.parameters, self.context = [p.detach() for p in parameters], context.detach()
         self.steps_taken += 1
         change = 0.0

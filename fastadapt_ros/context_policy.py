@@ -32,6 +32,9 @@ class ContextPolicyArchitecture:
     #: Inner-loop step size and number of steps (each on fresh episodes).
     inner_lr: float = 1.0
     inner_steps: int = 1
+    #: The step size of every step after the first, as a fraction of ``inner_lr``: MAML halves it
+    #: (Finn et al.'s test protocol, which the thesis's code follows); training takes one step.
+    later_lr_factor: float = 1.0
     #: Episodes collected with the current parameters before each inner step.
     rollouts_per_step: int = 20
     #: Discount and GAE λ of the inner loop's advantages.
@@ -95,7 +98,8 @@ class ContextPolicy(nn.Module):
         return losses
 
     def adapted_parameters(self, episodes: Episodes, parameters: list[torch.Tensor], context: torch.Tensor,
-                           create_graph: bool = False) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """One inner step from (parameters, context) on each task's episodes."""
-        return adapt(self.task_losses(episodes), parameters, context, self.arch.inner_lr, 1,
+                           create_graph: bool = False, step: int = 0) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Inner step ``step`` (0: the first) from (parameters, context) on each task's episodes."""
+        lr = self.arch.inner_lr * (self.arch.later_lr_factor if step else 1.0)
+        return adapt(self.task_losses(episodes), parameters, context, lr, 1,
                      adapt_weights=self.adapts_weights, create_graph=create_graph)

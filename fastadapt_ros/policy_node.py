@@ -4,9 +4,9 @@ At every incoming ``transition`` it updates the belief, publishes an ``action``,
 ``belief`` and the reward decoder's ``surprise``. A CAVIA or MAML agent instead collects each
 task's adaptation episodes, takes its inner gradient step(s) on them once the episode that
 completes a batch has had its last action, and publishes its context on ``belief`` at each task
-start and after each step, logging each step with the return of the episodes it learnt from. Transitions it cannot use are rejected,
-logged (throttled) and counted on ``/diagnostics``; when transitions stop it publishes nothing,
-or a configured safe action, until they come back.
+start and after each step, logging each step with the return of the episodes it learnt from.
+Transitions it cannot use are rejected, logged (throttled) and counted on ``/diagnostics``; when
+transitions stop it publishes nothing, or a configured safe action, until they come back.
 
 It follows one transition stream at a time (``fastadapt_ros.stream_choice``): a second sim, a
 replayed recording or a stray message is refused and counted while the followed stream is live;

@@ -118,9 +118,9 @@ def context_msg(step: int, context: np.ndarray, weight_change: float | None = No
                 stream: int | None = None) -> Float32MultiArray:
     """A CAVIA context (or MAML's extra inputs and ``weight_change``) as a ``belief`` message."""
     values = np.append(np.asarray(context, dtype=np.float32), [] if weight_change is None else [weight_change])
+    names = wire_format.context_names(len(context), weight_change is not None)
     return stepped_array(Float32MultiArray, step, values[None].astype(np.float32),
-                         (wire_format.CONTEXT_ROW_LABEL, wire_format.context_names(len(context), weight_change is not None)),
-                         stream)
+                         (wire_format.CONTEXT_ROW_LABEL, names), stream)
 
 
 def surprise_msg(step: int, values, stream: int | None = None) -> Float64MultiArray:

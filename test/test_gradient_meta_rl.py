@@ -79,6 +79,17 @@ def test_the_inner_step_follows_the_finite_difference_gradient_of_the_policy_gra
         assert parameters[-1].shape == (2, 2) and not torch.equal(parameters[-1][0], parameters[-1][1])
 
 
+def test_steps_after_the_first_take_the_later_step_size():
+    """MAML's test-time steps after the first take half the step (later_lr_factor), its weights too."""
+    policy = tiny_policy("maml", 1, later_lr_factor=0.5)
+    episodes = random_episodes()
+    start, context = policy.start(2)
+    first, first_context = policy.adapted_parameters(episodes, start, context)
+    later, later_context = policy.adapted_parameters(episodes, start, context, step=1)
+    torch.testing.assert_close(later_context - context, 0.5 * (first_context - context))
+    torch.testing.assert_close(later[0] - start[0], 0.5 * (first[0] - start[0]))
+
+
 def test_the_outer_gradient_goes_through_the_inner_policy_gradient_step():
     policy = tiny_policy("cavia", 2)
     before, after = random_episodes(seed=1), random_episodes(seed=2)
@@ -140,7 +151,9 @@ def test_the_thesis_settings():
     cheetah = default_gradient_config("HalfCheetahVel", "cavia")
     assert (cheetah.tasks_per_batch, cheetah.policy.context_size, cheetah.policy.inner_lr) == (40, 50, 10.0)
     maml = default_gradient_config("HalfCheetahDir", "maml")
-    assert (maml.policy.method, maml.policy.context_size, maml.policy.inner_lr) == ("maml", 0, 0.1)
+    assert (maml.policy.method, maml.policy.context_size, maml.policy.inner_lr, maml.policy.later_lr_factor) == (
+        "maml", 0, 0.1, 0.5)
+    assert nav.policy.later_lr_factor == 1.0
     assert GradientMetaConfig.from_dict(json.loads(nav.to_json())) == nav
     with pytest.raises(ValueError, match="unknown env"):
         default_gradient_config("Nowhere", "cavia")
@@ -280,7 +293,8 @@ def stream_of(env, tasks: int, episodes: int, act):
     from sim_bridge.bamdp import MultiEpisodeEnv
     from fastadapt_ros.wire_format import Transition, encode_transition, transition_label
 
-    bamdp, label, messages, step = MultiEpisodeEnv(env, episodes, seed=3), transition_label(env.observation_spec.names), [], 0
+    bamdp, label = MultiEpisodeEnv(env, episodes, seed=3), transition_label(env.observation_spec.names)
+    messages, step = [], 0
     result = bamdp.start_task()
     for _ in range(tasks * episodes):
         prev = None

@@ -87,8 +87,9 @@ class GradientMetaConfig:
 def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
     """The thesis's settings (section 5.3): 2D navigation with 5 context parameters, 20 tasks of
     20 rollouts; HalfCheetahDir/Vel with 50 context parameters and inner lr 10, 40 tasks of 20
-    rollouts of 200 steps. MAML's inner lr is Finn et al.'s 0.1; the discount is the thesis's
-    code's 0.95 for navigation and Finn et al.'s 0.99 for the cheetah; 2 x 100 ReLU policies."""
+    rollouts of 200 steps. MAML's inner lr is Finn et al.'s 0.1, halved after the first step (at
+    test time; training takes one); the discount is the thesis's code's 0.95 for navigation and
+    Finn et al.'s 0.99 for the cheetah; 2 x 100 ReLU policies."""
     if algorithm not in METHODS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(METHODS)}")
     make_env(env_id)  # an unknown env is refused here, with the choices
@@ -96,7 +97,8 @@ def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
     maml = algorithm == "maml"
     policy = ContextPolicyArchitecture(
         method=algorithm, context_size=0 if maml else (50 if cheetah else 5),
-        inner_lr=0.1 if maml else (10.0 if cheetah else 1.0), gamma=0.99 if cheetah else 0.95)
+        inner_lr=0.1 if maml else (10.0 if cheetah else 1.0), later_lr_factor=0.5 if maml else 1.0,
+        gamma=0.99 if cheetah else 0.95)
     return GradientMetaConfig(env_id=env_id, algorithm=algorithm, policy=policy,
                               tasks_per_batch=40 if cheetah else 20)
 
@@ -230,7 +232,7 @@ class GradientMetaTrainer:
             returns.append(episodes.rewards.sum(-1).mean(1).numpy())
             contexts.append(context.detach().numpy().copy())
             if step < steps:
-                parameters, context = policy.adapted_parameters(episodes, parameters, context)
+                parameters, context = policy.adapted_parameters(episodes, parameters, context, step=step)
                 parameters, context = [p.detach() for p in parameters], context.detach().requires_grad_()
                 if policy.adapts_weights:
                     parameters = [p.requires_grad_() for p in parameters]
@@ -302,7 +304,8 @@ def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = F
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config.to_json())
     columns = ["iteration", "frames", "fps", "wall_s", "return/before", "return/after", "trpo/improvement",
-               "trpo/kl", "trpo/step_fraction", "policy/log_std"] + [f"eval/after_{k}_steps" for k in range(config.eval_steps + 1)]
+               "trpo/kl", "trpo/step_fraction", "policy/log_std"]
+    columns += [f"eval/after_{k}_steps" for k in range(config.eval_steps + 1)]
     logger = RunLogger(run_dir, columns, config.iterations * trainer.frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
     start, start_frames, last_save = time.monotonic(), trainer.frames, time.monotonic()
