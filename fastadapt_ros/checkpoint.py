@@ -133,6 +133,9 @@ def load_context_policy(path) -> tuple[ContextPolicy, CheckpointInfo]:
     tensors, info = _open(path, with_tensors=True)
     if info.algorithm not in GRADIENT_METHODS:
         raise CheckpointError(f"{path}: a {info.algorithm} checkpoint, not CAVIA's or MAML's")
+    if info.action_space.is_discrete:
+        raise CheckpointError(f"{path}: a {info.algorithm} checkpoint for discrete actions, which its Gaussian "
+                              "policy cannot take")
     return _build(path, lambda: ContextPolicy(info.architecture, info.observation_space.size,
                                               info.action_space.network_size), tensors), info
 

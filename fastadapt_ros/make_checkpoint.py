@@ -52,7 +52,10 @@ def main(argv=None) -> None:
     parser.add_argument("--algorithm", default="untrained", choices=("untrained", *GRADIENT_METHODS),
                         help="a belief agent (untrained) or a CAVIA or MAML policy")
     args = parser.parse_args(argv)
-    print(make_untrained_checkpoint(args.env, args.out, args.seed, args.algorithm))
+    try:
+        print(make_untrained_checkpoint(args.env, args.out, args.seed, args.algorithm))
+    except ValueError as e:
+        parser.error(str(e))
 
 
 if __name__ == "__main__":

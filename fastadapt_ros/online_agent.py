@@ -224,8 +224,9 @@ class ContextOnlineAgent(StreamFollower):
     It collects the task's episodes step by step (``ContextAdaptation``), sampling its actions
     while it adapts; at the end of the episode that completes a batch it takes the inner step,
     in ``finish_step``, after the episode's last action has gone out, so that the sim's reset
-    (a robot's return to its start) runs meanwhile. A new task starts from the initial context.
-    ``deterministic`` acts with the mean once every inner step is taken.
+    (a robot's return to its start) runs meanwhile. A new task starts from the initial context,
+    and so does a task joined mid-way (after a swap, or a node started late), learning from its
+    whole episodes still to come. ``deterministic`` acts with the mean once every inner step is taken.
     """
 
     def __init__(self, policy: ContextPolicy, observation_space, action_space, deterministic: bool = True,
@@ -247,8 +248,23 @@ class ContextOnlineAgent(StreamFollower):
         return ContextOnlineAgent(self.policy, self.observation_space, self.action_space, self.deterministic,
                                   self.seed)
 
+    @property
+    def horizon(self) -> int | None:
+        """The length of every episode the inner step learns from (None: the batch's first)."""
+        return self.adaptation.horizon
+
+    @horizon.setter
+    def horizon(self, steps: int | None) -> None:
+        self.adaptation.horizon = steps
+
+    @property
+    def dropped_episodes(self) -> int:
+        """Episodes not learnt from: joined mid-way, or of another length than the batch's."""
+        return self.adaptation.dropped_episodes
+
     def _restart(self) -> None:
         self.adaptation.new_task()
+        self._task: int | None = None  # the task whose adaptation is under way
         self._adapt_due = False
         self._prev_raw: np.ndarray | None = None  # the action as the policy output it, before clipping
 
@@ -260,9 +276,9 @@ class ContextOnlineAgent(StreamFollower):
                 np.clip(raw, self._low, self._high).astype(self._action_dtype), self._prev_action)):
             raw = self._prev_action  # the action applied was not this agent's (a replay's, a swap's)
         context = None
-        if tr.new_task:
+        if tr.new_task or tr.task != self._task:  # the noise of a task joined mid-way is its own too
             adaptation.new_task(task_seed(self.seed, tr.task))
-            context = adaptation.context[0].numpy().copy()
+            self._task, context = tr.task, adaptation.context[0].numpy().copy()
         if tr.episode_start or tr.new_task:
             adaptation.begin_episode()
         elif raw is not None and self._prev_obs is not None:

@@ -41,7 +41,9 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_deployable
 from fastadapt_ros.context_adaptation import Update
 from fastadapt_ros.context_policy import ContextPolicy
-from fastadapt_ros.online_agent import REJECTION_REASONS, StreamFollower, TransitionRejected, follower_for
+from fastadapt_ros.online_agent import (
+    REJECTION_REASONS, ContextOnlineAgent, StreamFollower, TransitionRejected, follower_for,
+)
 from fastadapt_ros.package_files import shipped_file
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
 from fastadapt_ros.stream_choice import StreamChoice, StreamEnv
@@ -165,7 +167,7 @@ class PolicyNode(Node):
         self._rejected_label: str | None = None
         self._refused_stream: int | None = None
         self.counts = dict.fromkeys(("processed", "repeated", *REJECTED, "safe_actions", "swaps", "swaps_rejected",
-                                     "streams_followed", "inner_steps"), 0)
+                                     "streams_followed", "inner_steps", "dropped_episodes"), 0)
         self._inner_step_ms: deque[float] = deque(maxlen=1000)  # each inner step's compute time
         self._reported_counts = dict(self.counts)
         self._latencies_us: deque[float] = deque(maxlen=10_000)
@@ -308,6 +310,8 @@ class PolicyNode(Node):
         env = self._streams.env()
         self._not_acting = None
         self._fit_warning = self._model.too_few_episodes(env)
+        if isinstance(self._online, ContextOnlineAgent):  # its inner step learns from whole episodes
+            self._online.horizon = env.horizon if env else None
         if env is None:
             if self._require_same_env and self._streams.stream is not None:
                 self._not_acting = (f"stream {self._streams.stream}, whose env is not known: no env_info "
@@ -333,11 +337,12 @@ class PolicyNode(Node):
     def _on_env_info(self, msg: String) -> None:
         try:
             info = json.loads(msg.data)
-            episodes = info.get("episodes_per_task")
-            if episodes is not None and (not isinstance(episodes, int) or isinstance(episodes, bool)):
-                raise TypeError(f"episodes_per_task {episodes!r} is not an integer")
+            counts = {key: info.get(key) for key in ("episodes_per_task", "horizon")}
+            for key, value in counts.items():
+                if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+                    raise TypeError(f"{key} {value!r} is not a positive integer")
             env = StreamEnv(str(info["env_id"]), SpaceSpec.from_dict(info["observation_space"]).names,
-                            SpaceSpec.from_dict(info["action_space"]), episodes)
+                            SpaceSpec.from_dict(info["action_space"]), **counts)
             stream = info.get("stream")
             if stream is not None and not isinstance(stream, int):
                 raise TypeError(f"stream {stream!r} is not an integer")
@@ -396,13 +401,25 @@ class PolicyNode(Node):
             surprise = self._online.last_surprise() if self._publish_surprise else None
             if surprise is not None:
                 self.surprise_pub.publish(ri.surprise_msg(tr.step, surprise.values(), tr.stream))
+            dropped = getattr(self._online, "dropped_episodes", 0)
             update = self._online.finish_step()  # after the action: the sim resets meanwhile
+            dropped = getattr(self._online, "dropped_episodes", 0) - dropped
             if update is not None:
                 self._inner_step_ms.append(update.wall_s * 1e3)
                 self.counts["inner_steps"] += 1
                 self._publish_context(tr, update.context, update.weight_change)
+                # The step's compute time is not the stream's silence.
+                self._last_transition_at = time.monotonic()
+                self._streams.moved_on(self._last_transition_at)
+                said = self._update_said(tr, update)
+            self.counts["dropped_episodes"] += dropped
         if update is not None:
-            self._log_update(tr, update)
+            self.get_logger().info(said)
+        if dropped:
+            self.get_logger().warn(
+                f"task {tr.task}: not learning from episode {tr.episode} ({tr.t} steps): an inner step learns from "
+                "whole episodes of one length, from their start (the stream's horizon, else the batch's first)",
+                throttle_duration_sec=5.0)
         if mean is not None and self._log_period and tr.step % self._log_period == 0:
             self.get_logger().info(
                 f"step {tr.step} (task {tr.task} episode {tr.episode} t {tr.t}): belief mean "
@@ -418,7 +435,8 @@ class PolicyNode(Node):
         maml = self._model.info.algorithm == "maml"
         self.belief_pub.publish(ri.context_msg(tr.step, context, weight_change if maml else None, tr.stream))
 
-    def _log_update(self, tr, update: Update) -> None:
+    def _update_said(self, tr, update: Update) -> str:
+        """The log line of an inner step (under the lock: of the model that took it)."""
         arch = self._model.info.architecture
         returns = update.returns_before
         said = []
@@ -427,10 +445,9 @@ class PolicyNode(Node):
                         else f"context of norm {np.linalg.norm(update.context):.3f}")
         if self._model.info.algorithm == "maml":
             said.append(f"weights moved {update.weight_change:.4f}")
-        self.get_logger().info(
-            f"task {tr.task}: inner step {update.step}/{arch.inner_steps} on {returns.size} episodes "
-            f"(mean return {returns.mean():.2f}, from {returns.min():.2f} to {returns.max():.2f}) in "
-            f"{update.wall_s * 1e3:.1f} ms: " + ", ".join(said))
+        return (f"task {tr.task}: inner step {update.step}/{arch.inner_steps} on {returns.size} episodes "
+                f"(mean return {returns.mean():.2f}, from {returns.min():.2f} to {returns.max():.2f}) in "
+                f"{update.wall_s * 1e3:.1f} ms: " + ", ".join(said))
 
     def _process(self, msg: Float64MultiArray):
         """Check and apply one transition: the agent's output, or None (rejected and counted)."""
@@ -455,7 +472,9 @@ class PolicyNode(Node):
         if out.repeated:
             return out  # a re-send: the loop has not moved on
         if last_step < 0 and not out.transition.new_task:
-            self.get_logger().warn("joined mid-task: the belief starts from the prior")
+            self.get_logger().warn("joined mid-task: " + (
+                "adapting from the initial context, on the task's whole episodes to come"
+                if self._model.adapts_by_gradient else "the belief starts from the prior"))
         self._last_transition_at = time.monotonic()
         self._streams.moved_on(self._last_transition_at)
         if self._stalled:

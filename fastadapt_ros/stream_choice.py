@@ -29,6 +29,7 @@ class StreamEnv:
     obs_names: tuple[str, ...]
     action_space: SpaceSpec
     episodes_per_task: int | None = None  # None: not said
+    horizon: int | None = None  # the steps of an episode not ended early; None: not said
 
 
 @dataclass(frozen=True)

@@ -83,7 +83,8 @@ def test_the_node_adapts_at_each_task_publishes_its_context_and_the_recording_re
     for start, update in zip(starts, updates):
         assert not probe.contexts[start].any()
         assert np.all(probe.contexts[update] != 0)  # CAVIA's context moved, MAML's weights did
-    assert policy.counts["inner_steps"] == TASKS
+    assert policy.counts["inner_steps"] == TASKS and policy.counts["dropped_episodes"] == 0
+    assert policy._online.horizon == sim.env.horizon  # from the sim's env_info
     wait_for(lambda: any("last_inner_step_ms" in d for d in probe.diagnostics), 10, "the step's time on /diagnostics")
     assert float(next(d for d in probe.diagnostics if "last_inner_step_ms" in d)["last_inner_step_ms"]) > 0
     wait_for(lambda: recorder.writer.message_counts.get("/action", 0) >= steps, 20, "the recorder to catch up")
@@ -120,9 +121,12 @@ def test_swapping_between_a_varibad_and_a_cavia_agent_under_load(ros, tmp_path):
 
     runs_on(150)
     assert set_checkpoint(client, cavia).successful
-    swapped = runs_on(3 * per_task_of(sim))  # into a new task, where it starts from its initial context
-    assert probe.contexts and min(probe.contexts) > swapped - per_task_of(sim)
-    assert policy.counts["inner_steps"] >= 1
+    swapped = runs_on(3 * per_task_of(sim))  # into new tasks, each started from the initial context
+    task_starts = [step for step in sorted(probe.contexts) if step > swapped and probe.transitions[step].new_task]
+    assert task_starts and not any(probe.contexts[step].any() for step in task_starts)
+    assert policy.counts["inner_steps"] >= 2 and any(probe.contexts[step].any() for step in probe.contexts)
+    # The task it joined mid-way: the episode under way at the swap is not learnt from.
+    assert policy.counts["dropped_episodes"] >= 1
     assert set_checkpoint(client, varibad).successful
     back = runs_on(150)
     assert max(probe.belief_by_step) > back  # a belief again, every step

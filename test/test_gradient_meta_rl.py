@@ -183,6 +183,11 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
     assert rows[1][after_one_step] == "" and info.frames == best * per_iteration
     assert info.extra["best_adapted_eval_return"] == pytest.approx(float(rows[best][after_one_step]))
     assert load_context_policy(run / "last.safetensors")[1].frames == 4 * per_iteration
+    # Before any evaluation (a save on a signal) the agent kept is the latest, and says so.
+    trainer = GradientMetaTrainer(GradientMetaConfig.from_dict(info.training_config))
+    trainer.iterate()
+    assert trainer.checkpoint_info(best=True).frames == per_iteration
+    assert trainer.checkpoint_info(best=True).extra == {}
     # training.evaluate reports on other new tasks than those that chose the kept agent.
     chose = GradientMetaTrainer(GradientMetaConfig.from_dict(info.training_config)).test_tasks
     assert not np.isin(evaluation_trainer(info, 3, 1, 0).test_tasks, chose).any()
@@ -395,5 +400,10 @@ def test_a_context_agents_run_replays_alike_from_its_seed_even_from_a_later_task
             assert (again is None) == (update is None)
             if update is not None:
                 np.testing.assert_array_equal(again.context, update.context)
+    # Joined mid-episode, it drops that episode and learns from the task's next three.
+    _, joined = context_agent("cavia", seed=11)
+    steps = [(joined.step(label, data, prev_action=prev), joined.finish_step()) for data, prev in messages[50:]]
+    updates = [out.transition for out, update in steps if update is not None]
+    assert [(tr.task, tr.episode) for tr in updates] == [(0, 3), (1, 2)] and joined.dropped_episodes == 1
     _, other_seed = context_agent("cavia", seed=12)
     assert not np.array_equal(other_seed.step(label, messages[0][0]).action, run[0][0])

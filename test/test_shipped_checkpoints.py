@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.checkpoint import load_checkpoint, load_deployable
+from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from fastadapt_ros.policy_node import LoadedModel, default_checkpoint
 from sim_bridge.registry import make_env
 
@@ -18,11 +19,13 @@ def test_the_default_checkpoint_is_shipped():
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
 def test_shipped_checkpoint_loads_fits_its_env_and_deploys(path):
-    agent, info = load_checkpoint(path)
+    agent, info = load_deployable(path)
     env = make_env(info.env_id)
     assert info.observation_space == env.observation_spec and info.action_space == env.action_spec
-    assert info.algorithm in ("varibad", "hyperx") and info.frames > 0 and info.training_config is not None
-    assert agent.reward_decoder is not None  # the belief can be drawn per cell / checked against rewards
+    assert info.frames > 0 and info.training_config is not None
+    if info.algorithm not in GRADIENT_METHODS:  # CAVIA and MAML have no decoder
+        assert info.algorithm in ("varibad", "hyperx")
+        assert agent.reward_decoder is not None  # the belief can be drawn per cell / checked against rewards
     assert LoadedModel.load(str(path)).info == info
 
 

@@ -92,7 +92,8 @@ def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
     Finn et al.'s 0.99 for the cheetah; 2 x 100 ReLU policies."""
     if algorithm not in METHODS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(METHODS)}")
-    make_env(env_id)  # an unknown env is refused here, with the choices
+    if make_env(env_id).action_spec.is_discrete:  # an unknown env is refused here, with the choices
+        raise ValueError(f"{env_id} has discrete actions; CAVIA and MAML here act with a Gaussian policy")
     cheetah = env_id in ("HalfCheetahDir", "HalfCheetahVel")
     maml = algorithm == "maml"
     policy = ContextPolicyArchitecture(
@@ -239,10 +240,12 @@ class GradientMetaTrainer:
         return np.stack(returns), np.stack(contexts)
 
     def checkpoint_info(self, best: bool) -> CheckpointInfo:
-        """Of the kept agent (``best``: trained for ``best_frames``) or of the latest."""
+        """Of the kept agent (``best``: trained for ``best_frames``; the latest before any evaluation)
+        or of the latest."""
+        kept = best and self.best_state is not None
+        extra = {"best_adapted_eval_return": self.best_return} if kept else {}
         return CheckpointInfo(self.config.env_id, self.config.algorithm, self.config.policy, self.observation_spec,
-                              self.action_spec, self.best_frames if best else self.frames, self.config.to_dict(),
-                              {"best_adapted_eval_return": self.best_return})
+                              self.action_spec, self.best_frames if kept else self.frames, self.config.to_dict(), extra)
 
     def best_policy(self) -> ContextPolicy:
         best = ContextPolicy(self.config.policy, self.observation_spec.size, self.action_spec.network_size)
