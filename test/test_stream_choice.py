@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from fastadapt_ros.checkpoint import load_checkpoint
+from fastadapt_ros.checkpoint import load_checkpoint, load_deployable
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
-from fastadapt_ros.online_agent import OnlineAgent
+from fastadapt_ros.online_agent import OnlineAgent, follower_for
 from fastadapt_ros.spaces import SpaceSpec
 from fastadapt_ros.stream_choice import MAX_STREAM_ENVS, StreamChoice, StreamEnv
 from fastadapt_ros.wire_format import Transition, encode_transition, stream_position, transition_label
@@ -40,15 +41,24 @@ def test_the_first_stream_is_followed_and_a_live_one_keeps_the_loop(tmp_path):
     assert not refused.admitted and choice.stream == 7 and choice.online.last_step == 4
 
 
-def test_a_silent_stream_gives_way_and_one_that_only_paused_gets_its_belief_back(tmp_path):
-    agent, _ = load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))
-    choice = StreamChoice(OnlineAgent(agent))
+def follower(tmp_path, kind: str):
+    """A belief agent (Gridworld's) or a CAVIA agent (Navigation2D's): both take (x, y) observations."""
+    if kind == "belief":
+        return OnlineAgent(load_checkpoint(make_untrained_checkpoint("Gridworld", tmp_path / "g.safetensors"))[0])
+    path = make_untrained_checkpoint("Navigation2D", tmp_path / "c.safetensors", algorithm="cavia")
+    return follower_for(*load_deployable(path))
+
+
+@pytest.mark.parametrize("kind", ["belief", "cavia"])
+def test_a_silent_stream_gives_way_and_one_that_only_paused_gets_its_belief_back(tmp_path, kind):
+    choice = StreamChoice(follower(tmp_path, kind))
     for step in range(5):
         offer(choice, 7, step, now=0.0, new_task=step == 0)
     paused = choice.online
     stray = offer(choice, 9, 10**9, now=QUIET + 0.1)  # after the pause: taken up
     assert stray.switched and stray.left == 7 and not stray.resumed and choice.stream == 9
     assert choice.online is not paused and choice.online.last_step == 10**9  # a fresh agent: from the prior
+    assert type(choice.online) is type(paused) and choice.online.model is paused.model
     offer(choice, 9, 10**9, now=QUIET + 0.1)
     back = offer(choice, 7, 5, now=2 * QUIET + 0.2)  # the stray is silent now: stream 7 resumes
     assert back.switched and back.resumed and choice.online is paused and choice.online.last_step == 5
