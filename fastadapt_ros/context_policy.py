@@ -29,6 +29,10 @@ class ContextPolicyArchitecture:
     context_size: int = 5
     hidden: tuple[int, ...] = (100, 100)
     initial_log_std: float = 0.0
+    #: Learn the log standard deviation shared by the tasks (the thesis); False keeps it at
+    #: ``initial_log_std`` (CAVIA only: MAML adapts it with the weights). Learnt, it shrinks and
+    #: the adapted return falls after a few dozen iterations (docs/results/navigation_2d.md).
+    learn_std: bool = True
     #: Inner-loop step size and number of steps (each on fresh episodes).
     inner_lr: float = 1.0
     inner_steps: int = 1
@@ -64,7 +68,13 @@ class ContextPolicy(nn.Module):
         super().__init__()
         self.arch = arch
         self.network = ContextNetwork(arch.method, obs_size, arch.context_size, arch.hidden, action_size)
-        self.log_std = nn.Parameter(torch.full((action_size,), arch.initial_log_std))
+        log_std = torch.full((action_size,), arch.initial_log_std)
+        if arch.learn_std:
+            self.log_std = nn.Parameter(log_std)
+        elif arch.method == "maml":
+            raise ValueError("learn_std=False is for CAVIA: MAML adapts its standard deviation with its weights")
+        else:
+            self.register_buffer("log_std", log_std)  # in the checkpoint, not among the trained parameters
 
     @property
     def adapts_weights(self) -> bool:

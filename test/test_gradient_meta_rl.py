@@ -407,3 +407,23 @@ def test_a_context_agents_run_replays_alike_from_its_seed_even_from_a_later_task
     assert [(tr.task, tr.episode) for tr in updates] == [(0, 3), (1, 2)] and joined.dropped_episodes == 1
     _, other_seed = context_agent("cavia", seed=12)
     assert not np.array_equal(other_seed.step(label, messages[0][0]).action, run[0][0])
+
+
+def test_a_fixed_standard_deviation_stays_and_is_in_the_checkpoint(tmp_path):
+    from fastadapt_ros.checkpoint import save_checkpoint
+    from training.meta_train import main
+
+    config = small(default_gradient_config("Navigation2D", "cavia"), iterations=1)
+    config = replace(config, policy=replace(config.policy, learn_std=False, initial_log_std=-0.3))
+    trainer = GradientMetaTrainer(config)
+    weights = [p.detach().clone() for p in trainer.policy.network.parameters()]
+    assert trainer.iterate()["trpo/step_fraction"] > 0
+    assert torch.equal(trainer.policy.log_std, torch.full((2,), -0.3))
+    assert not all(torch.equal(a, b) for a, b in zip(weights, trainer.policy.network.parameters()))
+    path = save_checkpoint(tmp_path / "fixed.safetensors", trainer.policy, trainer.checkpoint_info(best=False))
+    policy, info = load_context_policy(path)
+    assert not info.architecture.learn_std and torch.equal(policy.log_std, trainer.policy.log_std)
+    with pytest.raises(SystemExit) as stop:
+        main(["--env", "Navigation2D", "--algorithm", "maml", "--set", "policy.learn_std=false",
+              "--out", str(tmp_path / "maml")])
+    assert "error: learn_std=False is for CAVIA: MAML adapts its standard deviation" in str(stop.value.code)
