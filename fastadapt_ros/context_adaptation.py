@@ -35,10 +35,12 @@ class Update:
 
 class ContextAdaptation:
     def __init__(self, policy: ContextPolicy, horizon: int | None = None, deterministic_after_adapting: bool = False,
-                 seed: int = 0):
+                 seed: int = 0, inner_steps: int | None = None):
         """Adaptation episodes sample their actions, as the policy gradient needs; once all inner
-        steps are taken, ``deterministic_after_adapting`` acts with the mean instead."""
+        steps are taken (``inner_steps``, else the policy's own), ``deterministic_after_adapting``
+        acts with the mean instead."""
         self.policy, self.horizon = policy, horizon
+        self.inner_steps = inner_steps or policy.arch.inner_steps
         self.deterministic_after_adapting = deterministic_after_adapting
         self.generator = torch.Generator().manual_seed(seed)
         self.dropped_episodes = 0
@@ -59,7 +61,7 @@ class ContextAdaptation:
 
     @property
     def done_adapting(self) -> bool:
-        return self.steps_taken >= self.policy.arch.inner_steps
+        return self.steps_taken >= self.inner_steps
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The action for ``obs`` under the current parameters, as the policy outputs it (unclipped)."""

@@ -230,9 +230,11 @@ class ContextOnlineAgent(StreamFollower):
     """
 
     def __init__(self, policy: ContextPolicy, observation_space, action_space, deterministic: bool = True,
-                 seed: int = 0):
+                 seed: int = 0, inner_steps: int | None = None):
+        """``inner_steps``: how many inner steps a task gets (None: the policy's trained number)."""
         self.policy, self.seed = policy, seed
-        self.adaptation = ContextAdaptation(policy, deterministic_after_adapting=deterministic)
+        self.adaptation = ContextAdaptation(policy, deterministic_after_adapting=deterministic,
+                                            inner_steps=inner_steps)
         self._low, self._high = np.asarray(action_space.low), np.asarray(action_space.high)
         super().__init__(policy, observation_space, action_space, deterministic)
 
@@ -246,7 +248,7 @@ class ContextOnlineAgent(StreamFollower):
 
     def fresh(self) -> "ContextOnlineAgent":
         return ContextOnlineAgent(self.policy, self.observation_space, self.action_space, self.deterministic,
-                                  self.seed)
+                                  self.seed, self.adaptation.inner_steps)
 
     @property
     def horizon(self) -> int | None:
@@ -296,8 +298,10 @@ class ContextOnlineAgent(StreamFollower):
         return self.adaptation.end_episode()
 
 
-def follower_for(model: Agent | ContextPolicy, info, deterministic: bool = True, seed: int = 0) -> StreamFollower:
-    """The stream follower for a deployable checkpoint's model (``checkpoint.load_deployable``)."""
+def follower_for(model: Agent | ContextPolicy, info, deterministic: bool = True, seed: int = 0,
+                 inner_steps: int | None = None) -> StreamFollower:
+    """The stream follower for a deployable checkpoint's model (``checkpoint.load_deployable``);
+    ``seed`` and ``inner_steps`` are a CAVIA or MAML agent's."""
     if isinstance(model, ContextPolicy):
-        return ContextOnlineAgent(model, info.observation_space, info.action_space, deterministic, seed)
+        return ContextOnlineAgent(model, info.observation_space, info.action_space, deterministic, seed, inner_steps)
     return OnlineAgent(model, deterministic)

@@ -85,19 +85,23 @@ class LoadedModel:
     def adapts_by_gradient(self) -> bool:
         return isinstance(self.agent, ContextPolicy)
 
-    def follower(self, deterministic: bool, seed: int) -> StreamFollower:
-        return follower_for(self.agent, self.info, deterministic, seed)
+    def follower(self, deterministic: bool, seed: int, inner_steps: int = 0) -> StreamFollower:
+        return follower_for(self.agent, self.info, deterministic, seed, inner_steps or None)
 
-    def too_few_episodes(self, env) -> str | None:
+    def inner_steps(self, asked: int = 0) -> int:
+        """A CAVIA or MAML agent's inner steps per task: ``asked``, else the checkpoint's."""
+        return asked or self.info.architecture.inner_steps
+
+    def too_few_episodes(self, env, inner_steps: int = 0) -> str | None:
         """Why the stream's tasks end before a CAVIA or MAML agent acts adapted, if they do."""
         if not self.adapts_by_gradient or env is None or env.episodes_per_task is None:
             return None
-        arch = self.info.architecture
-        adapting = arch.rollouts_per_step * arch.inner_steps
+        arch, steps = self.info.architecture, self.inner_steps(inner_steps)
+        adapting = arch.rollouts_per_step * steps
         if env.episodes_per_task > adapting:
             return None
         return (f"the sim runs {env.episodes_per_task} episode(s) per task, and this {self.info.algorithm} agent "
-                f"adapts on the first {adapting} ({arch.inner_steps} inner step(s) of {arch.rollouts_per_step}): "
+                f"adapts on the first {adapting} ({steps} inner step(s) of {arch.rollouts_per_step}): "
                 f"set the sim's episodes_per_task above {adapting} for it to act adapted")
 
     def mismatches(self, obs_names, action_space: SpaceSpec | None) -> list[str]:
@@ -109,13 +113,13 @@ class LoadedModel:
             reasons += self.info.action_space.mismatches(action_space, "action")
         return reasons
 
-    def description(self, deterministic: bool, seed: int) -> dict:
+    def description(self, deterministic: bool, seed: int, inner_steps: int = 0) -> dict:
         """What ``~/model`` publishes, so a recording says which agent acted, and how."""
         info = self.info
         described = {"checkpoint": self.path, "sha256": self.sha256, "env_id": info.env_id,
                      "algorithm": info.algorithm, "frames": info.frames, "deterministic": deterministic}
         if self.adapts_by_gradient:  # its adaptation episodes sample: the seed replays them
-            described["seed"] = seed
+            described.update(seed=seed, inner_steps=self.inner_steps(inner_steps))
         return described
 
 
@@ -133,6 +137,10 @@ class PolicyNode(Node):
         self._seed = self.declare_parameter(
             "seed", 0, ri.described("seed of a CAVIA or MAML agent's action noise, with each task's index",
                                     True, within=(0, 2**31 - 1)),
+        ).value
+        self._inner_steps = self.declare_parameter(
+            "inner_steps", 0, ri.described("inner steps a CAVIA or MAML agent takes per task, each on its "
+                                           "rollouts_per_step episodes (0: the checkpoint's)", True, within=(0, 1000)),
         ).value
         self._log_period = self.declare_parameter(
             "belief_log_period", 0,
@@ -161,7 +169,7 @@ class PolicyNode(Node):
         self._model = LoadedModel.load(path)  # a node without a usable model has nothing to do
         self._check_safe_action(self._safe_action, self._model)
         self._lock = threading.Lock()
-        self._streams = StreamChoice(self._model.follower(deterministic, self._seed))
+        self._streams = StreamChoice(self._model.follower(deterministic, self._seed, self._inner_steps))
         self._not_acting: str | None = None  # why the model does not act on the followed stream
         self._fit_warning: str | None = None  # how the model acts on the followed stream but not as trained
         self._rejected_label: str | None = None
@@ -256,7 +264,9 @@ class PolicyNode(Node):
         except ValueError as e:
             return self._refuse(str(e)) if "model" in staged else SetParametersResult(successful=False, reason=str(e))
         # Built outside the lock: the loop keeps acting meanwhile.
-        online = model.follower(self._online.deterministic, self._seed) if "model" in staged else None
+        online = None
+        if "model" in staged:
+            online = model.follower(self._online.deterministic, self._seed, self._inner_steps)
         with self._lock:
             if online is not None and self._streams.stream != stream:
                 self.counts["swaps_rejected"] += 1
@@ -288,7 +298,7 @@ class PolicyNode(Node):
         return SetParametersResult(successful=False, reason=reason)
 
     def _announce_model(self) -> None:
-        description = self._model.description(self._online.deterministic, self._seed)
+        description = self._model.description(self._online.deterministic, self._seed, self._inner_steps)
         self.model_pub.publish(String(data=json.dumps(description)))
 
     def _log_model(self, verb: str) -> None:
@@ -309,7 +319,7 @@ class PolicyNode(Node):
         """Say again whether, and how, the model fits the followed stream's env (under the lock)."""
         env = self._streams.env()
         self._not_acting = None
-        self._fit_warning = self._model.too_few_episodes(env)
+        self._fit_warning = self._model.too_few_episodes(env, self._inner_steps)
         if isinstance(self._online, ContextOnlineAgent):  # its inner step learns from whole episodes
             self._online.horizon = env.horizon if env else None
         if env is None:
@@ -428,8 +438,8 @@ class PolicyNode(Node):
 
     def _adaptation_said(self) -> str:
         arch = self._model.info.architecture
-        return (f"; each task it takes {arch.inner_steps} inner step(s) of lr {arch.inner_lr:g}, each on "
-                f"{arch.rollouts_per_step} episodes")
+        return (f"; each task it takes {self._model.inner_steps(self._inner_steps)} inner step(s) of lr "
+                f"{arch.inner_lr:g}, each on {arch.rollouts_per_step} episodes")
 
     def _publish_context(self, tr, context: np.ndarray, weight_change: float) -> None:
         maml = self._model.info.algorithm == "maml"
@@ -437,7 +447,6 @@ class PolicyNode(Node):
 
     def _update_said(self, tr, update: Update) -> str:
         """The log line of an inner step (under the lock: of the model that took it)."""
-        arch = self._model.info.architecture
         returns = update.returns_before
         said = []
         if update.context.size:
@@ -445,8 +454,9 @@ class PolicyNode(Node):
                         else f"context of norm {np.linalg.norm(update.context):.3f}")
         if self._model.info.algorithm == "maml":
             said.append(f"weights moved {update.weight_change:.4f}")
-        return (f"task {tr.task}: inner step {update.step}/{arch.inner_steps} on {returns.size} episodes "
-                f"(mean return {returns.mean():.2f}, from {returns.min():.2f} to {returns.max():.2f}) in "
+        return (f"task {tr.task}: inner step {update.step}/{self._model.inner_steps(self._inner_steps)} on "
+                f"{returns.size} episodes (mean return {returns.mean():.2f}, from {returns.min():.2f} to "
+                f"{returns.max():.2f}) in "
                 f"{update.wall_s * 1e3:.1f} ms: " + ", ".join(said))
 
     def _process(self, msg: Float64MultiArray):

@@ -125,7 +125,8 @@ def main(argv=None) -> None:
         if info.observation_space.names != rec.obs_names:
             raise CheckpointError(f"{path} is for {info.env_id}; the recording's observations differ")
         deterministic = bool((recorded or {}).get("deterministic", True))
-        online = follower_for(agent, info, deterministic, int((recorded or {}).get("seed", 0)))
+        online = follower_for(agent, info, deterministic, int((recorded or {}).get("seed", 0)),
+                              (recorded or {}).get("inner_steps"))
         if args.plot and isinstance(online, ContextOnlineAgent):
             raise CheckpointError(f"{path}: a {info.algorithm} agent has a context, not a belief, to plot; "
                                   "leave out --plot")

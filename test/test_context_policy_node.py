@@ -3,7 +3,6 @@ its inner step, publishes its context, replays from a recording to the same cont
 actions, and swaps with a variBAD agent under load."""
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 import numpy as np
@@ -53,37 +52,41 @@ def set_checkpoint(client, path):
     return future.result().results[0]
 
 
-@pytest.mark.parametrize("method", ["cavia", "maml"])
+@pytest.mark.parametrize("method,inner_steps", [("cavia", 2), ("maml", 0)])
 def test_the_node_adapts_at_each_task_publishes_its_context_and_the_recording_replays_alike(
-        ros, tmp_path, capsys, method):
+        ros, tmp_path, capsys, method, inner_steps):
+    """CAVIA takes two inner steps a task (the node's inner_steps; trained for one), MAML its one."""
     checkpoint = context_checkpoint(tmp_path / f"{method}.safetensors", method)
+    steps_per_task = inner_steps or 1
+    episodes_per_task = ROLLOUTS * steps_per_task + 1
     recording = tmp_path / "run.mcap"
     recorder = ros.start(RecorderNode, parameter_overrides=[Parameter("output", value=str(recording)),
                                                            Parameter("topics", value=list(KNOWN_TOPICS))])
     probe = ros.start(Probe)
     policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(checkpoint)),
-                                                       Parameter("seed", value=5)])
+                                                       Parameter("seed", value=5),
+                                                       Parameter("inner_steps", value=inner_steps)])
     wait_for(lambda: all(p.get_subscription_count() == 2 for p in (policy.action_pub, policy.belief_pub)), 20,
              "the recorder and the probe on the policy's topics")
     sim = ros.start(SimNode, parameter_overrides=[
-        Parameter("env", value=ENV), Parameter("episodes_per_task", value=EPISODES_PER_TASK),
-        Parameter("max_episodes", value=TASKS * EPISODES_PER_TASK), Parameter("min_subscribers", value=3)])
+        Parameter("env", value=ENV), Parameter("episodes_per_task", value=episodes_per_task),
+        Parameter("max_episodes", value=TASKS * episodes_per_task), Parameter("min_subscribers", value=3)])
     wait_for(sim.finished.is_set, 60, f"{TASKS} tasks of {ENV}")
     steps = sim.steps_published
-    per_task = EPISODES_PER_TASK * (sim.env.horizon + 1)
+    per_task = episodes_per_task * (sim.env.horizon + 1)
     assert steps == TASKS * per_task and sim.actions_rejected == 0 and policy.transitions_rejected == 0
-    # The context at each task start (the initial one) and after each task's inner step, which
-    # follows the last step of its second episode.
-    starts, updates = [k * per_task for k in range(TASKS)], [k * per_task + 2 * 101 - 1 for k in range(TASKS)]
-    wait_for(lambda: len(probe.contexts) == 2 * TASKS, 10, "every context at the probe")
+    # The context at each task start (the initial one) and after each inner step, which follows
+    # the last step of every second episode.
+    starts = [k * per_task for k in range(TASKS)]
+    updates = [start + (j + 1) * ROLLOUTS * 101 - 1 for start in starts for j in range(steps_per_task)]
+    wait_for(lambda: len(probe.contexts) == len(starts + updates), 10, "every context at the probe")
     assert sorted(probe.contexts) == sorted(starts + updates)
     context_size = 5 if method == "cavia" else 0
     assert probe.context_labels == {",".join([f"context_{i}" for i in range(context_size)]
                                              + (["weight_change"] if method == "maml" else []))}
-    for start, update in zip(starts, updates):
-        assert not probe.contexts[start].any()
-        assert np.all(probe.contexts[update] != 0)  # CAVIA's context moved, MAML's weights did
-    assert policy.counts["inner_steps"] == TASKS and policy.counts["dropped_episodes"] == 0
+    assert not any(probe.contexts[start].any() for start in starts)
+    assert all(np.all(probe.contexts[update] != 0) for update in updates)  # CAVIA's context moved, MAML's weights
+    assert policy.counts["inner_steps"] == len(updates) and policy.counts["dropped_episodes"] == 0
     assert policy._online.horizon == sim.env.horizon  # from the sim's env_info
     wait_for(lambda: any("last_inner_step_ms" in d for d in probe.diagnostics), 10, "the step's time on /diagnostics")
     assert float(next(d for d in probe.diagnostics if "last_inner_step_ms" in d)["last_inner_step_ms"]) > 0
@@ -94,11 +97,13 @@ def test_the_node_adapts_at_each_task_publishes_its_context_and_the_recording_re
     rec = Recording.load(recording)
     assert sorted(rec.contexts) == sorted(probe.contexts) and rec.missing_steps() == {}
     model, info = load_deployable(checkpoint)
-    assert json.loads(json.dumps(rec.models[-1]))["seed"] == 5
-    result = replay.replay(rec, follower_for(model, info, seed=5))
-    assert result.compared_actions == steps and result.compared_beliefs == 2 * TASKS
+    assert rec.models[-1]["seed"] == 5
+    assert rec.models[-1]["inner_steps"] == steps_per_task
+    result = replay.replay(rec, follower_for(model, info, seed=5, inner_steps=inner_steps or None))
+    assert result.compared_actions == steps and result.compared_beliefs == len(starts + updates)
     assert result.action_error <= 1e-6 and result.belief_error <= 1e-6
-    assert replay.replay(Recording.load(recording), follower_for(model, info, seed=6)).action_error > 1e-3
+    assert replay.replay(Recording.load(recording), follower_for(model, info, seed=6,
+                                                                 inner_steps=inner_steps or None)).action_error > 1e-3
     replay.main([str(recording)])
     assert "reproduced: the recorded contexts and actions" in capsys.readouterr().out
 
