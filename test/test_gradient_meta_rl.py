@@ -427,3 +427,15 @@ def test_a_fixed_standard_deviation_stays_and_is_in_the_checkpoint(tmp_path):
         main(["--env", "Navigation2D", "--algorithm", "maml", "--set", "policy.learn_std=false",
               "--out", str(tmp_path / "maml")])
     assert "error: learn_std=False is for CAVIA: MAML adapts its standard deviation" in str(stop.value.code)
+
+
+def test_the_context_probes_r2_is_that_of_the_least_squares_line():
+    from experiments.navigation_2d.context_vs_goal import linear_fit_r2
+
+    rng = np.random.default_rng(0)
+    context = rng.normal(size=(200, 2))
+    noise = rng.normal(size=200)
+    goals = np.column_stack((2 * context[:, 0] - context[:, 1] + 0.3, context[:, 0] + noise))
+    r2 = linear_fit_r2(context, goals)
+    assert r2[0] == pytest.approx(1.0)
+    assert r2[1] == pytest.approx(1 / (1 + noise.var() / context[:, 0].var()), abs=0.05)  # half explained
