@@ -198,6 +198,10 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
     evaluate([str(run / "agent.safetensors"), "--tasks", "2", "--steps", "1"])
     out = capsys.readouterr().out
     assert "2 new tasks, 4 episodes" in out and "after 1 step(s): return" in out
+    from training.carry_run import carry_run
+
+    carry_run(run, tmp_path / "carried")  # to another machine: carried whole, it has no buffers
+    run = tmp_path / "carried"
     main(["--resume", str(run), "--set", "iterations=5"])
     rows = (run / "progress.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3", "4", "5"]

@@ -2,7 +2,7 @@
 
     python -m training.carry_run RUN_DIR OUT_DIR
 
-A training state is mostly its buffers, the VAE's recent trajectories and HyperX's recent
+A CAVIA or MAML run has no buffers and is carried whole. A training state is mostly its buffers, the VAE's recent trajectories and HyperX's recent
 hyper-states: without them Treasure Mountain's 50 MB is 3.6 MB (sparse HalfCheetahDir's is
 380 MB with them). This writes OUT_DIR with the run's config, log and latest agent, and a
 training state that keeps everything else (models, optimisers, normalisers, bonus scalers, RNG
@@ -23,7 +23,10 @@ COPIED = ("config.json", "progress.csv", "agent.safetensors")
 
 
 def without_buffers(state: dict) -> dict:
-    """The training state with empty trajectory and hyper-state buffers, marked as carried."""
+    """The training state with empty trajectory and hyper-state buffers, marked as carried (a
+    CAVIA or MAML run has none: it is carried whole)."""
+    if "buffer" not in state:
+        return {**state, "carried_at_frames": state["frames"]}
     buffer = state["buffer"]
     carried = {**state, "buffer": {"data": {k: v[:, :0] for k, v in buffer["data"].items()}, "size": 0, "next": 0},
                "carried_at_frames": state["frames"]}
