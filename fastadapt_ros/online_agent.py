@@ -69,6 +69,7 @@ class StreamFollower:
     """
 
     surprise_enabled = False
+    dropped_episodes = 0  # episodes a context agent did not learn from
 
     def __init__(self, model, observation_space, action_space, deterministic: bool):
         self.model, self.observation_space, self.action_space = model, observation_space, action_space
@@ -144,6 +145,10 @@ class StreamFollower:
         return None
 
     def last_surprise(self) -> "Surprise | None":
+        return None
+
+    def published_context(self, out: StepOutput, update) -> tuple[np.ndarray, float | None] | None:
+        """What a context agent publishes on ``belief`` for a step: (context, MAML's weight change)."""
         return None
 
     @property
@@ -289,6 +294,16 @@ class ContextOnlineAgent(StreamFollower):
         self._prev_raw = adaptation.act(obs)
         applied = np.clip(self._prev_raw, self._low, self._high).astype(np.float64)
         return StepOutput(tr, applied, context=context)
+
+    def published_context(self, out: StepOutput, update: Update | None) -> tuple[np.ndarray, float | None] | None:
+        """At a task start the initial context, after an inner step the adapted one; else None."""
+        if update is not None:
+            context, change = update.context, update.weight_change
+        elif out.context is not None:
+            context, change = out.context, 0.0
+        else:
+            return None
+        return context, change if self.policy.adapts_weights else None
 
     def finish_step(self) -> Update | None:
         """After an episode's last step: close it, and take the inner step if it completed a batch."""

@@ -406,18 +406,18 @@ class PolicyNode(Node):
             mean, logvar = out.belief_mean, out.belief_logvar
             if mean is not None:
                 self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream))
-            elif out.context is not None:
-                self._publish_context(tr, out.context, 0.0)
             surprise = self._online.last_surprise() if self._publish_surprise else None
             if surprise is not None:
                 self.surprise_pub.publish(ri.surprise_msg(tr.step, surprise.values(), tr.stream))
-            dropped = getattr(self._online, "dropped_episodes", 0)
+            dropped = self._online.dropped_episodes
             update = self._online.finish_step()  # after the action: the sim resets meanwhile
-            dropped = getattr(self._online, "dropped_episodes", 0) - dropped
+            dropped = self._online.dropped_episodes - dropped
+            published = self._online.published_context(out, update)
+            if published is not None:
+                self.belief_pub.publish(ri.context_msg(tr.step, *published, tr.stream))
             if update is not None:
                 self._inner_step_ms.append(update.wall_s * 1e3)
                 self.counts["inner_steps"] += 1
-                self._publish_context(tr, update.context, update.weight_change)
                 # The step's compute time is not the stream's silence.
                 self._last_transition_at = time.monotonic()
                 self._streams.moved_on(self._last_transition_at)
@@ -440,10 +440,6 @@ class PolicyNode(Node):
         arch = self._model.info.architecture
         return (f"; each task it takes {self._model.inner_steps(self._inner_steps)} inner step(s) of lr "
                 f"{arch.inner_lr:g}, each on {arch.rollouts_per_step} episodes")
-
-    def _publish_context(self, tr, context: np.ndarray, weight_change: float) -> None:
-        maml = self._model.info.algorithm == "maml"
-        self.belief_pub.publish(ri.context_msg(tr.step, context, weight_change if maml else None, tr.stream))
 
     def _update_said(self, tr, update: Update) -> str:
         """The log line of an inner step (under the lock: of the model that took it)."""
@@ -533,7 +529,7 @@ class PolicyNode(Node):
             counts, previous = dict(self.counts), self._reported_counts
             self._reported_counts = counts
             latencies, inner_ms = np.array(self._latencies_us), np.array(self._inner_step_ms)
-            stalled, not_acting, other_env, model = self._stalled, self._not_acting, self._fit_warning, self._model
+            stalled, not_acting, fit_warning, model = self._stalled, self._not_acting, self._fit_warning, self._model
             last_step, since, stream, env = (self._online.last_step, self._last_transition_at, self._streams.stream,
                                              self._streams.env())
         new = {k: counts[k] - previous[k] for k in counts}
@@ -541,8 +537,8 @@ class PolicyNode(Node):
         level, message = DiagnosticStatus.OK, "acting"
         if since is None:
             message = "waiting for transitions"
-        if other_env:
-            level, message = DiagnosticStatus.WARN, other_env
+        if fit_warning:
+            level, message = DiagnosticStatus.WARN, fit_warning
         if stalled:
             level, message = DiagnosticStatus.WARN, "stalled: no transitions"
         if rejected:

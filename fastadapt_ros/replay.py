@@ -48,17 +48,6 @@ class ReplayResult:
                            np.array(steps, dtype=int), np.array([self.surprises[s] for s in steps]))
 
 
-def _published_context(online: ContextOnlineAgent, out, update) -> np.ndarray | None:
-    """What the policy node publishes on ``belief`` for a context agent's step, if anything."""
-    if update is not None:
-        context, change = update.context, update.weight_change
-    elif out.context is not None:
-        context, change = out.context, 0.0
-    else:
-        return None
-    return np.append(context, [change] if online.policy.adapts_weights else []).astype(np.float32)
-
-
 def replay(rec: Recording, online: StreamFollower) -> ReplayResult:
     starts = [i for i, (_, tr) in enumerate(rec.transitions) if tr.new_task]
     if not starts:
@@ -81,8 +70,10 @@ def replay(rec: Recording, online: StreamFollower) -> ReplayResult:
             result.action_error = max(result.action_error, float(np.abs(out.action - rec.actions[tr.step]).max()))
             result.compared_actions += 1
         if isinstance(online, ContextOnlineAgent):
-            context = _published_context(online, out, update)
-            if context is not None:
+            published = online.published_context(out, update)
+            if published is not None:  # as the node's message carries it
+                context, change = published
+                context = np.append(context, [] if change is None else [change]).astype(np.float32)
                 result.contexts[tr.step] = context
                 if tr.step in rec.contexts and rec.contexts[tr.step].shape == context.shape:
                     error = float(np.abs(context - rec.contexts[tr.step]).max())

@@ -4,11 +4,12 @@
 
 A training state is mostly its buffers, the VAE's recent trajectories and HyperX's recent
 hyper-states: without them Treasure Mountain's 50 MB is 3.6 MB (sparse HalfCheetahDir's is
-380 MB with them); a CAVIA or MAML run has none and is carried whole. This writes OUT_DIR with the run's config, log and latest agent, and a
-training state that keeps everything else (models, optimisers, normalisers, bonus scalers, RNG
-states, frame count) and empties both buffers. ``--resume OUT_DIR`` then continues the run as
-it would have, except that the VAE and the novelty predictor train on buffers refilling from new
-rollouts (Treasure Mountain's VAE buffer, 10,000 trajectories, is full again after 1e6 frames).
+380 MB with them); a CAVIA or MAML run has none and is carried whole. This writes OUT_DIR
+with the run's config, log and latest agent, and a training state that keeps everything else
+(models, optimisers, normalisers, bonus scalers, RNG states, frame count) and empties both
+buffers. ``--resume OUT_DIR`` then continues the run as it would have, except that the VAE and
+the novelty predictor train on buffers refilling from new rollouts (Treasure Mountain's VAE
+buffer, 10,000 trajectories, is full again after 1e6 frames).
 """
 from __future__ import annotations
 
