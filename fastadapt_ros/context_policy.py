@@ -36,8 +36,8 @@ class ContextPolicyArchitecture:
     #: Inner-loop step size and number of steps (each on fresh episodes).
     inner_lr: float = 1.0
     inner_steps: int = 1
-    #: The step size of every step after the first, as a fraction of ``inner_lr``: MAML halves it
-    #: (Finn et al.'s test protocol, which the thesis's code follows); training takes one step.
+    #: The step size of every step after the first, as a fraction of ``inner_lr``; the thesis's
+    #: settings halve it (Finn et al.'s test protocol) for both methods; training takes one step.
     later_lr_factor: float = 1.0
     #: Episodes collected with the current parameters before each inner step.
     rollouts_per_step: int = 20

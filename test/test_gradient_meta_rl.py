@@ -153,7 +153,7 @@ def test_the_thesis_settings():
     maml = default_gradient_config("HalfCheetahDir", "maml")
     assert (maml.policy.method, maml.policy.context_size, maml.policy.inner_lr, maml.policy.later_lr_factor) == (
         "maml", 0, 0.1, 0.5)
-    assert nav.policy.later_lr_factor == 1.0
+    assert nav.policy.later_lr_factor == cheetah.policy.later_lr_factor == 0.5
     assert GradientMetaConfig.from_dict(json.loads(nav.to_json())) == nav
     with pytest.raises(ValueError, match="unknown env"):
         default_gradient_config("Nowhere", "cavia")
@@ -169,7 +169,7 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
 
     run = tmp_path / "run"
     sets = ["tasks_per_batch=3", "eval_tasks=3", "eval_steps=2", "eval_interval=2", "num_threads=1",
-            "policy.rollouts_per_step=4", "policy.hidden=[16]", "save_period_s=0"]
+            "policy.rollouts_per_step=4", "policy.hidden=[16]", "save_period_s=0", "snapshot_interval=2"]
     main(["--env", "Navigation2D", "--algorithm", "cavia", "--out", str(run), "--set", "iterations=4",
           *sum((["--set", s] for s in sets), [])])
     rows = [row.split(",") for row in (run / "progress.csv").read_text().splitlines()]
@@ -182,7 +182,14 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
     best = max((2, 4), key=lambda i: float(rows[i][after_one_step]))
     assert rows[1][after_one_step] == "" and info.frames == best * per_iteration
     assert info.extra["best_adapted_eval_return"] == pytest.approx(float(rows[best][after_one_step]))
-    assert load_context_policy(run / "last.safetensors")[1].frames == 4 * per_iteration
+    last, last_info = load_context_policy(run / "last.safetensors")
+    assert last_info.frames == 4 * per_iteration
+    # Snapshots of the agent as it was every snapshot_interval iterations, the latest the last one.
+    assert sorted(p.name for p in (run / "snapshots").iterdir()) == [
+        f"agent-{2 * per_iteration}.safetensors", f"agent-{4 * per_iteration}.safetensors"]
+    snapshot, snapshot_info = load_context_policy(run / "snapshots" / f"agent-{4 * per_iteration}.safetensors")
+    assert snapshot_info.frames == 4 * per_iteration
+    assert all(torch.equal(a, b) for a, b in zip(snapshot.state_dict().values(), last.state_dict().values()))
     # Before any evaluation (a save on a signal) the agent kept is the latest, and says so.
     trainer = GradientMetaTrainer(GradientMetaConfig.from_dict(info.training_config))
     trainer.iterate()
@@ -198,6 +205,10 @@ def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(t
     evaluate([str(run / "agent.safetensors"), "--tasks", "2", "--steps", "1"])
     out = capsys.readouterr().out
     assert "2 new tasks, 4 episodes" in out and "after 1 step(s): return" in out
+    assert "lr 1 (0.5 after the first)" in out
+    # A test-time choice of the later steps' size, said in the report; the default is the checkpoint's.
+    evaluate([str(run / "agent.safetensors"), "--tasks", "2", "--steps", "2", "--later-lr-factor", "1"])
+    assert "lr 1 (1 after the first)" in capsys.readouterr().out
     from training.carry_run import carry_run
 
     carry_run(run, tmp_path / "carried")  # to another machine: carried whole, it has no buffers

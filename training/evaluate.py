@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -156,6 +156,13 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
 def add_task_arguments(parser: argparse.ArgumentParser, default_tasks: int) -> None:
     """Which tasks to roll out: ``--tasks N`` draws or ``--each-task``, held-out or ``--train-tasks``, ``--seed``.
 
@@ -222,6 +229,9 @@ def main(argv=None) -> None:
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean/mode")
     parser.add_argument("--steps", type=positive_int, default=3,
                         help="CAVIA and MAML: inner gradient steps to adapt by, each on fresh episodes (default 3)")
+    parser.add_argument("--later-lr-factor", type=positive_float,
+                        help="CAVIA and MAML: step size of the steps after the first, as a fraction of the "
+                             "first's (default: the checkpoint's)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -230,6 +240,8 @@ def main(argv=None) -> None:
         agent, info = load_checkpoint(args.checkpoint)
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
+    if args.later_lr_factor is not None:
+        parser.error("--later-lr-factor is for CAVIA and MAML agents")
     trained = int(info.extra.get("episodes_per_task", 1))
     episodes = args.episodes or default_eval_episodes(trained)
     deterministic = not args.sample
@@ -252,10 +264,14 @@ def report_gradient_adaptation(args: argparse.Namespace, parser: argparse.Argume
         parser.error("--each-task, --train-tasks and --episodes are for belief agents; a CAVIA or MAML "
                      "agent is evaluated by --steps on --tasks new tasks")
     policy, info = load_context_policy(args.checkpoint)
+    if args.later_lr_factor is not None:
+        policy.arch = replace(policy.arch, later_lr_factor=args.later_lr_factor)
     tasks = args.tasks or info.training_config["eval_tasks"]
     returns = evaluate_checkpoint(policy, info, tasks, args.steps, args.seed)
+    arch = policy.arch
     print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {tasks} new tasks, "
-          f"{info.architecture.rollouts_per_step} episodes with sampled actions before each step")
+          f"{arch.rollouts_per_step} episodes with sampled actions before each step of lr {arch.inner_lr:g} "
+          f"({arch.inner_lr * arch.later_lr_factor:g} after the first)")
     for step, per_task in enumerate(returns):
         mean, low, high = confidence_interval(per_task)
         print(f"  after {step} step(s): return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")

@@ -60,6 +60,9 @@ class GradientMetaConfig:
     eval_interval: int = 25
     eval_tasks: int = 40
     eval_steps: int = 3
+    #: Iterations between kept copies of the agent, ``snapshots/agent-FRAMES.safetensors`` in the
+    #: run directory (0: none), to probe what it had learnt at each stage.
+    snapshot_interval: int = 0
     #: Wall-clock seconds between saves of the training state (and at the end and on a signal).
     save_period_s: float = 120.0
     num_threads: int = 2
@@ -87,8 +90,10 @@ class GradientMetaConfig:
 def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
     """The thesis's settings (section 5.3): 2D navigation with 5 context parameters, 20 tasks of
     20 rollouts; HalfCheetahDir/Vel with 50 context parameters and inner lr 10, 40 tasks of 20
-    rollouts of 200 steps. MAML's inner lr is Finn et al.'s 0.1, halved after the first step (at
-    test time; training takes one); the discount is the thesis's code's 0.95 for navigation and
+    rollouts of 200 steps. MAML's inner lr is Finn et al.'s 0.1. Both methods halve their steps
+    after the first (at test time; training takes one), Finn et al.'s test protocol: CAVIA's second
+    step at the full lr moves the context as far as the first and overshoots, halved it gains
+    (docs/results/navigation_2d.md). The discount is the thesis's code's 0.95 for navigation and
     Finn et al.'s 0.99 for the cheetah; 2 x 100 ReLU policies."""
     if algorithm not in METHODS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(METHODS)}")
@@ -98,7 +103,7 @@ def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
     maml = algorithm == "maml"
     policy = ContextPolicyArchitecture(
         method=algorithm, context_size=0 if maml else (50 if cheetah else 5),
-        inner_lr=0.1 if maml else (10.0 if cheetah else 1.0), later_lr_factor=0.5 if maml else 1.0,
+        inner_lr=0.1 if maml else (10.0 if cheetah else 1.0), later_lr_factor=0.5,
         gamma=0.99 if cheetah else 0.95)
     return GradientMetaConfig(env_id=env_id, algorithm=algorithm, policy=policy,
                               tasks_per_batch=40 if cheetah else 20)
@@ -336,6 +341,10 @@ def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = F
                 if last or stop.signum is not None or time.monotonic() - last_save >= config.save_period_s:
                     save()
                     last_save = time.monotonic()
+                if config.snapshot_interval and trainer.iteration % config.snapshot_interval == 0:
+                    (run_dir / "snapshots").mkdir(exist_ok=True)
+                    save_checkpoint(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors", trainer.policy,
+                                    trainer.checkpoint_info(best=False))
                 if stop.signum is not None:
                     break
         finally:
