@@ -437,9 +437,10 @@ class PolicyNode(Node):
             )
 
     def _adaptation_said(self) -> str:
-        arch = self._model.info.architecture
-        return (f"; each task it takes {self._model.inner_steps(self._inner_steps)} inner step(s) of lr "
-                f"{arch.inner_lr:g}, each on {arch.rollouts_per_step} episodes")
+        arch, steps = self._model.info.architecture, self._model.inner_steps(self._inner_steps)
+        later = f" ({arch.inner_lr * arch.later_lr_factor:g} after the first)" if steps > 1 else ""
+        return (f"; each task it takes {steps} inner step(s) of lr {arch.inner_lr:g}{later}, "
+                f"each on {arch.rollouts_per_step} episodes")
 
     def _update_said(self, tr, update: Update) -> str:
         """The log line of an inner step (under the lock: of the model that took it)."""
