@@ -3,6 +3,7 @@ the outer gradient through the inner step, and a short run through ``training.me
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -154,6 +155,7 @@ def test_the_thesis_settings():
     assert (maml.policy.method, maml.policy.context_size, maml.policy.inner_lr, maml.policy.later_lr_factor) == (
         "maml", 0, 0.1, 0.5)
     assert nav.policy.later_lr_factor == cheetah.policy.later_lr_factor == 0.5
+    assert nav.weight_init == maml.weight_init == "xavier"
     assert GradientMetaConfig.from_dict(json.loads(nav.to_json())) == nav
     with pytest.raises(ValueError, match="unknown env"):
         default_gradient_config("Nowhere", "cavia")
@@ -162,6 +164,19 @@ def test_the_thesis_settings():
 def small(config: GradientMetaConfig, **changes) -> GradientMetaConfig:
     return replace(config, tasks_per_batch=3, eval_tasks=3, eval_steps=2, eval_interval=2, num_threads=1,
                    policy=replace(config.policy, rollouts_per_step=4, hidden=(16,)), **changes)
+
+
+def test_the_layers_start_as_pytorch_or_as_the_thesis_code_initialises_them():
+    config = default_gradient_config("Navigation2D", "cavia")
+    xavier = GradientMetaTrainer(small(config, weight_init="xavier")).policy.network.layers
+    for layer in xavier:  # Xavier-uniform weights, zero biases
+        fan_out, fan_in = layer.weight.shape
+        bound = math.sqrt(6 / (fan_in + fan_out))
+        assert not layer.bias.any() and 0.8 * bound < float(layer.weight.detach().abs().max()) <= bound
+    pytorch = GradientMetaTrainer(small(config, weight_init="pytorch")).policy.network.layers
+    assert all(layer.bias.any() for layer in pytorch)
+    with pytest.raises(ValueError, match="weight_init must be pytorch or xavier"):
+        GradientMetaTrainer(small(config, weight_init="he"))
 
 
 def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(tmp_path, capsys):
