@@ -155,7 +155,6 @@ def test_the_thesis_settings():
     assert (maml.policy.method, maml.policy.context_size, maml.policy.inner_lr, maml.policy.later_lr_factor) == (
         "maml", 0, 0.1, 0.5)
     assert nav.policy.later_lr_factor == cheetah.policy.later_lr_factor == 0.5
-    assert nav.weight_init == maml.weight_init == "xavier"
     assert GradientMetaConfig.from_dict(json.loads(nav.to_json())) == nav
     with pytest.raises(ValueError, match="unknown env"):
         default_gradient_config("Nowhere", "cavia")

@@ -58,8 +58,7 @@ class GradientMetaConfig:
     #: Treat the inner step as a constant in the outer gradient.
     first_order: bool = False
     #: How the network's layers start: "pytorch" (PyTorch's default) or "xavier" (Xavier-uniform
-    #: weights and zero biases, the thesis's code's and the settings' default). "pytorch" here
-    #: because the runs that predate this field started so.
+    #: weights and zero biases, the thesis's code's).
     weight_init: str = "pytorch"
     #: Iterations between evaluations on the fixed test tasks, after 0 .. eval_steps inner steps.
     eval_interval: int = 25
@@ -99,8 +98,9 @@ def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
     after the first (at test time; training takes one), Finn et al.'s test protocol: CAVIA's second
     step at the full lr moves the context as far as the first and overshoots, halved it gains
     (docs/results/navigation_2d.md). The discount is the thesis's code's 0.95 for navigation and
-    Finn et al.'s 0.99 for the cheetah; 2 x 100 ReLU policies, initialised as the thesis's code
-    does (Xavier-uniform, zero biases: on Navigation2D it adapts better than PyTorch's default)."""
+    Finn et al.'s 0.99 for the cheetah; 2 x 100 ReLU policies with PyTorch's initialisation (the
+    thesis's code's Xavier one, ``weight_init``, trained a 2-context CAVIA better on Navigation2D
+    and a 5-context one much worse)."""
     if algorithm not in METHODS:
         raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(METHODS)}")
     if make_env(env_id).action_spec.is_discrete:  # an unknown env is refused here, with the choices
@@ -112,7 +112,7 @@ def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
         inner_lr=0.1 if maml else (10.0 if cheetah else 1.0), later_lr_factor=0.5,
         gamma=0.99 if cheetah else 0.95)
     return GradientMetaConfig(env_id=env_id, algorithm=algorithm, policy=policy,
-                              tasks_per_batch=40 if cheetah else 20, weight_init="xavier")
+                              tasks_per_batch=40 if cheetah else 20)
 
 
 class EpisodeSampler:
