@@ -24,6 +24,9 @@ class EncoderArchitecture:
     #: The GRU's weights orthogonal and biases 0, as the thesis's code starts them (else
     #: PyTorch's default, uniform).
     orthogonal_gru: bool = False
+    #: The prior is learned, as in the thesis's code: the heads' output for the zero hidden state,
+    #: regularised towards N(0, I) by the ELBO's first KL term (else N(0, I) itself, no KL).
+    learned_prior: bool = False
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """variBAD's encoder: a GRU over (action, reward, next state) giving the belief q(m | history).
 
 The belief is a diagonal Gaussian (mean, log-variance) over a latent task m. Before the first
-transition of a task it is the prior N(0, I) with a zero hidden state.
+transition of a task it is the prior, with a zero hidden state: N(0, I), or with a learned prior
+the heads' output for that hidden state.
 """
 from __future__ import annotations
 
@@ -68,7 +69,10 @@ class BeliefEncoder(nn.Module):
     def prior(self, batch_size: int) -> Belief:
         p = next(self.parameters())
         zeros = lambda n: torch.zeros(batch_size, n, dtype=p.dtype, device=p.device)  # noqa: E731
-        return Belief(zeros(self.arch.gru_hidden_size), zeros(self.arch.latent_dim), zeros(self.arch.latent_dim))
+        hidden = zeros(self.arch.gru_hidden_size)
+        if self.arch.learned_prior:
+            return Belief(hidden, *self._heads(hidden))
+        return Belief(hidden, zeros(self.arch.latent_dim), zeros(self.arch.latent_dim))
 
     def _embed(self, action: torch.Tensor, reward: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         parts = [F.relu(self.state_embedding(next_obs))]

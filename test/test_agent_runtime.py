@@ -66,6 +66,43 @@ def test_prior_is_standard_normal_with_zero_hidden_state():
     assert torch.all(prior.mean == 0) and torch.all(prior.logvar == 0) and torch.all(prior.hidden == 0)
 
 
+def test_a_learned_prior_is_the_heads_at_the_zero_hidden_state_and_the_elbo_pulls_it_to_the_standard_normal():
+    from training.config import VAEConfig
+    from training.vae import elbo_loss, gaussian_kl
+
+    arch = default_architecture("Gridworld")
+    agent, _ = make_agent("Gridworld", encoder=replace(arch.encoder, learned_prior=True))
+    with torch.no_grad():  # somewhere else than N(0, I), as training moves it
+        agent.encoder.mean_head.bias.add_(0.3)
+        agent.encoder.logvar_head.bias.sub_(0.2)
+    prior = agent.prior(2)
+    # Gridworld's heads sit on the GRU directly, so at the zero hidden state they give their biases.
+    assert torch.all(prior.hidden == 0) and arch.encoder.layers_after_gru == ()
+    torch.testing.assert_close(prior.mean, agent.encoder.mean_head.bias.expand(2, -1))
+    torch.testing.assert_close(prior.logvar, agent.encoder.logvar_head.bias.expand(2, -1))
+    # A new task starts from it on the deployed path too.
+    obs, actions, rewards = random_transitions(agent, 2, 3, seed=1)
+    with torch.no_grad():
+        started, _ = agent.step(agent.prior(2), obs[0], actions[0], rewards[0], torch.zeros(2, dtype=torch.bool),
+                                torch.ones(2, dtype=torch.bool), deterministic=True)
+    torch.testing.assert_close(started.mean, prior.mean.detach())
+    # The ELBO adds KL(prior || N(0, I)) per trajectory, times kl_weight, over a fixed prior's loss.
+    batch = {"prev_obs": torch.roll(obs, 1, 0), "actions": actions, "rewards": rewards, "next_obs": obs}
+    config = VAEConfig(subsample_elbos=0, subsample_decodes=0, kl_weight=0.5)
+    fixed = Agent(arch, agent.observation_space, agent.action_space)
+    fixed.load_state_dict(agent.state_dict())
+    learned_loss, _ = elbo_loss(agent, config, batch, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        zero = torch.zeros_like(prior.mean[:1])
+        prior_kl = gaussian_kl(prior.mean[:1], prior.logvar[:1], zero, zero)[0]
+        # The fixed-prior agent's ELBO with its beliefs started from the learned prior instead.
+        fixed.encoder.prior = lambda n: agent.encoder.prior(n)
+        fixed_loss, _ = elbo_loss(fixed, config, batch, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(learned_loss.detach(), fixed_loss + 0.5 * prior_kl)
+    learned_loss.backward()
+    assert agent.encoder.mean_head.bias.grad.abs().sum() > 0
+
+
 @pytest.mark.parametrize("env_id", ["HalfCheetahDir", "Gridworld"])
 def test_stepwise_filtering_equals_the_sequence_pass(env_id):
     agent, _ = make_agent(env_id)

@@ -1,6 +1,6 @@
 """variBAD's VAE objective: decode the whole trajectory from the belief at every timestep.
 
-For a trajectory of T transitions the encoder gives posteriors q_0 (the prior N(0, I)), q_1,
+For a trajectory of T transitions the encoder gives posteriors q_0 (the prior), q_1,
 ..., q_T. ELBO_t decodes the rewards (and next states, with a state decoder) of *all* T
 transitions, past and future, from a sample of q_t, and regularises q_t towards the previous
 posterior q_{t-1} (a filtering KL, gradients through both sides). The loss is the sum over t of
@@ -61,9 +61,10 @@ def elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, torch.Tensor],
         state_rec = agent.state_decoder.reconstruction_loss(predicted, next_obs[decode_t][None])
         state_rec = state_rec.mean(1) if config.avg_reconstruction_terms else state_rec.sum(1)
 
-    # KL(q_t || q_{t-1}) for t >= 1; for t = 0 the posterior is the prior itself (KL = 0).
-    kl_all = torch.cat([torch.zeros(1, trajectories),
-                        gaussian_kl(means[1:], logvars[1:], means[:-1], logvars[:-1])])
+    # KL(q_t || q_{t-1}) for t >= 1; for t = 0 a learned prior's KL to N(0, I), else 0 (it is N(0, I)).
+    first = (gaussian_kl(means[:1], logvars[:1], torch.zeros_like(means[:1]), torch.zeros_like(logvars[:1]))
+             if agent.encoder.arch.learned_prior else torch.zeros(1, trajectories))
+    kl_all = torch.cat([first, gaussian_kl(means[1:], logvars[1:], means[:-1], logvars[:-1])])
     kl = kl_all[elbo_t]
     reduce = (lambda x: x.mean(0)) if config.avg_elbo_terms else (lambda x: x.sum(0))  # noqa: E731
     rec_loss, state_loss, kl_loss = reduce(rec).mean(), reduce(state_rec).mean(), reduce(kl).mean()
