@@ -195,3 +195,18 @@ def test_the_progress_line_measures_the_rate_over_the_latest_rows_not_since_the_
     logger.close()
     assert "17 frames/s" in lines[0]  # only the start to go on
     assert "1,000 frames/s  ETA 16.1 min" in lines[-1]  # (1e6 - 31,000) / 1,000 per s
+
+
+def test_a_resumed_runs_earlier_rows_are_on_disk_before_its_first_new_row(tmp_path):
+    """A resumed run killed during its first iteration (before it logs) keeps the rows it had."""
+    columns = ["iteration", "frames", "fps", "wall_s"]
+    logger = RunLogger(tmp_path, columns, total_frames=1_000, echo=lambda line: None)
+    for i in range(1, 4):
+        logger.log({"iteration": i, "frames": 10 * i, "fps": 1.0, "wall_s": float(i)})
+    logger.close()
+    resumed = RunLogger(tmp_path, columns, total_frames=1_000, resume_after=2, echo=lambda line: None)
+    rows = (tmp_path / "progress.csv").read_text().splitlines()  # read while it is open, as a kill leaves it
+    assert [r.split(",")[0] for r in rows] == ["iteration", "1", "2"]
+    resumed.log({"iteration": 3, "frames": 30, "fps": 1.0, "wall_s": 3.5})
+    resumed.close()
+    assert (tmp_path / "progress.csv").read_text().splitlines()[-1] == "3,30,1.0,3.5"

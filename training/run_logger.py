@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections import deque
 from pathlib import Path
 
@@ -21,11 +22,18 @@ class RunLogger:
         path = Path(run_dir) / "progress.csv"
         kept = []
         if resume_after is not None and path.exists():
-            kept = [row for row in csv.DictReader(open(path)) if int(row["iteration"]) <= resume_after]
-        self._file = open(path, "w", newline="")
+            with open(path, newline="") as previous:
+                kept = [row for row in csv.DictReader(previous) if int(row["iteration"]) <= resume_after]
+        # The header and the kept rows replace the file whole, so that a kill at any point leaves
+        # either the old file or all of them; new rows are appended after.
+        partial = path.with_name(path.name + ".partial")
+        with open(partial, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns, restval="", extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(kept)
+        os.replace(partial, path)
+        self._file = open(path, "a", newline="")
         self._csv = csv.DictWriter(self._file, fieldnames=columns, restval="", extrasaction="ignore")
-        self._csv.writeheader()
-        self._csv.writerows(kept)
         self._tensorboard = SummaryWriter(str(Path(run_dir) / "tensorboard"))
         self.total_frames = total_frames
         self.echo = echo
