@@ -121,8 +121,9 @@ class NumpyStep:
             self.action_map = tuple(a.numpy() for a in agent.action_map)
             # the affine map costs ~1 us a message; only normalised actions need it
             self.normalised_actions = policy.arch.normalised_actions
-        self.prior = tuple(np.zeros(n, dtype=np.float32) for n in (self.gru.size, encoder.arch.latent_dim,
-                                                                   encoder.arch.latent_dim))
+        with torch.no_grad():  # the encoder's own prior (N(0, I) or learned), computed once
+            prior = encoder.prior(1)
+        self.prior = tuple(part[0].numpy().astype(np.float32) for part in (prior.hidden, prior.mean, prior.logvar))
 
     def encoder_action(self, action: np.ndarray) -> np.ndarray:
         if not self.discrete:

@@ -205,12 +205,13 @@ def test_normalised_actions_map_minus_one_to_one_onto_the_action_box():
 @pytest.mark.parametrize("env_id, variant", [
     ("Gridworld", None), ("HalfCheetahDir", None), ("SparsePointRobot", None), ("MultiStageGridworld", None),
     ("HalfCheetahDir", "vae_normalised_states"), ("SparsePointRobot", "normalised_actions"),
-    ("TreasureMountain", "separate_critic")])
+    ("TreasureMountain", "separate_critic"), ("Gridworld", "learned_prior")])
 def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
     arch = default_architecture(env_id)
     options = {"vae_normalised_states": {"vae_normalised_states": True},
                "normalised_actions": {"policy": replace(arch.policy, normalised_actions=True)},
-               "separate_critic": {"policy": replace(arch.policy, separate_critic=True)}}.get(variant, {})
+               "separate_critic": {"policy": replace(arch.policy, separate_critic=True)},
+               "learned_prior": {"encoder": replace(arch.encoder, learned_prior=True)}}.get(variant, {})
     agent, _ = make_agent(env_id, seed=4, **options)
     with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
         agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)
@@ -218,7 +219,8 @@ def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
     step = NumpyStep(agent)
     predict_reward = NumpyRewardPrediction(agent, step)
     obs, actions, rewards = random_transitions(agent, 1, 12, seed=3)
-    belief, numpy_belief = agent.prior(1), step.prior
+    with torch.no_grad():
+        belief, numpy_belief = agent.prior(1), step.prior
     for t in range(12):
         is_transition, new_task = t % 4 != 0, t == 8  # updates, keeps, a new task
         previous_mean = belief.mean
