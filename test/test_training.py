@@ -17,6 +17,7 @@ from torch.distributions import Normal, kl_divergence
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
 from training.meta_train import RunSetupError, Trainer, train
+from training.plots import main as plots_main
 from training.ppo import PPO, compute_gae, ppo_loss
 from training.vae import elbo_loss, gaussian_kl
 
@@ -202,6 +203,14 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert snapshot_info.frames == 4 * steps and snapshot_info.algorithm == algorithm
     final = agent.state_dict()
     assert any(not torch.equal(v, final[k]) for k, v in snapshot.state_dict().items())  # trained on since
+    if env_id == "Gridworld" and algorithm == "varibad":  # the shipped agent can be a snapshot: its own plots
+        drawn = {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir() if p.suffix == ".png"}
+        plots_main([str(tmp_path), "--agent", str(tmp_path / "snapshots" / f"agent-{4 * steps}.safetensors")])
+        assert {p.name for p in (tmp_path / "snapshots" / f"agent-{4 * steps}").iterdir()} == plots
+        assert {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir() if p.suffix == ".png"} == drawn
+        (tmp_path / "not-an-agent.safetensors").write_bytes(b"junk")
+        with pytest.raises(SystemExit):
+            plots_main([str(tmp_path), "--agent", str(tmp_path / "not-an-agent.safetensors")])
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),

@@ -1,6 +1,7 @@
 """Plots a run writes: learning curve, test return per episode, and the belief over a rollout.
 
     python -m training.plots RUN_DIR      # (re)draw the plots of a run from its files
+    python -m training.plots RUN_DIR --agent RUN_DIR/snapshots/agent-N.safetensors   # of a snapshot, into agent-N/
     python -m training.plots --compare RUN_DIR [RUN_DIR ...] --out curves.png   # runs side by side
 """
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from fastadapt_ros.agent import Agent  # noqa: E402
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
 from training.evaluate import TestRollout, confidence_interval  # noqa: E402
 
 
@@ -26,9 +28,10 @@ def _column(rows, key):
     return np.array(pairs).T if pairs else None
 
 
-def plot_learning_curve(run_dir: Path, reference: float | None = None) -> Path:
+def plot_learning_curve(run_dir: Path, reference: float | None = None, out: Path | None = None,
+                        agent_frames: int | None = None) -> Path:
     """Returns over frames; where the benchmark defines success (Meta-World), the test success
-    rate of each episode k in a second panel."""
+    rate of each episode k in a second panel. ``agent_frames`` marks where a snapshot was taken."""
     rows = list(csv.DictReader(open(run_dir / "progress.csv")))
     success_keys = sorted(k for k in rows[0] if k.startswith("eval/success_"))
     if success_keys:
@@ -54,11 +57,13 @@ def plot_learning_curve(run_dir: Path, reference: float | None = None) -> Path:
         ax.plot(*evals[0], label="test return, episode 1", color="C1")
     if reference is not None:
         ax.axhline(reference, color="k", linestyle="--", label="Bayes-optimal")
+    if agent_frames is not None:
+        ax.axvline(agent_frames, color="C2", linestyle=":", label=f"this agent ({agent_frames:,} frames)")
     ax.set_xlabel("frames")
     ax.set_ylabel("return")
     ax.legend()
     ax.grid(alpha=0.3)
-    return _save(fig, run_dir / "learning_curve.png")
+    return _save(fig, (out or run_dir) / "learning_curve.png")
 
 
 def plot_episode_returns(rollout: TestRollout, path: Path, trained_episodes: int) -> Path:
@@ -226,41 +231,54 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: float | None = None) -> list[Path]:
-    """Evaluate the run's checkpoint on held-out tasks and draw all plots into the run directory."""
-    from fastadapt_ros.checkpoint import load_checkpoint
+def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: float | None = None,
+                    checkpoint: Path | None = None) -> list[Path]:
+    """Evaluate the run's final agent on held-out tasks and draw all plots into the run directory;
+    with ``checkpoint`` (a snapshot, the agent one ships) its test plots instead, into a directory
+    named after it beside it, so that the run's own plots stay as they are."""
     from sim_bridge.registry import make_env
     from training.evaluate import default_eval_episodes, test_rollout
 
-    agent, info = load_checkpoint(run_dir / "agent.safetensors")
+    agent, info = load_checkpoint(checkpoint or run_dir / "agent.safetensors")
+    out = run_dir if checkpoint is None else checkpoint.with_suffix("")
+    out.mkdir(exist_ok=True)
     trained = int(info.extra.get("episodes_per_task", 1))
     rollout = test_rollout(agent, info.env_id, tasks, default_eval_episodes(trained), seed, deterministic=True)
     env = make_env(info.env_id)
-    paths = [plot_learning_curve(run_dir, reference),
-             plot_episode_returns(rollout, run_dir / "episode_returns.png", trained)]
+    paths = [plot_learning_curve(run_dir, reference, out, None if checkpoint is None else info.frames),
+             plot_episode_returns(rollout, out / "episode_returns.png", trained)]
     if not agent.is_oracle:
-        paths.append(plot_belief_rollout(rollout, run_dir / "belief_rollout.png", env.task_names))
+        paths.append(plot_belief_rollout(rollout, out / "belief_rollout.png", env.task_names))
         if info.env_id == "Gridworld" and agent.reward_decoder is not None:
-            paths.append(plot_gridworld_belief(agent, rollout, run_dir / "gridworld_belief.png", env.horizon))
+            paths.append(plot_gridworld_belief(agent, rollout, out / "gridworld_belief.png", env.horizon))
     if info.env_id in PATH_PLOTS:
-        paths.append(plot_paths(info.env_id, [rollout], run_dir / "paths.png", [run_dir.name]))
+        paths.append(plot_paths(info.env_id, [rollout], out / "paths.png", [out.name]))
     return paths
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m training.plots", description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", type=Path, nargs="+")
     parser.add_argument("--reference", type=float, help="draw this return as a reference line")
     parser.add_argument("--compare", action="store_true", help="the runs' test returns in one plot, into --out")
     parser.add_argument("--out", type=Path, help="the --compare plot's file")
+    parser.add_argument("--agent", type=Path, metavar="CHECKPOINT",
+                        help="the test plots of this checkpoint (e.g. the snapshot shipped) rather than the run's "
+                             "final agent, into a directory named after it; one RUN_DIR")
     args = parser.parse_args(argv)
     if args.compare:
         if args.out is None:
             parser.error("--compare needs --out FILE")
         print(plot_runs_compared(args.run_dirs, args.out))
         return
+    if args.agent is not None and len(args.run_dirs) != 1:
+        parser.error("--agent takes one RUN_DIR, the run the checkpoint comes from")
     for run_dir in args.run_dirs:
-        for path in write_run_plots(run_dir, reference=args.reference):
+        try:
+            paths = write_run_plots(run_dir, reference=args.reference, checkpoint=args.agent)
+        except CheckpointError as error:
+            parser.error(str(error))
+        for path in paths:
             print(path)
 
 
