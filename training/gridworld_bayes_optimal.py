@@ -172,7 +172,8 @@ def bayes_optimal_returns(episodes: int = 4, search_episodes: int = 2) -> tuple[
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m training.gridworld_bayes_optimal", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m training.gridworld_bayes_optimal",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--search-episodes", type=int, default=2,
                         help="episodes the plan may search in (more is exact but slow)")
