@@ -95,19 +95,23 @@ def plot_belief_rollout(rollout: TestRollout, path: Path, task_names) -> Path:
 
 @torch.no_grad()
 def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizon: int, panels: int = 8) -> Path:
-    """The decoder's probability of the goal reward in each cell, at moments of a test rollout."""
+    """The decoder's probability of the goal reward in each cell, at moments of a test rollout: of
+    the task with the lowest first-episode return, the longest search, where the belief moves most."""
     cells = torch.tensor([[x, y] for y in range(5) for x in range(5)], dtype=torch.float32)
+    task = int(np.argmin(rollout.returns[:, 0]))
     # Most panels in the first episode, where the belief changes; the last at the rollout's end.
     steps = np.r_[np.linspace(0, horizon, panels - 1).round(), len(rollout.means) - 1].astype(int)
     fig, axes = plt.subplots(1, panels, figsize=(2 * panels, 2.4))
     for ax, t in zip(axes, steps):
-        latent = torch.as_tensor(rollout.means[t, 0], dtype=torch.float32)
+        latent = torch.as_tensor(rollout.means[t, task], dtype=torch.float32)
         logits = agent.reward_decoder(latent[None], agent.vae_states(cells), None, agent.vae_states(cells))
         grid = agent.reward_decoder.expected_reward_signal(logits).numpy().reshape(5, 5)
         ax.imshow(grid, origin="lower", cmap="Reds", vmin=0, vmax=1)
-        path_so_far = rollout.obs[: t + 1, 0]
+        path_so_far = rollout.obs[: t + 1, task].astype(float)
+        restarts = np.flatnonzero(np.abs(np.diff(path_so_far, axis=0)).sum(1) > 1) + 1  # back to the start
+        path_so_far = np.insert(path_so_far, restarts, np.nan, axis=0)  # no line across the jump
         ax.plot(path_so_far[:, 0], path_so_far[:, 1], color="k", linewidth=1)
-        ax.plot(*rollout.tasks[0], marker="*", color="gold", markersize=12)
+        ax.plot(*rollout.tasks[task], marker="*", color="gold", markersize=12)
         ax.set_title(f"message {t}")
         ax.set_xticks([])
         ax.set_yticks([])
