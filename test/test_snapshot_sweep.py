@@ -27,21 +27,29 @@ def test_the_sweep_rolls_out_each_snapshot_as_evaluate_does_and_only_once(tmp_pa
     assert [row["frames"] for row in rows] == [100, 200, 300]
     agent, _ = load_checkpoint(tmp_path / "snapshots" / "agent-200.safetensors")
     # The Gridworld agent is trained on 4 episodes per task.
-    returns = evaluate.test_rollout(agent, "Gridworld", 6, 4, 4, deterministic=True).returns[:, 0]
-    assert np.isclose(rows[1]["return_1"], returns.mean())
+    returns = evaluate.test_rollout(agent, "Gridworld", 6, 4, 4, deterministic=True).returns
+    assert np.isclose(rows[1]["return_1"], returns[:, 0].mean())
+    assert np.isclose(rows[1]["return_trained"], returns.sum(1).mean())  # the four episodes together
     assert "success_1" not in rows[1]  # the Gridworld reports no success
     assert snapshot_sweep.read_rows(snapshot_sweep.sweep_file(tmp_path, 6, 4, False)) == rows
 
     evaluated = []
     monkeypatch.setattr(snapshot_sweep, "evaluate_checkpoint", lambda path, *args: evaluated.append(path) or
                         {"frames": 400, "checkpoint": str(path), "return_1": 0.0, "return_1_low": 0.0,
-                         "return_1_high": 0.0})
+                         "return_1_high": 0.0, "return_trained": 0.0})
     write_snapshot(tmp_path, "Gridworld", 400, 4)
     again = snapshot_sweep.sweep(tmp_path, tasks=6, seed=4, train_tasks=False, from_frames=200, log=lambda _: None)
     assert evaluated == [tmp_path / "snapshots" / "agent-400.safetensors"]  # the rest came from the file
     assert [row["frames"] for row in again] == [200, 300, 400] and again[:2] == rows[1:]
     # Another task set is another sweep.
     assert not snapshot_sweep.sweep_file(tmp_path, 6, 4, True).exists()
+    # A row swept before the trained episodes' return was kept is evaluated again.
+    path = snapshot_sweep.sweep_file(tmp_path, 6, 4, False)
+    snapshot_sweep.write_rows(path, [{k: v for k, v in row.items() if k != "return_trained" or row["frames"] != 300}
+                                     for row in snapshot_sweep.read_rows(path)])
+    evaluated.clear()
+    snapshot_sweep.sweep(tmp_path, tasks=6, seed=4, train_tasks=False, log=lambda _: None)
+    assert evaluated == [tmp_path / "agent.safetensors"]
 
 
 def test_the_sweep_keeps_meta_world_success_per_episode_and_the_best_is_by_success(tmp_path):
@@ -49,10 +57,16 @@ def test_the_sweep_keeps_meta_world_success_per_episode_and_the_best_is_by_succe
     (row,) = snapshot_sweep.sweep(tmp_path, tasks=2, seed=0, train_tasks=True, log=lambda _: None)
     assert {"success_1", "success_2"} <= row.keys() and 0 <= row["success_1"] <= 1
 
-    rows = [{"frames": 1, "return_1": 9.0, "success_1": 0.2}, {"frames": 2, "return_1": 5.0, "success_1": 0.4},
-            {"frames": 3, "return_1": 7.0, "success_1": 0.4}]
+    rows = [{"frames": 1, "return_trained": 9.0, "success_1": 0.2},
+            {"frames": 2, "return_trained": 5.0, "success_1": 0.4},
+            {"frames": 3, "return_trained": 7.0, "success_1": 0.4}]
     assert snapshot_sweep.best_row(rows)["frames"] == 3  # success first, return among equals
-    assert snapshot_sweep.best_row([{"frames": 1, "return_1": 2.0}, {"frames": 2, "return_1": 3.0}])["frames"] == 2
+    # Without success, the return over the trained episodes, not episode 1's: Gridworld's agents all
+    # earn about 4 in episode 1, and differ in what their search leaves for episode 2.
+    gridworld = [{"frames": 1, "return_1": 4.0, "return_trained": 36.586},
+                 {"frames": 2, "return_1": 4.0, "return_trained": 37.214},
+                 {"frames": 3, "return_1": 4.1, "return_trained": 35.0}]
+    assert snapshot_sweep.best_row(gridworld)["frames"] == 2
 
 
 def test_an_each_task_sweep_runs_the_benchmarks_set_and_keeps_its_own_file(tmp_path, monkeypatch):

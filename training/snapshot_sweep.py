@@ -11,8 +11,9 @@ for the episodes it was trained on, once on each held-out task where the task se
 draws (50). The rows go to
 RUN_DIR/snapshot_sweep-{held-out,train}-seedS-{tasksN,each-task}.csv as each is done, and a
 rerun evaluates only the snapshots not in it yet. The best is the one with the highest episode-1
-success rate where the environment reports success, else (and among equals) the highest
-episode-1 return. Choose on one set of tasks (``--seed 1`` or ``--train-tasks``; with
+success rate where the environment reports success, else (and among equals) the highest return
+over the episodes it was trained on, the BAMDP's objective (Gridworld's four: every snapshot that
+searches well earns the same in episode 1). Choose on one set of tasks (``--seed 1`` or ``--train-tasks``; with
 ``--each-task`` only ``--train-tasks`` gives other goals) and report the chosen agent on another
 (``training.evaluate``): the best of many snapshots on the reported tasks overstates it.
 """
@@ -60,27 +61,30 @@ def write_rows(path: Path, rows: list[dict]) -> None:
 
 
 def evaluate_checkpoint(path: Path, tasks: int | None, seed: int, train_tasks: bool) -> dict:
-    """One row: the checkpoint's frames, episode-1 return with its 95% interval, success per episode."""
+    """One row: the checkpoint's frames, episode-1 return with its 95% interval, the return over the
+    trained episodes (``return_trained``), success per episode."""
     agent, info = load_checkpoint(path)
     episodes = int(info.extra.get("episodes_per_task", 1))
     rollout = test_rollout(agent, info.env_id, tasks, episodes, seed, deterministic=True, train_tasks=train_tasks)
     mean, low, high = confidence_interval(rollout.returns[:, 0])
     row = {"frames": info.frames, "checkpoint": str(path), "return_1": mean, "return_1_low": low,
-           "return_1_high": high}
+           "return_1_high": high, "return_trained": float(rollout.returns.sum(1).mean())}
     if rollout.successes is not None:
         row.update({f"success_{k + 1}": float(rate) for k, rate in enumerate(rollout.successes.mean(0))})
     return row
 
 
 def best_row(rows: list[dict]) -> dict:
-    """The highest episode-1 success rate (where there is one), then the highest episode-1 return."""
-    return max(rows, key=lambda row: (row.get("success_1", 0.0), row["return_1"]))
+    """The highest episode-1 success rate (where there is one), then the highest return over the
+    trained episodes."""
+    return max(rows, key=lambda row: (row.get("success_1", 0.0), row["return_trained"]))
 
 
 def describe(row: dict) -> str:
     successes = sorted(key for key in row if key.startswith("success_"))
     interval = f"[{row['return_1_low']:9.1f}, {row['return_1_high']:9.1f}]"
-    text = f"{row['frames']:>12,}  return {row['return_1']:9.1f} {interval}"
+    text = (f"{row['frames']:>12,}  return {row['return_1']:9.1f} {interval}"
+            f"  trained episodes {row['return_trained']:9.3f}")
     return text + "".join(f"  success ep{key.split('_')[1]} {row[key]:4.0%}" for key in successes)
 
 
@@ -93,7 +97,8 @@ def sweep(run_dir: Path, tasks: int | None, seed: int, train_tasks: bool, from_f
                    if c.exists()]
     frames = {c: read_checkpoint_info(c).frames for c in checkpoints}
     for checkpoint in sorted(checkpoints, key=frames.get):
-        if frames[checkpoint] < from_frames or frames[checkpoint] in rows:
+        # A row from before the trained episodes' return was kept is evaluated again.
+        if frames[checkpoint] < from_frames or "return_trained" in rows.get(frames[checkpoint], {}):
             continue
         rows[frames[checkpoint]] = evaluate_checkpoint(checkpoint, tasks, seed, train_tasks)
         write_rows(path, list(rows.values()))
