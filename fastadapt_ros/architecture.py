@@ -136,6 +136,17 @@ DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
                                   input_action=False, state_embedding_size=8, action_embedding_size=0,
                                   cell_grid=(5, 5)),
     ),
+    # Table C.2 and appendix C.3 (MeLIBA's): state, action and reward embedded by 32, 16 and 16, a
+    # two-dimensional latent (its m and m_t), the policy on [128, 128] tanh; the GRU's size, not
+    # legible in the table, 64. The payoff depends on both moves: the agent's own, and the
+    # other's, which the next observation holds.
+    "GameOfChicken": AgentArchitecture(
+        EncoderArchitecture(latent_dim=2, state_embedding_size=32, action_embedding_size=16,
+                            reward_embedding_size=16, gru_hidden_size=64),
+        PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
+                           squash_action_mean=False),
+        RewardDecoderArchitecture(input_prev_state=False, input_action=True, action_embedding_size=16),
+    ),
     "SparsePointRobot": replace(
         _MUJOCO, policy=replace(_MUJOCO.policy, layers=(128, 128, 128), squash_action_mean=False),
         reward_decoder=RewardDecoderArchitecture(input_prev_state=False, input_action=False),

@@ -157,11 +157,13 @@ def test_an_unknown_value_loss_is_refused_in_one_line():
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
                                               ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2"),
-                                              ("TreasureMountain", "hyperx"), ("ML1Reach", "hyperx")])
+                                              ("TreasureMountain", "hyperx"), ("ML1Reach", "hyperx"),
+                                              ("GameOfChicken", "varibad"), ("GameOfChicken", "rl2")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
-    small = ["ppo.num_processes=2", "log_interval=1", "save_period_s=0", "vae.precollect_len=0",
+    small = ["ppo.num_processes=2", "log_interval=1", "save_period_s=0", "vae.precollect_len=0", "vae.pretrain_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4", "snapshot_interval=2"]
-    steps = {"Gridworld": 60, "ML1Reach": 1000}.get(env_id, 400)  # whole BAMDPs: every row logs their returns
+    # Whole BAMDPs: every row logs their returns.
+    steps = {"Gridworld": 60, "ML1Reach": 1000, "GameOfChicken": 130}.get(env_id, 400)
     config = apply_overrides(default_config(env_id, algorithm),
                              small + [f"ppo.num_steps={steps}", f"num_frames={3 * 2 * steps}"])
     trainer = train(config, tmp_path, log=lambda line: None)

@@ -270,6 +270,17 @@ def _thesis_settings(base: TrainConfig, table: str) -> TrainConfig:
         )
     if env_id == "SparsePointRobot":
         return replace(base, episodes_per_task=3, ppo=_B4_POINT_ROBOT_PPO, vae=_B4_POINT_ROBOT_VAE)
+    # MeLIBA's table C.2, whose rollouts of 2,080 frames are 16 processes of 10 games; its PPO
+    # optimiser is RMSProp, Adam here, and its value clip (0.1) is the PPO clip.
+    if env_id == "GameOfChicken":
+        return replace(
+            base, num_frames=10_000_000, episodes_per_task=1,
+            ppo=PPOConfig(num_steps=130, epochs=2, num_minibatch=8, clip=0.1, entropy_coef=0.2, gamma=1.0,
+                          gae_lambda=0.9, use_proper_time_limits=False),
+            vae=VAEConfig(buffer_size=2500, batch_num_trajs=50, kl_weight=0.05, precollect_len=208_000,
+                          pretrain_len=5000, subsample_elbos=0, subsample_decodes=0, encoder_max_grad_norm=0.0,
+                          decoder_max_grad_norm=0.0),
+        )
     # The sparse task distributions of chapter 8, from the HyperX tables. Where the table reads
     # 150 rollout steps for Treasure Mountain's H = 100, 200 keeps whole BAMDPs per rollout. Its
     # policy acts in [-1, 1], a tenth of which is the step, and its critic has layers of its own,
