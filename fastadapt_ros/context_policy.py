@@ -28,6 +28,10 @@ class ContextPolicyArchitecture:
     #: CAVIA's context parameters; MAML's extra input biases (0: none).
     context_size: int = 5
     hidden: tuple[int, ...] = (100, 100)
+    #: Between the hidden layers: "relu" (the thesis), "tanh", or "identity", a linear network,
+    #: as CAVIA's was in the thesis's code until after its RL results (lmzintgraf/cavia 91f093a,
+    #: "added nonlinearity in cavia model"); its context step moves the actions far more.
+    activation: str = "relu"
     initial_log_std: float = 0.0
     #: Learn the log standard deviation shared by the tasks (the thesis); False keeps it at
     #: ``initial_log_std`` (CAVIA only: MAML adapts it with the weights). Learnt, it shrinks and
@@ -67,7 +71,8 @@ class ContextPolicy(nn.Module):
     def __init__(self, arch: ContextPolicyArchitecture, obs_size: int, action_size: int):
         super().__init__()
         self.arch = arch
-        self.network = ContextNetwork(arch.method, obs_size, arch.context_size, arch.hidden, action_size)
+        self.network = ContextNetwork(arch.method, obs_size, arch.context_size, arch.hidden, action_size,
+                                      arch.activation)
         log_std = torch.full((action_size,), arch.initial_log_std)
         if arch.learn_std:
             self.log_std = nn.Parameter(log_std)

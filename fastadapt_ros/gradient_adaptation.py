@@ -36,7 +36,10 @@ class ContextNetwork(nn.Module):
         self.method, self.context_size = method, context
         sizes = [inputs + context, *hidden, outputs]
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes, sizes[1:]))
-        self.activation = {"relu": torch.relu, "tanh": torch.tanh}[activation]
+        activations = {"relu": torch.relu, "tanh": torch.tanh, "identity": lambda h: h}
+        if activation not in activations:
+            raise ValueError(f"activation must be one of {', '.join(activations)}, got {activation!r}")
+        self.activation = activations[activation]
         # MAML learns where its extra inputs start; CAVIA's context starts at 0 for every task.
         self.context_init = nn.Parameter(torch.zeros(context)) if method == "maml" else None
 

@@ -178,6 +178,29 @@ def test_the_layers_start_as_pytorch_or_as_the_thesis_code_initialises_them():
         GradientMetaTrainer(small(config, weight_init="he"))
 
 
+def test_a_linear_context_network_is_affine_and_its_checkpoint_says_so(tmp_path):
+    from fastadapt_ros.checkpoint import save_checkpoint
+
+    config = small(default_gradient_config("HalfCheetahDir", "cavia"))
+    config = replace(config, policy=replace(config.policy, activation="identity", hidden=(16, 16)))
+    x = torch.randn(1, 3, 20)
+
+    def curvature(network):  # f(2x) - 2 f(x) + f(0): zero for an affine network
+        weights, context = network.start(1)
+        return network.apply(weights, 2 * x, context) - 2 * network.apply(weights, x, context) + \
+            network.apply(weights, 0 * x, context)
+
+    trainer = GradientMetaTrainer(config)
+    assert curvature(trainer.policy.network).abs().max() < 1e-5
+    relu = GradientMetaTrainer(replace(config, policy=replace(config.policy, activation="relu")))
+    assert curvature(relu.policy.network).abs().max() > 1e-3
+    path = save_checkpoint(tmp_path / "linear.safetensors", trainer.policy, trainer.checkpoint_info(best=False))
+    policy, info = load_context_policy(path)
+    assert info.architecture.activation == "identity" and curvature(policy.network).abs().max() < 1e-5
+    with pytest.raises(ValueError, match="activation must be one of relu, tanh, identity, got 'sigmoid'"):
+        GradientMetaTrainer(replace(config, policy=replace(config.policy, activation="sigmoid")))
+
+
 def test_a_short_cavia_run_through_meta_train_keeps_its_best_agent_and_resumes(tmp_path, capsys):
     from training.meta_train import main
 
