@@ -32,7 +32,7 @@ PAYOFF = ((1.0, 0.0), (8.0, -1.0))
 
 
 def tit_for_tat(k: int, agent_swerves_in_a_row: int) -> int:
-    """T4T-k's move, given how many rounds in a row, up to this one, the agent has swerved."""
+    """T4T-k's move in a round, given how many rounds in a row before it the agent has swerved."""
     return SWERVE if agent_swerves_in_a_row >= k else STRAIGHT
 
 

@@ -78,5 +78,6 @@ def test_an_each_task_sweep_runs_the_benchmarks_set_and_keeps_its_own_file(tmp_p
     agent, _ = load_checkpoint(tmp_path / "snapshots" / "agent-100.safetensors")
     rollout = evaluate.test_rollout(agent, "ML1Reach", 3, 2, 0, deterministic=True, fixed_tasks=held_out[:3])
     assert np.isclose(row["return_1"], rollout.returns[:, 0].mean())
+    assert "return_1_low" not in row and "(exact)" in snapshot_sweep.describe(row)  # no interval: no draws
     assert snapshot_sweep.read_rows(tmp_path / "snapshot_sweep-held-out-seed0-each-task.csv") == [row]
     assert not snapshot_sweep.sweep_file(tmp_path, 50, 0, False).exists()

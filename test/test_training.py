@@ -15,6 +15,7 @@ import torch
 from torch.distributions import Normal, kl_divergence
 
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
+from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from training.config import TrainConfig, apply_overrides, default_config
 from training.meta_train import RunSetupError, Trainer, train
 from training.plots import main as plots_main
@@ -211,8 +212,12 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
         assert {p.name for p in (tmp_path / "snapshots" / f"agent-{4 * steps}").iterdir()} == plots
         assert {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir() if p.suffix == ".png"} == drawn
         (tmp_path / "not-an-agent.safetensors").write_bytes(b"junk")
-        with pytest.raises(SystemExit):
-            plots_main([str(tmp_path), "--agent", str(tmp_path / "not-an-agent.safetensors")])
+        other_env = make_untrained_checkpoint("GameOfChicken", tmp_path / "chicken.safetensors")
+        for run, agent in ((tmp_path, tmp_path / "not-an-agent.safetensors"), (tmp_path, other_env),
+                           (tmp_path / "snapshots", tmp_path / "snapshots" / f"agent-{4 * steps}.safetensors")):
+            with pytest.raises(SystemExit):  # one line each: not a checkpoint, another env's, not a run
+                plots_main([str(run), "--agent", str(agent)])
+        assert not (tmp_path / "chicken").exists()
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -212,8 +213,9 @@ def plot_snapshot_sweeps(sweeps: dict[str, list[dict]], path: Path) -> Path:
     for (label, rows), color in zip(sweeps.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
         frames = [row["frames"] for row in rows]
         return_ax.plot(frames, [row["return_1"] for row in rows], color=color, label=label)
-        return_ax.fill_between(frames, [row["return_1_low"] for row in rows], [row["return_1_high"] for row in rows],
-                               color=color, alpha=0.2)
+        if all("return_1_low" in row for row in rows):  # draws, not each task once
+            return_ax.fill_between(frames, [row["return_1_low"] for row in rows],
+                                   [row["return_1_high"] for row in rows], color=color, alpha=0.2)
         if success_ax is not None:
             success_ax.plot(frames, [row["success_1"] for row in rows], color=color, label=f"{label}, episode 1")
             if all("success_2" in row for row in rows):
@@ -244,6 +246,10 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
     from training.evaluate import default_eval_episodes, test_rollout
 
     agent, info = load_checkpoint(checkpoint or run_dir / "agent.safetensors")
+    config = run_dir / "config.json"
+    run_env = json.loads(config.read_text())["env_id"] if config.is_file() else None
+    if checkpoint is not None and run_env not in (None, info.env_id):
+        raise CheckpointError(f"{checkpoint} is a {info.env_id} agent, not one of {run_dir}'s ({run_env})")
     out = run_dir if checkpoint is None else checkpoint.with_suffix("")
     out.mkdir(exist_ok=True)
     trained = int(info.extra.get("episodes_per_task", 1))
@@ -278,6 +284,8 @@ def main(argv=None) -> None:
     if args.agent is not None and len(args.run_dirs) != 1:
         parser.error("--agent takes one RUN_DIR, the run the checkpoint comes from")
     for run_dir in args.run_dirs:
+        if not (run_dir / "progress.csv").is_file():
+            parser.error(f"{run_dir} is not a run directory (no progress.csv)")
         try:
             paths = write_run_plots(run_dir, reference=args.reference, checkpoint=args.agent)
         except CheckpointError as error:

@@ -67,8 +67,10 @@ def evaluate_checkpoint(path: Path, tasks: int | None, seed: int, train_tasks: b
     episodes = int(info.extra.get("episodes_per_task", 1))
     rollout = test_rollout(agent, info.env_id, tasks, episodes, seed, deterministic=True, train_tasks=train_tasks)
     mean, low, high = confidence_interval(rollout.returns[:, 0])
-    row = {"frames": info.frames, "checkpoint": str(path), "return_1": mean, "return_1_low": low,
-           "return_1_high": high, "return_trained": float(rollout.returns.sum(1).mean())}
+    row = {"frames": info.frames, "checkpoint": str(path), "return_1": mean,
+           "return_trained": float(rollout.returns.sum(1).mean())}
+    if tasks is not None:  # draws: an interval; each task once: the exact mean, none
+        row.update(return_1_low=low, return_1_high=high)
     if rollout.successes is not None:
         row.update({f"success_{k + 1}": float(rate) for k, rate in enumerate(rollout.successes.mean(0))})
     return row
@@ -82,8 +84,9 @@ def best_row(rows: list[dict]) -> dict:
 
 def describe(row: dict) -> str:
     successes = sorted(key for key in row if key.startswith("success_"))
-    interval = f"[{row['return_1_low']:9.1f}, {row['return_1_high']:9.1f}]"
-    text = (f"{row['frames']:>12,}  return {row['return_1']:9.1f} {interval}"
+    exact = "return_1_low" not in row  # each task once
+    interval = " (exact)" if exact else f" [{row['return_1_low']:9.1f}, {row['return_1_high']:9.1f}]"
+    text = (f"{row['frames']:>12,}  episode 1 return {row['return_1']:9.1f}{interval}"
             f"  trained episodes {row['return_trained']:9.3f}")
     return text + "".join(f"  success ep{key.split('_')[1]} {row[key]:4.0%}" for key in successes)
 
