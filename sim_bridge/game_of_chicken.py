@@ -47,10 +47,8 @@ class GameOfChicken(TaskEnv):
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(5,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
         self._k = PARTNER_TYPES[0]
-        self._round = 0
         self._swerves_in_a_row = 0
-        self._last = None
-        self._history: list[tuple[int, int]] = []
+        self._history: list[tuple[int, int]] = []  # (agent's move, other's move) per round
 
     @property
     def observation_spec(self) -> SpaceSpec:
@@ -80,7 +78,7 @@ class GameOfChicken(TaskEnv):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        self._round, self._swerves_in_a_row, self._last, self._history = 0, 0, None, []
+        self._swerves_in_a_row, self._history = 0, []
         return self._observation(), {}
 
     def step(self, action):
@@ -89,9 +87,7 @@ class GameOfChicken(TaskEnv):
             raise ValueError(f"GameOfChicken action must be 0 (swerve) or 1 (straight), got {action}")
         other = tit_for_tat(self._k, self._swerves_in_a_row)
         self._swerves_in_a_row = self._swerves_in_a_row + 1 if action == SWERVE else 0
-        self._round += 1
-        self._last = (action, other)
-        self._history.append(self._last)
+        self._history.append((action, other))
         return self._observation(), PAYOFF[action][other], False, False, {"other_action": other}
 
     def exact_belief(self) -> np.ndarray:
@@ -105,10 +101,11 @@ class GameOfChicken(TaskEnv):
 
     def _observation(self) -> np.ndarray:
         obs = np.zeros(5, dtype=np.float32)
-        if self._last is not None:
-            obs[self._last[0]] = 1.0
-            obs[2 + self._last[1]] = 1.0
-        obs[4] = self._round / ROUNDS
+        if self._history:
+            action, other = self._history[-1]
+            obs[action] = 1.0
+            obs[2 + other] = 1.0
+        obs[4] = len(self._history) / ROUNDS
         return obs
 
 
