@@ -48,6 +48,9 @@ class PolicyOutput:
     action: torch.Tensor
     log_prob: torch.Tensor
     value: torch.Tensor
+    #: What the policy conditioned on besides the state (the belief features, a sample of the
+    #: belief, or the oracle's task), before normalisation: what PPO must see again.
+    condition: torch.Tensor | None = None
 
 
 class ActorCritic(nn.Module):

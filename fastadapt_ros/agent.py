@@ -1,5 +1,8 @@
 """A variBAD agent: belief encoder, policy, input normalisers and reward decoder, and its step function.
 
+A MeLIBA agent is the same with a hierarchical belief over another agent and, for training, a
+decoder of that agent's actions in place of the reward decoder.
+
 ``Agent.step`` is the single place where a transition turns into a new belief and an action.
 Training rollouts call it on batches of environments; ``policy_node`` calls it with a batch
 of one, so the deployed agent computes exactly what was trained.
@@ -13,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fastadapt_ros.action_decoder import OtherAgentDecoder
 from fastadapt_ros.actor_critic import ActorCritic, PolicyOutput
 from fastadapt_ros.architecture import AgentArchitecture
 from fastadapt_ros.belief_encoder import Belief, BeliefEncoder
@@ -62,6 +66,8 @@ class Agent(nn.Module):
             arch.reward_decoder, arch.encoder.latent_dim, obs_size, action_size)
         self.state_decoder = None if arch.state_decoder is None else StateDecoder(
             arch.state_decoder, arch.encoder.latent_dim, obs_size, action_size)
+        self.action_decoder = None if arch.action_decoder is None else OtherAgentDecoder(
+            arch.action_decoder, arch.encoder.latent_dim, arch.encoder.temporal_latent_dim, obs_size)
         if not action_space.is_discrete:
             self.action_map = ActionMap(*(torch.from_numpy(a) for a in ActionMap.for_space(
                 action_space, arch.policy.normalised_actions)))
@@ -107,20 +113,23 @@ class Agent(nn.Module):
     def is_oracle(self) -> bool:
         return self.arch.oracle_task_dim > 0
 
-    def policy_condition(self, belief: Belief, task: torch.Tensor | None) -> torch.Tensor:
-        """What the policy conditions on: the belief features, or the true task for the oracle."""
-        if not self.is_oracle:
+    def policy_condition(self, belief: Belief, task: torch.Tensor | None, sample: bool = False) -> torch.Tensor:
+        """What the policy conditions on: the belief features (with ``belief_input`` "sample", a draw
+        from the belief where ``sample`` is set, else its mean), or the true task for the oracle."""
+        if self.is_oracle:
+            if task is None:
+                raise ValueError("a multi-task oracle acts on the true task, and none was given")
+            return task.to(torch.float32)
+        if self.arch.belief_input == "mean_logvar":
             return belief.features
-        if task is None:
-            raise ValueError("a multi-task oracle acts on the true task, and none was given")
-        return task.to(torch.float32)
+        return belief.mean + torch.exp(0.5 * belief.logvar) * torch.randn_like(belief.mean) if sample else belief.mean
 
     def act(self, obs: torch.Tensor, belief: Belief, deterministic: bool,
             task: torch.Tensor | None = None) -> PolicyOutput:
-        condition = self.policy_condition(belief, task)
+        condition = self.policy_condition(belief, task, sample=not deterministic)
         dist, value = self.policy(self.obs_normaliser(obs), self.belief_normaliser(condition))
         action = dist.mode if deterministic else dist.sample()
-        return PolicyOutput(action, dist.log_prob(action), value)
+        return PolicyOutput(action, dist.log_prob(action), value, condition)
 
     def step(self, belief: Belief, obs: torch.Tensor, prev_action: torch.Tensor, reward: torch.Tensor,
              is_transition: torch.Tensor, new_task: torch.Tensor, deterministic: bool,

@@ -27,6 +27,16 @@ class EncoderArchitecture:
     #: The prior is learned, as in the thesis's code: the heads' output for the zero hidden state,
     #: regularised towards N(0, I) by the ELBO's first KL term (else N(0, I) itself, no KL).
     learned_prior: bool = False
+    #: MeLIBA's hierarchy (thesis section 7.2.2): a second part of the latent, the other agent's
+    #: changing mental state m_t, from ``temporal_layers`` stacked on the layers the first part
+    #: (its permanent character m, ``latent_dim``) comes from. One Gaussian over (m, m_t). 0: none.
+    temporal_latent_dim: int = 0
+    temporal_layers: tuple[int, ...] = ()
+
+    @property
+    def belief_size(self) -> int:
+        """Width of the whole latent (m and m_t)."""
+        return self.latent_dim + self.temporal_latent_dim
 
 
 @dataclass(frozen=True)
@@ -86,6 +96,25 @@ class StateDecoderArchitecture:
 
 
 @dataclass(frozen=True)
+class ActionDecoderArchitecture:
+    """MeLIBA's model of the other agent, p(u_k | s_k, m, m_k): its future actions from a latent.
+
+    In the reverse of the encoder's hierarchy (thesis figure 7.1): m enters the first layer, m_t
+    the second, the state the third; a GRU then carries the mental state along the future states,
+    feed-forward where ``gru_hidden_size`` is 0 (MeLIBA-m's and LIOM's decoder).
+    """
+
+    #: How many moves the other agent has (its discrete action space).
+    other_actions: int
+    permanent_layer: int = 32
+    temporal_layer: int = 64
+    state_embedding_size: int = 32
+    layers: tuple[int, ...] = (64,)
+    gru_hidden_size: int = 64
+    output_layers: tuple[int, ...] = (32,)
+
+
+@dataclass(frozen=True)
 class AgentArchitecture:
     encoder: EncoderArchitecture = field(default_factory=EncoderArchitecture)
     policy: PolicyArchitecture = field(default_factory=PolicyArchitecture)
@@ -102,11 +131,22 @@ class AgentArchitecture:
     #: (the policy's) instead of raw, as the thesis has them. Raw, a Meta-World hand position
     #: that moves by centimetres barely changes their first layer's output.
     vae_normalised_states: bool = False
+    #: MeLIBA's decoder of the other agent's actions (then there is no reward decoder).
+    action_decoder: ActionDecoderArchitecture | None = None
+    #: What the policy sees of the belief: "mean_logvar", or "sample", one draw from it per step
+    #: (LIOM's, thesis section 7.4), which is its mean when acting deterministically.
+    belief_input: str = "mean_logvar"
+
+    def __post_init__(self):
+        if self.belief_input not in ("mean_logvar", "sample"):
+            raise ValueError(f"belief_input must be mean_logvar or sample, got {self.belief_input!r}")
 
     @property
     def policy_condition_size(self) -> int:
         """Width of what the policy conditions on besides the state."""
-        return self.oracle_task_dim or 2 * self.encoder.latent_dim
+        if self.oracle_task_dim:
+            return self.oracle_task_dim
+        return self.encoder.belief_size * (1 if self.belief_input == "sample" else 2)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -116,11 +156,13 @@ class AgentArchitecture:
         def tuples(d):
             return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
-        reward, state = data.get("reward_decoder"), data.get("state_decoder")
+        reward, state, actions = data.get("reward_decoder"), data.get("state_decoder"), data.get("action_decoder")
         return cls(EncoderArchitecture(**tuples(data["encoder"])), PolicyArchitecture(**tuples(data["policy"])),
                    RewardDecoderArchitecture(**tuples(reward)) if reward else None,
                    StateDecoderArchitecture(**tuples(state)) if state else None, data.get("oracle_task_dim", 0),
-                   data.get("oracle_input", "task"), data.get("vae_normalised_states", False))
+                   data.get("oracle_input", "task"), data.get("vae_normalised_states", False),
+                   ActionDecoderArchitecture(**tuples(actions)) if actions else None,
+                   data.get("belief_input", "mean_logvar"))
 
 
 _MUJOCO = AgentArchitecture()

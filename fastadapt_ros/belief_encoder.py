@@ -2,7 +2,8 @@
 
 The belief is a diagonal Gaussian (mean, log-variance) over a latent task m. Before the first
 transition of a task it is the prior, with a zero hidden state: N(0, I), or with a learned prior
-the heads' output for that hidden state.
+the heads' output for that hidden state. MeLIBA's encoder is the same with a hierarchical latent
+(m, m_t): m from the layers after the GRU, m_t from further layers stacked on them.
 """
 from __future__ import annotations
 
@@ -35,7 +36,8 @@ class Belief:
         return torch.cat((self.mean, self.logvar), dim=-1)
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
+def relu_layers(sizes: list[int]) -> nn.Sequential:
+    """Linear layers of these widths, each followed by a ReLU (none for a single width)."""
     layers: list[nn.Module] = []
     for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
         layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
@@ -52,7 +54,7 @@ class BeliefEncoder(nn.Module):
         )
         self.reward_embedding = nn.Linear(1, arch.reward_embedding_size)
         embedded = arch.state_embedding_size + arch.action_embedding_size + arch.reward_embedding_size
-        self.before_gru = _mlp([embedded, *arch.layers_before_gru])
+        self.before_gru = relu_layers([embedded, *arch.layers_before_gru])
         gru_input = arch.layers_before_gru[-1] if arch.layers_before_gru else embedded
         self.gru = nn.GRU(gru_input, arch.gru_hidden_size)
         if arch.orthogonal_gru:
@@ -61,10 +63,15 @@ class BeliefEncoder(nn.Module):
                     nn.init.orthogonal_(parameter)
                 else:
                     nn.init.zeros_(parameter)
-        self.after_gru = _mlp([arch.gru_hidden_size, *arch.layers_after_gru])
+        self.after_gru = relu_layers([arch.gru_hidden_size, *arch.layers_after_gru])
         head_input = arch.layers_after_gru[-1] if arch.layers_after_gru else arch.gru_hidden_size
         self.mean_head = nn.Linear(head_input, arch.latent_dim)
         self.logvar_head = nn.Linear(head_input, arch.latent_dim)
+        if arch.temporal_latent_dim:
+            self.temporal_layers = relu_layers([head_input, *arch.temporal_layers])
+            temporal_input = arch.temporal_layers[-1] if arch.temporal_layers else head_input
+            self.temporal_mean_head = nn.Linear(temporal_input, arch.temporal_latent_dim)
+            self.temporal_logvar_head = nn.Linear(temporal_input, arch.temporal_latent_dim)
 
     def prior(self, batch_size: int) -> Belief:
         p = next(self.parameters())
@@ -72,7 +79,7 @@ class BeliefEncoder(nn.Module):
         hidden = zeros(self.arch.gru_hidden_size)
         if self.arch.learned_prior:
             return Belief(hidden, *self._heads(hidden))
-        return Belief(hidden, zeros(self.arch.latent_dim), zeros(self.arch.latent_dim))
+        return Belief(hidden, zeros(self.arch.belief_size), zeros(self.arch.belief_size))
 
     def _embed(self, action: torch.Tensor, reward: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         parts = [F.relu(self.state_embedding(next_obs))]
@@ -83,7 +90,12 @@ class BeliefEncoder(nn.Module):
 
     def _heads(self, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         features = self.after_gru(hidden)
-        return self.mean_head(features), self.logvar_head(features)
+        mean, logvar = self.mean_head(features), self.logvar_head(features)
+        if not self.arch.temporal_latent_dim:
+            return mean, logvar
+        deeper = self.temporal_layers(features)
+        return (torch.cat((mean, self.temporal_mean_head(deeper)), dim=-1),
+                torch.cat((logvar, self.temporal_logvar_head(deeper)), dim=-1))
 
     def update(self, belief: Belief, action: torch.Tensor, reward: torch.Tensor,
                next_obs: torch.Tensor) -> Belief:

@@ -111,9 +111,12 @@ class NumpyStep:
         self.before_gru, self.gru, self.after_gru = _Chain(encoder.before_gru), _GRUCell(encoder.gru), \
             _Chain(encoder.after_gru)
         self.mean_head, self.logvar_head = _Linear(encoder.mean_head), _Linear(encoder.logvar_head)
+        self.temporal = None if not encoder.arch.temporal_latent_dim else (
+            _Chain(encoder.temporal_layers), _Linear(encoder.temporal_mean_head), _Linear(encoder.temporal_logvar_head))
         self.obs_normaliser, self.belief_normaliser = _Normaliser(agent.obs_normaliser), \
             _Normaliser(agent.belief_normaliser)
         self.vae_normalised_states = agent.arch.vae_normalised_states
+        self.belief_is_sampled = agent.arch.belief_input == "sample"  # deterministic: its mean
         self.policy_state, self.policy_belief = _Chain(policy.state_embedding), _Chain(policy.belief_embedding)
         self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
         self.squash = not self.discrete and policy.arch.squash_action_mean
@@ -140,10 +143,15 @@ class NumpyStep:
         parts.append(_relu(self.reward_embedding(np.array([reward], dtype=np.float32))))
         hidden = self.gru(self.before_gru(np.concatenate(parts)), hidden)
         features = self.after_gru(hidden)
-        return hidden, self.mean_head(features), self.logvar_head(features)
+        mean, logvar = self.mean_head(features), self.logvar_head(features)
+        if self.temporal is None:
+            return hidden, mean, logvar
+        layers, mean_head, logvar_head = self.temporal
+        deeper = layers(features)
+        return hidden, np.concatenate((mean, mean_head(deeper))), np.concatenate((logvar, logvar_head(deeper)))
 
     def _act(self, normalised_obs, mean, logvar) -> np.ndarray:
-        condition = self.belief_normaliser(np.concatenate((mean, logvar)))
+        condition = self.belief_normaliser(mean if self.belief_is_sampled else np.concatenate((mean, logvar)))
         x = np.concatenate((self.policy_state(normalised_obs), self.policy_belief(condition)))
         logits = self.action_head(self.trunk(x))
         if self.discrete:

@@ -48,7 +48,7 @@ from fastadapt_ros.package_files import shipped_file
 from fastadapt_ros.spaces import SpaceSpec, describe_name_difference
 from fastadapt_ros.stream_choice import StreamChoice, StreamEnv
 from fastadapt_ros.wire_format import (
-    SAFE_ACTION_LABEL, WireFormatError, array_label, obs_names_from_label, step_label, stream_position,
+    SAFE_ACTION_LABEL, WireFormatError, array_label, latent_names, obs_names_from_label, step_label, stream_position,
 )
 
 DEFAULT_CHECKPOINT_NAME = "HalfCheetahDir-varibad.safetensors"
@@ -87,6 +87,12 @@ class LoadedModel:
 
     def follower(self, deterministic: bool, seed: int, inner_steps: int = 0) -> StreamFollower:
         return follower_for(self.agent, self.info, deterministic, seed, inner_steps or None)
+
+    @property
+    def latent_label(self) -> str:
+        """The ``belief`` message's label of its latent dimension (a belief agent's)."""
+        encoder = self.info.architecture.encoder
+        return latent_names(encoder.latent_dim, encoder.temporal_latent_dim)
 
     def inner_steps(self, asked: int = 0) -> int:
         """A CAVIA or MAML agent's inner steps per task: ``asked``, else the checkpoint's."""
@@ -405,7 +411,7 @@ class PolicyNode(Node):
             self._stream_watchdog.reset()
             mean, logvar = out.belief_mean, out.belief_logvar
             if mean is not None:
-                self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream))
+                self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream, self._model.latent_label))
             surprise = self._online.last_surprise() if self._publish_surprise else None
             if surprise is not None:
                 self.surprise_pub.publish(ri.surprise_msg(tr.step, surprise.values(), tr.stream))

@@ -108,10 +108,10 @@ def stepped_array(msg_type, step: int, rows: np.ndarray, labels: tuple[str, ...]
     return msg
 
 
-def belief_msg(step: int, mean: np.ndarray, logvar: np.ndarray, stream: int | None = None) -> Float32MultiArray:
+def belief_msg(step: int, mean: np.ndarray, logvar: np.ndarray, stream: int | None = None,
+               latent_label: str = wire_format.BELIEF_COLUMNS_LABEL) -> Float32MultiArray:
     rows = np.stack((mean, logvar)).astype(np.float32)
-    return stepped_array(Float32MultiArray, step, rows,
-                         (wire_format.BELIEF_ROWS_LABEL, wire_format.BELIEF_COLUMNS_LABEL), stream)
+    return stepped_array(Float32MultiArray, step, rows, (wire_format.BELIEF_ROWS_LABEL, latent_label), stream)
 
 
 def context_msg(step: int, context: np.ndarray, weight_change: float | None = None,

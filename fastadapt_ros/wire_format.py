@@ -120,6 +120,14 @@ def answered_step(label: str) -> int | None:
     return answered(label)[0]
 
 
+def latent_names(permanent: int, temporal: int) -> str:
+    """The belief's latent dimension label: ``latent`` for one latent task; for MeLIBA's belief over
+    another agent, its character's then its mental state's elements, ``m_0,...,m_t_0,...``."""
+    if not temporal:
+        return BELIEF_COLUMNS_LABEL
+    return ",".join([f"m_{i}" for i in range(permanent)] + [f"m_t_{i}" for i in range(temporal)])
+
+
 def context_names(size: int, weight_change: bool) -> str:
     """The element names of a context message: ``context_0,...`` and, for MAML, ``weight_change``."""
     return ",".join([f"context_{i}" for i in range(size)] + ([WEIGHT_CHANGE_LABEL] if weight_change else []))

@@ -42,6 +42,7 @@ class GameOfChicken(TaskEnv):
     horizon = ROUNDS
     default_episodes_per_task = 1
     task_names = ("other_swerves_after",)
+    other_agent_actions = len(ACTION_NAMES)
 
     def __init__(self):
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(5,), dtype=np.float32)

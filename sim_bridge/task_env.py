@@ -26,6 +26,9 @@ class TaskEnv(gym.Env, abc.ABC):
     task_names: tuple[str, ...]
     #: Every step's info carries a ``success`` flag (Meta-World's benchmarks).
     reports_success: bool = False
+    #: Moves of the other agent the agent plays with, whose move every step's info carries as
+    #: ``other_action`` (the multi-agent settings of thesis chapter 7); 0: there is none.
+    other_agent_actions: int = 0
 
     @abc.abstractmethod
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:

@@ -34,6 +34,7 @@ class Probe(Node):
         self.belief_by_step: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.contexts: dict[int, np.ndarray] = {}  # a CAVIA or MAML agent's, by step
         self.context_labels: set[str] = set()
+        self.belief_labels: set[str] = set()
         self.surprise_by_step: dict[int, np.ndarray] = {}
         self.diagnostics: list[dict] = []  # the policy node's status: level, message and values
         self.task_msgs: list[np.ndarray] = []
@@ -71,6 +72,7 @@ class Probe(Node):
             return
         step, mean, logvar = ri.belief_from_msg(msg)
         with self.lock:
+            self.belief_labels.add(msg.layout.dim[2].label)
             self.beliefs.append((mean, logvar))
             self.belief_by_step[step] = (mean, logvar)
 

@@ -205,19 +205,26 @@ def test_normalised_actions_map_minus_one_to_one_onto_the_action_box():
 @pytest.mark.parametrize("env_id, variant", [
     ("Gridworld", None), ("HalfCheetahDir", None), ("SparsePointRobot", None), ("MultiStageGridworld", None),
     ("HalfCheetahDir", "vae_normalised_states"), ("SparsePointRobot", "normalised_actions"),
-    ("TreasureMountain", "separate_critic"), ("Gridworld", "learned_prior")])
+    ("TreasureMountain", "separate_critic"), ("Gridworld", "learned_prior"), ("GameOfChicken", "meliba"),
+    ("GameOfChicken", "liom")])
 def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
+    from training.config import default_config
+
     arch = default_architecture(env_id)
+    meliba = default_config(env_id, variant).architecture if variant in ("meliba", "liom") else None
     options = {"vae_normalised_states": {"vae_normalised_states": True},
                "normalised_actions": {"policy": replace(arch.policy, normalised_actions=True)},
                "separate_critic": {"policy": replace(arch.policy, separate_critic=True)},
-               "learned_prior": {"encoder": replace(arch.encoder, learned_prior=True)}}.get(variant, {})
+               "learned_prior": {"encoder": replace(arch.encoder, learned_prior=True)},
+               **{name: {"encoder": meliba.encoder, "reward_decoder": None, "action_decoder": meliba.action_decoder,
+                         "belief_input": meliba.belief_input}
+                  for name in ("meliba", "liom") if meliba}}.get(variant, {})
     agent, _ = make_agent(env_id, seed=4, **options)
     with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
         agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)
         agent.belief_normaliser.update(torch.randn(50, agent.arch.policy_condition_size) * 2)
     step = NumpyStep(agent)
-    predict_reward = NumpyRewardPrediction(agent, step)
+    predict_reward = None if agent.reward_decoder is None else NumpyRewardPrediction(agent, step)
     obs, actions, rewards = random_transitions(agent, 1, 12, seed=3)
     with torch.no_grad():
         belief, numpy_belief = agent.prior(1), step.prior
@@ -227,8 +234,6 @@ def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
         with torch.no_grad():
             belief, out = agent.step(belief, obs[t], actions[t], rewards[t], torch.tensor([is_transition]),
                                      torch.tensor([new_task]), True)
-            reward = agent.reward_decoder(previous_mean, agent.vae_states(obs[t - 1]), agent.encoder_action(actions[t]),
-                                          agent.vae_states(obs[t]))
         *numpy_belief, action = step(tuple(numpy_belief), obs[t, 0].numpy(), actions[t].numpy().reshape(-1),
                                      float(rewards[t, 0]), is_transition, new_task)
         expected = agent.applied_action(out.action).numpy().reshape(-1)
@@ -237,6 +242,11 @@ def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
         for torch_part, numpy_part in zip((belief.hidden, belief.mean, belief.logvar), numpy_belief):
             assert numpy_part.dtype == np.float32
             np.testing.assert_allclose(numpy_part, torch_part[0].numpy(), rtol=0, atol=1e-5)
+        if predict_reward is None:  # MeLIBA's: its decoder predicts the other agent, in training only
+            continue
+        with torch.no_grad():
+            reward = agent.reward_decoder(previous_mean, agent.vae_states(obs[t - 1]), agent.encoder_action(actions[t]),
+                                          agent.vae_states(obs[t]))
         numpy_reward = predict_reward(previous_mean[0].numpy(), obs[t - 1, 0].numpy(),
                                       actions[t].numpy().reshape(-1), obs[t, 0].numpy())
         assert numpy_reward == pytest.approx(float(reward[0]), abs=1e-5)

@@ -6,6 +6,7 @@ import pytest
 from rclpy.parameter import Parameter
 
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+from fastadapt_ros.package_files import shipped_file
 from fastadapt_ros.policy_node import PolicyNode, default_checkpoint
 from probe import Probe
 from ros_harness import wait_for
@@ -66,3 +67,23 @@ def test_loop_runs_full_episodes_with_one_action_per_transition(ros, tmp_path, e
     else:
         low, high = np.array(sim.env.action_spec.low), np.array(sim.env.action_spec.high)
         assert all(a.shape == low.shape and np.all((a >= low) & (a <= high)) for a in probe.actions.values())
+
+
+@pytest.mark.parametrize("partner", [1, 2, 3])
+def test_the_shipped_meliba_agent_plays_chicken_bayes_optimally_over_dds(ros, partner):
+    from training.chicken_bayes_optimal import bayes_optimal, play
+
+    checkpoint = shipped_file("checkpoints", "GameOfChicken-meliba.safetensors")
+    probe = ros.start(Probe)
+    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(checkpoint))])
+    wait_for(lambda: probe.belief_sub.get_publisher_count() == 1 and policy.belief_pub.get_subscription_count() == 1,
+             20, "probe matched to policy_node")
+    sim = ros.start(SimNode, parameter_overrides=[
+        Parameter("env", value="GameOfChicken"), Parameter("task", value=[float(partner)]),
+        Parameter("max_episodes", value=1)])
+    wait_for(sim.finished.is_set, 60, f"a game against T4T-{partner}")
+    _, optimal_return = play(bayes_optimal()[1], partner)
+    assert sim.episode_returns == [pytest.approx(optimal_return)]
+    wait_for(lambda: len(probe.beliefs) == sim.env.horizon + 1, 10, "every belief at the probe")
+    # The belief over the other driver, its character m and mental state m_t, by name.
+    assert probe.belief_labels == {"m_0,m_1,m_t_0,m_t_1"}

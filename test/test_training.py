@@ -159,7 +159,8 @@ def test_an_unknown_value_loss_is_refused_in_one_line():
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
                                               ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2"),
                                               ("TreasureMountain", "hyperx"), ("ML1Reach", "hyperx"),
-                                              ("GameOfChicken", "varibad"), ("GameOfChicken", "rl2")])
+                                              ("GameOfChicken", "varibad"), ("GameOfChicken", "rl2"),
+                                              ("GameOfChicken", "meliba")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_period_s=0", "vae.precollect_len=0", "vae.pretrain_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4", "snapshot_interval=2"]
@@ -173,7 +174,7 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert [int(r["frames"]) for r in rows] == [2 * steps, 4 * steps, 6 * steps]
     k = config.episodes_per_task
     assert all(r[f"return/episode_{k}"] and r["ppo/value_loss"] for r in rows)
-    learns_beliefs = algorithm in ("varibad", "hyperx")
+    learns_beliefs = algorithm in ("varibad", "hyperx", "meliba")
     assert all((float(r["vae/loss"]) > 0) if learns_beliefs else r["vae/loss"] == "" for r in rows)
     # HyperX logs its bonuses, their annealed weights and the novelty predictor's loss.
     assert all((float(r["bonus/hyperstate"]) > 0 and float(r["bonus/rnd_loss"]) > 0) if algorithm == "hyperx"
@@ -196,6 +197,8 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     plots = {"learning_curve.png", "episode_returns.png"} | (set() if algorithm == "oracle" else {"belief_rollout.png"})
     if env_id == "Gridworld" and algorithm == "varibad":  # the decoder's belief per cell
         plots.add("gridworld_belief.png")
+    if algorithm == "meliba":  # the belief over the other driver, per type (thesis figure 7.2b)
+        plots.add("other_agent_belief.png")
     assert plots <= {p.name for p in tmp_path.iterdir()}
     assert any((tmp_path / "tensorboard").iterdir())
     # The checkpoint holds the trained weights.
@@ -221,9 +224,10 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
-                                              ("TreasureMountain", "hyperx")])
+                                              ("TreasureMountain", "hyperx"), ("GameOfChicken", "meliba")])
 def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_id, algorithm):
-    steps = {"Gridworld": 60, "ML1Reach": 1000}.get(env_id, 400)  # whole BAMDPs: every row logs their returns
+    # Whole BAMDPs: every row logs their returns.
+    steps = {"Gridworld": 60, "ML1Reach": 1000, "GameOfChicken": 130}.get(env_id, 400)
     small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_period_s=0",
              "eval_interval=1000", "vae.precollect_len=0", "ppo.epochs=2", "vae.batch_num_trajs=2",
              "vae.buffer_size=3", "num_threads=1"]

@@ -41,6 +41,7 @@ def one_error_line(err: str) -> str:
     (["--env", "Gridworld", "--set", "num_frames"], "override 'num_frames' is not of the form key=value"),
     (["--resume", "no/such/run"], "no run to resume in no/such/run (no config.json there)"),
     (["--env", "Gridworld", "--algorithm", "nosuch"], "invalid choice: 'nosuch'"),
+    (["--env", "Gridworld", "--algorithm", "meliba"], "meliba models another agent, and Gridworld has none"),
     ([], "give --env to start a run or --resume RUN_DIR to continue one"),
 ])
 def test_a_mistake_on_the_meta_train_command_line_is_one_line_and_leaves_nothing(argv, message, tmp_path,

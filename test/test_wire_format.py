@@ -7,7 +7,7 @@ import pytest
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
     HEADER, STREAM_ID_LIMIT, Transition, WireFormatError, answered, array_label, decode_transition, new_stream_id,
-    obs_names_from_label, step_label, stream_position, transition_label,
+    latent_names, obs_names_from_label, step_label, stream_position, transition_label,
 )
 
 
@@ -57,6 +57,10 @@ def test_belief_and_surprise_messages_say_their_step_and_name_their_rows():
     assert (cols.label, cols.size, cols.stride) == ("latent", 3, 3)
     step, mean, logvar = ri.belief_from_msg(msg)
     assert step == 41 and mean.tolist() == [1, 2, 3] and logvar.tolist() == [-1, -2, -3]
+    # MeLIBA's belief over another agent names its character's and mental state's elements.
+    msg = ri.belief_msg(3, np.zeros(3), np.zeros(3), latent_label=latent_names(1, 2))
+    assert msg.layout.dim[2].label == "m_0,m_t_0,m_t_1"
+    assert latent_names(5, 0) == "latent"
 
     msg = ri.surprise_msg(7, [0.5, 2.0, 2.25])
     step, names = msg.layout.dim

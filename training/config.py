@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from fastadapt_ros.architecture import (
-    AgentArchitecture, EncoderArchitecture, PolicyArchitecture, RewardDecoderArchitecture, StateDecoderArchitecture,
-    default_architecture,
+    ActionDecoderArchitecture, AgentArchitecture, EncoderArchitecture, PolicyArchitecture, RewardDecoderArchitecture,
+    StateDecoderArchitecture, default_architecture,
 )
 from sim_bridge.registry import ENV_IDS
 
@@ -23,8 +23,13 @@ from sim_bridge.registry import ENV_IDS
 #: the RL loss, no decoder or KL). oracle: the multi-task upper bound, a policy that sees the true
 #: task. belief_oracle: a policy given the exact belief over tasks, where the task distribution
 #: can compute it (sparse HalfCheetahDir; thesis section 8.4.3), with or without HyperX's
-#: hyper-state bonus (exploration.hyperstate_weight). All share the PPO settings.
-ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle", "belief_oracle")
+#: hyper-state bonus (exploration.hyperstate_weight). Where there is another agent (thesis
+#: chapter 7): meliba, a belief over its character m and mental state m_t learned by predicting
+#: its moves; its ablations of section 7.4, meliba_m (m alone, a feed-forward decoder) and
+#: meliba_flat (one latent of the same size from one layer, no hierarchy); and the LIOM baseline
+#: (meliba_m's model, the policy given a sample of the belief). All share the PPO settings.
+MELIBA_ALGORITHMS = ("meliba", "meliba_m", "meliba_flat", "liom")
+ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle", "belief_oracle", *MELIBA_ALGORITHMS)
 
 #: The thesis gives Meta-World ML1 settings twice: the HyperX table's ML1 columns (appendix D.3,
 #: reach, push and pick-place; the default) and variBAD's table B.4 (its ML1-Push column, which
@@ -79,7 +84,7 @@ class VAEConfig:
     rew_loss_coef: float = 1.0
     #: Weight of the state reconstruction, when the architecture has a state decoder.
     state_loss_coef: float = 1.0
-    #: VAE updates done once, when the buffer first holds precollect_len frames, before RL uses
+    #: VAE updates done once, when precollect_len frames have been collected, before RL uses
     #: the beliefs (0: none, as in all of the thesis's settings).
     pretrain_len: int = 0
     encoder_max_grad_norm: float = 1.0
@@ -215,6 +220,8 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[
                 raise ValueError(f"belief_oracle needs an exact belief, which {env_id} does not have") from None
         architecture = replace(architecture, oracle_task_dim=size, oracle_input=given, reward_decoder=None,
                                state_decoder=None)
+    if algorithm in MELIBA_ALGORITHMS:
+        architecture = _meliba_architecture(env_id, algorithm, architecture)
     if algorithm == "rl2":
         # The policy reads the GRU through a wide head, not a 5-d bottleneck (thesis: RL² with a
         # 128-dimensional hidden state).
@@ -230,6 +237,31 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[
     if algorithm == "rl2":  # learned end to end, the features need no running normalisation
         config = replace(config, ppo=replace(config.ppo, normalise_belief=False))
     return config
+
+
+def _meliba_architecture(env_id: str, algorithm: str, base: AgentArchitecture) -> AgentArchitecture:
+    """Table C.2's model of the other agent on ``base``'s embeddings and GRU: m from the GRU's
+    output, m_t two layers of 64 deeper (the encoder's [64*, 64^R, 64, 64^m_t]), and the decoder's
+    [32^m, 64^m_t, 64, 64^R, 32], the state joining at its third layer (where the table is silent).
+    MeLIBA-m drops m_t and the decoder's GRU, and so does LIOM, whose policy acts on a sample; the
+    flat ablation draws the whole latent from the deepest layer."""
+    from sim_bridge.registry import make_env
+
+    moves = make_env(env_id).other_agent_actions
+    if not moves:
+        raise ValueError(f"{algorithm} models another agent, and {env_id} has none")
+    m, m_t, deeper = 2, 2, (64, 64)
+    decoder = ActionDecoderArchitecture(other_actions=moves)
+    encoder = {
+        "meliba": replace(base.encoder, latent_dim=m, temporal_latent_dim=m_t, temporal_layers=deeper),
+        "meliba_m": replace(base.encoder, latent_dim=m),
+        "liom": replace(base.encoder, latent_dim=m),
+        "meliba_flat": replace(base.encoder, latent_dim=m + m_t, layers_after_gru=deeper),
+    }[algorithm]
+    if algorithm in ("meliba_m", "liom"):
+        decoder = replace(decoder, gru_hidden_size=0)
+    return replace(base, encoder=encoder, action_decoder=decoder, reward_decoder=None, state_decoder=None,
+                   belief_input="sample" if algorithm == "liom" else "mean_logvar")
 
 
 def _is_meta_world(env_id: str) -> bool:

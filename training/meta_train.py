@@ -1,14 +1,15 @@
-"""Meta-train a variBAD (or HyperX, RL², oracle) agent.
+"""Meta-train a variBAD (or HyperX, MeLIBA, RL², oracle) agent.
 
     python -m training.meta_train --env Gridworld [--algorithm hyperx] [--set ppo.lr=3e-4 ...] [--out runs/NAME]
 
 Each iteration rolls out ``ppo.num_processes`` BAMDPs in lockstep through ``Agent.step`` (the
 function the policy node runs), adds the finished trajectories to the VAE buffer, trains the
-VAE (encoder + reward decoder) on its own optimiser, then the policy with PPO on detached
-beliefs; HyperX adds its exploration bonuses to the rewards (``training.exploration``). The run
-directory gets ``config.json``, ``progress.csv`` and checkpoints that
-``policy_node`` loads. Ctrl-C or SIGTERM stops a run after its current iteration, saved
-(``--resume`` goes on from there); a second one stops it at once, from its last periodic save.
+VAE (encoder + reward decoder; MeLIBA's: + the other agent's action decoder) on its own
+optimiser, then the policy with PPO on detached beliefs; HyperX adds its exploration bonuses to
+the rewards (``training.exploration``). The run directory gets ``config.json``, ``progress.csv``
+and checkpoints that ``policy_node`` loads. Ctrl-C or SIGTERM stops a run after its current
+iteration, saved (``--resume`` goes on from there); a second one stops it at once, from its last
+periodic save.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_check
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import ENV_IDS
 from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides, default_config
-from training import exploration, gradient_meta_rl, ppo, vae
+from training import exploration, gradient_meta_rl, meliba, ppo, vae
 from training.allocator import keep_freed_memory
 from training.exploration import ExplorationBonuses
 from training.gradient_meta_rl import GradientMetaConfig, default_gradient_config
@@ -58,11 +59,20 @@ class Trainer:
         self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
-        decoders = [m for m in (self.agent.reward_decoder, self.agent.state_decoder) if m is not None]
+        decoders = [m for m in (self.agent.reward_decoder, self.agent.state_decoder, self.agent.action_decoder)
+                    if m is not None]
         self._decoder_parameters = [p for m in decoders for p in m.parameters()]
-        self.vae_optimiser = None if self.agent.reward_decoder is None else torch.optim.Adam(
+        self.vae_optimiser = None if not decoders else torch.optim.Adam(
             [*self.agent.encoder.parameters(), *self._decoder_parameters], lr=config.vae.lr)
+        models_other_agent = self.agent.action_decoder is not None
+        if models_other_agent and not self.envs.other_agent_actions:
+            raise ValueError(f"{config.env_id} has no other agent to model")
+        self.vae_loss = meliba.other_action_elbo_loss if models_other_agent else elbo_loss
+        self.vae_stats = meliba.STATS if models_other_agent else vae.STATS
         self._pretrained = config.vae.pretrain_len == 0
+        if config.rl_loss_through_encoder and config.architecture.belief_input == "sample":
+            raise ValueError("rl_loss_through_encoder recomputes the belief features, not samples of the belief: "
+                             "use belief_input mean_logvar with it")
         if config.rl_loss_through_encoder and config.ppo.num_steps % self.envs.bamdp_steps:
             raise ValueError(f"rl_loss_through_encoder needs ppo.num_steps to be a multiple of the BAMDP's "
                              f"{self.envs.bamdp_steps} steps, got {config.ppo.num_steps}")
@@ -72,7 +82,7 @@ class Trainer:
                                      config.num_frames)
         self.exploration = bonuses if bonuses.enabled else None
         self.buffer = TrajectoryBuffer(config.vae.buffer_size, self.envs.bamdp_steps, obs_spec.size,
-                                       action_spec.network_size)
+                                       action_spec.network_size, other_actions=models_other_agent)
         self.frames = 0
         self.iteration = 0
         self._episode_returns: dict[int, list[float]] = defaultdict(list)
@@ -108,7 +118,7 @@ class Trainer:
                 self._start_tasks()
             action = self.out.action
             record["obs"].append(self.obs)
-            record["beliefs"].append(self.agent.policy_condition(self.belief, self.task))
+            record["beliefs"].append(self.out.condition)
             record["actions"].append(action)
             record["log_probs"].append(self.out.log_prob)
             record["values"].append(self.out.value)
@@ -117,6 +127,8 @@ class Trainer:
             self.task = self._oracle_task()  # the exact belief changes within a task
             transition = {"prev_obs": self.obs, "actions": self.agent.encoder_action(applied),
                           "rewards": reward, "next_obs": next_obs}
+            if self.agent.action_decoder is not None:
+                transition["other_actions"] = self.envs.other_actions()
             self._trajectory.append(transition)
             record["transitions"].append(transition)
             self._running_return += reward
@@ -192,16 +204,16 @@ class Trainer:
     def update_vae(self) -> dict[str, float]:
         c = self.config.vae
         # The oracle has no belief to learn; and until a whole trajectory is in (a BAMDP can be
-        # longer than one rollout, as Meta-World's), there is nothing to train on.
-        if (self.vae_optimiser is None or self.buffer.size == 0
-                or self.buffer.size * self.envs.bamdp_steps < c.precollect_len):
+        # longer than one rollout, as Meta-World's), there is nothing to train on. The frames
+        # collected count towards precollect_len, not the buffer's: it can hold fewer (table C.2).
+        if self.vae_optimiser is None or self.buffer.size == 0 or self.frames < c.precollect_len:
             return {}
         stats: dict[str, float] = {}
         updates = c.num_updates if self._pretrained else c.pretrain_len
         self._pretrained = True
         for _ in range(updates):
-            loss, stats = elbo_loss(self.agent, c, self.buffer.sample(c.batch_num_trajs, self.generator),
-                                    self.generator)
+            loss, stats = self.vae_loss(self.agent, c, self.buffer.sample(c.batch_num_trajs, self.generator),
+                                        self.generator)
             self.vae_optimiser.zero_grad()
             loss.backward()
             if c.encoder_max_grad_norm > 0:
@@ -330,7 +342,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
                + ([f"eval/success_{i + 1}" for i in range(eval_episodes)] if trainer.envs.reports_success else [])
-               + list(vae.STATS) + list(ppo.STATS) + (list(exploration.STATS) if trainer.exploration else []))
+               + list(trainer.vae_stats) + list(ppo.STATS) + (list(exploration.STATS) if trainer.exploration else []))
     logger = RunLogger(run_dir, columns, iterations * frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
     start, start_frames = time.monotonic(), trainer.frames

@@ -21,6 +21,7 @@ import torch  # noqa: E402
 
 from fastadapt_ros.agent import Agent  # noqa: E402
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from fastadapt_ros.wire_format import latent_names  # noqa: E402
 from training.evaluate import TestRollout, confidence_interval  # noqa: E402
 
 
@@ -91,6 +92,27 @@ def plot_belief_rollout(rollout: TestRollout, path: Path, task_names) -> Path:
     top.set_ylabel("latent mean")
     bottom.set_ylabel("latent log-variance")
     bottom.set_xlabel("message (episode starts included)")
+    return _save(fig, path)
+
+
+def plot_belief_per_task(rollout: TestRollout, path: Path, task_names, latent_names: list[str]) -> Path:
+    """Each latent element's mean (line) and standard deviation (band) over every task's rollout,
+    one colour per task: for a belief over another agent, thesis figure 7.2b (m above, m_t below)."""
+    columns = math.ceil(len(latent_names) / 2)
+    fig, axes = plt.subplots(2, columns, figsize=(4 * columns, 5), sharex=True, squeeze=False)
+    steps = np.arange(rollout.means.shape[0])
+    std = np.exp(0.5 * rollout.logvars)
+    for i, (ax, name) in enumerate(zip(axes.flat, latent_names)):
+        for n, task in enumerate(rollout.tasks):
+            label = ", ".join(f"{name}={v:g}" for name, v in zip(task_names, task))
+            ax.plot(steps, rollout.means[:, n, i], color=f"C{n}", label=label)
+            ax.fill_between(steps, rollout.means[:, n, i] - std[:, n, i], rollout.means[:, n, i] + std[:, n, i],
+                            color=f"C{n}", alpha=0.2)
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("step")
+    axes.flat[0].legend(fontsize=8)
     return _save(fig, path)
 
 
@@ -259,6 +281,11 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
              plot_episode_returns(rollout, out / "episode_returns.png", trained)]
     if not agent.is_oracle:
         paths.append(plot_belief_rollout(rollout, out / "belief_rollout.png", env.task_names))
+        if agent.action_decoder is not None and rollout.tasks.shape[0] <= 10:  # a belief over another agent
+            encoder = agent.arch.encoder
+            names = (latent_names(encoder.latent_dim, encoder.temporal_latent_dim).split(",")
+                     if encoder.temporal_latent_dim else [f"latent_{i}" for i in range(encoder.belief_size)])
+            paths.append(plot_belief_per_task(rollout, out / "other_agent_belief.png", env.task_names, names))
         if info.env_id == "Gridworld" and agent.reward_decoder is not None:
             paths.append(plot_gridworld_belief(agent, rollout, out / "gridworld_belief.png", env.horizon))
     if info.env_id in PATH_PLOTS:

@@ -25,7 +25,24 @@ def gaussian_kl(mean_q, logvar_q, mean_p, logvar_p) -> torch.Tensor:
     )
 
 
-def _subsample(n: int, k: int, generator: torch.Generator | None) -> torch.Tensor:
+def filtering_kl(agent: Agent, means: torch.Tensor, logvars: torch.Tensor) -> torch.Tensor:
+    """[T+1, B]: KL(q_t || q_{t-1}) for t >= 1 of the posteriors [T+1, B, L] (the prior first);
+    for t = 0 a learned prior's KL to N(0, I), else 0 (it is N(0, I))."""
+    first = (gaussian_kl(means[:1], logvars[:1], torch.zeros_like(means[:1]), torch.zeros_like(logvars[:1]))
+             if agent.encoder.arch.learned_prior else torch.zeros(1, means.shape[1]))
+    return torch.cat([first, gaussian_kl(means[1:], logvars[1:], means[:-1], logvars[:-1])])
+
+
+def posteriors(agent: Agent, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Means and log-variances [T+1, B, L] of the beliefs over [T, B] trajectories, the prior first."""
+    prior = agent.prior(batch["rewards"].shape[1])
+    beliefs = agent.encoder.sequence(prior, batch["actions"], batch["rewards"][..., None],
+                                     agent.vae_states(batch["next_obs"]))
+    return (torch.stack([prior.mean] + [b.mean for b in beliefs]),
+            torch.stack([prior.logvar] + [b.logvar for b in beliefs]))
+
+
+def subsample(n: int, k: int, generator: torch.Generator | None) -> torch.Tensor:
     if k <= 0 or k >= n:
         return torch.arange(n)
     return torch.randperm(n, generator=generator)[:k].sort().values
@@ -41,14 +58,11 @@ def elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, torch.Tensor],
     decoder = agent.reward_decoder
     actions, rewards = batch["actions"], batch["rewards"]
     prev_obs, next_obs = agent.vae_states(batch["prev_obs"]), agent.vae_states(batch["next_obs"])
-    steps, trajectories = rewards.shape
-    prior = agent.prior(trajectories)
-    posteriors = agent.encoder.sequence(prior, actions, rewards[..., None], next_obs)
-    means = torch.stack([prior.mean] + [p.mean for p in posteriors])  # [T+1, B, L]
-    logvars = torch.stack([prior.logvar] + [p.logvar for p in posteriors])
+    steps = rewards.shape[0]
+    means, logvars = posteriors(agent, batch)
 
-    elbo_t = _subsample(steps + 1, config.subsample_elbos, generator)
-    decode_t = _subsample(steps, config.subsample_decodes, generator)
+    elbo_t = subsample(steps + 1, config.subsample_elbos, generator)
+    decode_t = subsample(steps, config.subsample_decodes, generator)
     std = torch.exp(0.5 * logvars[elbo_t])
     latent = means[elbo_t] + std * torch.randn(std.shape, generator=generator)  # [E, B, L]
     prediction = decoder(latent[:, None], prev_obs[decode_t][None], actions[decode_t][None],
@@ -61,11 +75,7 @@ def elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, torch.Tensor],
         state_rec = agent.state_decoder.reconstruction_loss(predicted, next_obs[decode_t][None])
         state_rec = state_rec.mean(1) if config.avg_reconstruction_terms else state_rec.sum(1)
 
-    # KL(q_t || q_{t-1}) for t >= 1; for t = 0 a learned prior's KL to N(0, I), else 0 (it is N(0, I)).
-    first = (gaussian_kl(means[:1], logvars[:1], torch.zeros_like(means[:1]), torch.zeros_like(logvars[:1]))
-             if agent.encoder.arch.learned_prior else torch.zeros(1, trajectories))
-    kl_all = torch.cat([first, gaussian_kl(means[1:], logvars[1:], means[:-1], logvars[:-1])])
-    kl = kl_all[elbo_t]
+    kl = filtering_kl(agent, means, logvars)[elbo_t]
     reduce = (lambda x: x.mean(0)) if config.avg_elbo_terms else (lambda x: x.sum(0))  # noqa: E731
     rec_loss, state_loss, kl_loss = reduce(rec).mean(), reduce(state_rec).mean(), reduce(kl).mean()
     loss = config.rew_loss_coef * rec_loss + config.state_loss_coef * state_loss + config.kl_weight * kl_loss
@@ -73,15 +83,18 @@ def elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, torch.Tensor],
 
 
 class TrajectoryBuffer:
-    """The most recent complete BAMDP trajectories, for VAE training (a ring of ``capacity``)."""
+    """The most recent complete BAMDP trajectories, for VAE training (a ring of ``capacity``);
+    with ``other_actions``, also the other agent's move at every step (MeLIBA's targets)."""
 
-    def __init__(self, capacity: int, steps: int, obs_size: int, action_size: int):
+    def __init__(self, capacity: int, steps: int, obs_size: int, action_size: int, other_actions: bool = False):
         self.capacity = capacity
         shape = (steps, capacity)
         self.data = {
             "prev_obs": torch.zeros(*shape, obs_size), "actions": torch.zeros(*shape, action_size),
             "rewards": torch.zeros(*shape), "next_obs": torch.zeros(*shape, obs_size),
         }
+        if other_actions:
+            self.data["other_actions"] = torch.zeros(*shape, dtype=torch.long)
         self.size = 0
         self._next = 0
 

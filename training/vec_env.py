@@ -34,6 +34,7 @@ class VecBAMDP:
         self.episodes_per_task = episodes_per_task
         self.bamdp_steps = episodes_per_task * first.horizon
         self.reports_success = first.reports_success
+        self.other_agent_actions = first.other_agent_actions
         #: Each env's info of the last step (Meta-World's carries ``success``).
         self.last_infos: list[dict] = []
 
@@ -64,6 +65,10 @@ class VecBAMDP:
         if len(done) != 1:
             raise RuntimeError("episodes ended on different steps: all envs must share one fixed horizon")
         return self._obs(results), torch.tensor([r.reward for r in results], dtype=torch.float32), done.pop()
+
+    def other_actions(self) -> torch.Tensor:
+        """The other agent's move in every env's last step, [N] (where there is another agent)."""
+        return torch.tensor([info["other_action"] for info in self.last_infos], dtype=torch.long)
 
     def tasks(self) -> torch.Tensor:
         """The current task of every env, [N, task size] (for the oracle and for plots)."""
