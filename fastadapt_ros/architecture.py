@@ -189,6 +189,14 @@ DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
                            squash_action_mean=False),
         RewardDecoderArchitecture(input_prev_state=False, input_action=True, action_embedding_size=16),
     ),
+    # Table C.2's Treasure Hunt column: embeddings of 64, 16 and 16, a GRU of 128.
+    "TreasureHunt": AgentArchitecture(
+        EncoderArchitecture(latent_dim=5, state_embedding_size=64, action_embedding_size=16,
+                            reward_embedding_size=16, gru_hidden_size=128),
+        PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
+                           squash_action_mean=False),
+        RewardDecoderArchitecture(input_prev_state=False, input_action=True, action_embedding_size=16),
+    ),
     "SparsePointRobot": replace(
         _MUJOCO, policy=replace(_MUJOCO.policy, layers=(128, 128, 128), squash_action_mean=False),
         reward_decoder=RewardDecoderArchitecture(input_prev_state=False, input_action=False),

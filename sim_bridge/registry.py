@@ -12,7 +12,7 @@ _MODULES = {
     "HalfCheetahDir": "half_cheetah",
     "HalfCheetahVel": "half_cheetah", "AntDir": "ant", "AntGoal": "ant", "TreasureMountain": "treasure_mountain",
     "MultiStageGridworld": "multi_stage_gridworld", "SparseHalfCheetahDir": "half_cheetah", "SparseAntGoal": "ant",
-    "GameOfChicken": "game_of_chicken",
+    "GameOfChicken": "game_of_chicken", "TreasureHunt": "treasure_hunt",
     "ML1Reach": "meta_world", "ML1Push": "meta_world", "ML1PickPlace": "meta_world",
     "SparseML1Reach": "meta_world", "SparseML1Push": "meta_world", "SparseML1PickPlace": "meta_world",
     "ML1ReachRewardV1": "meta_world", "ML1PushRewardV1": "meta_world", "ML1PickPlaceRewardV1": "meta_world",

@@ -23,7 +23,9 @@ def test_shipped_checkpoint_loads_fits_its_env_and_deploys(path):
     env = make_env(info.env_id)
     assert info.observation_space == env.observation_spec and info.action_space == env.action_spec
     assert info.frames > 0 and info.training_config is not None
-    if info.algorithm not in GRADIENT_METHODS:  # CAVIA and MAML have no decoder
+    if info.algorithm == "meliba":  # its decoder predicts the other agent's moves
+        assert agent.action_decoder is not None
+    elif info.algorithm not in GRADIENT_METHODS:  # CAVIA and MAML have no decoder
         assert info.algorithm in ("varibad", "hyperx")
         assert agent.reward_decoder is not None  # the belief can be drawn per cell / checked against rewards
     assert LoadedModel.load(str(path)).info == info
@@ -81,3 +83,23 @@ def test_the_shipped_fixed_object_reach_agent_reaches_test_goals_in_its_first_ep
     held_out = task_set(info.env_id, train_tasks=False)[:20]
     rollout = test_rollout(agent, info.env_id, 20, 1, seed=0, deterministic=True, fixed_tasks=held_out)
     assert rollout.successes[:, 0].mean() >= 0.85  # this agent: 0.95 on these 20 of the 50
+
+
+def test_the_shipped_meliba_agent_tells_the_three_drivers_apart_by_its_character_latent():
+    import numpy as np
+
+    from training.evaluate import test_rollout
+
+    agent, info = load_checkpoint(Path(default_checkpoint()).with_name("GameOfChicken-meliba.safetensors"))
+    rollout = test_rollout(agent, info.env_id, None, 1, seed=0, deterministic=True)  # T4T-1, -2, -3 once each
+    assert rollout.returns[:, 0].tolist() == [49.0, 33.0, 25.0]  # the Bayes-optimal return against each
+    m, std = rollout.means[..., :2], np.exp(0.5 * rollout.logvars[..., :2])
+    gap = lambda step, i, j: np.linalg.norm(m[step, i] - m[step, j])  # noqa: E731
+    # One prior before round 1; after round 2 T4T-1 (which swerved) stands apart, while T4T-2 and -3
+    # have moved alike and share one belief; from round 3 on all three lie more than a posterior
+    # std apart, and each type's std has shrunk by the end.
+    assert gap(0, 0, 1) == gap(0, 0, 2) == 0
+    assert min(gap(2, 0, 1), gap(2, 0, 2)) > std[2].max() and gap(2, 1, 2) < 1e-6
+    for step in range(3, 14):
+        assert min(gap(step, i, j) for i, j in ((0, 1), (0, 2), (1, 2))) > std[step].max()
+    assert np.all(std[13].max(1) < std[1].max(1))

@@ -239,6 +239,10 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[
     return config
 
 
+#: Table C.2's sizes of m and of m_t (each): 2 for the Game of Chicken, 5 for the Treasure Hunt.
+_MELIBA_LATENTS = {"GameOfChicken": 2, "TreasureHunt": 5}
+
+
 def _meliba_architecture(env_id: str, algorithm: str, base: AgentArchitecture) -> AgentArchitecture:
     """Table C.2's model of the other agent on ``base``'s embeddings and GRU: m from the GRU's
     output, m_t two layers of 64 deeper (the encoder's [64*, 64^R, 64, 64^m_t]), and the decoder's
@@ -250,7 +254,7 @@ def _meliba_architecture(env_id: str, algorithm: str, base: AgentArchitecture) -
     moves = make_env(env_id).other_agent_actions
     if not moves:
         raise ValueError(f"{algorithm} models another agent, and {env_id} has none")
-    m, m_t, deeper = 2, 2, (64, 64)
+    m, m_t, deeper = _MELIBA_LATENTS.get(env_id, 2), _MELIBA_LATENTS.get(env_id, 2), (64, 64)
     decoder = ActionDecoderArchitecture(other_actions=moves)
     encoder = {
         "meliba": replace(base.encoder, latent_dim=m, temporal_latent_dim=m_t, temporal_layers=deeper),
@@ -302,17 +306,14 @@ def _thesis_settings(base: TrainConfig, table: str) -> TrainConfig:
         )
     if env_id == "SparsePointRobot":
         return replace(base, episodes_per_task=3, ppo=_B4_POINT_ROBOT_PPO, vae=_B4_POINT_ROBOT_VAE)
-    # MeLIBA's table C.2, whose rollouts of 2,080 frames are 16 processes of 10 games; its PPO
-    # optimiser is RMSProp, Adam here, and its value clip (0.1) is the PPO clip.
+    # MeLIBA's table C.2. The Game of Chicken's rollouts of 2,080 frames are 16 processes of 10
+    # games, the Treasure Hunt's of 1,600 16 processes of one.
     if env_id == "GameOfChicken":
-        return replace(
-            base, num_frames=10_000_000, episodes_per_task=1,
-            ppo=PPOConfig(num_steps=130, epochs=2, num_minibatch=8, clip=0.1, entropy_coef=0.2, gamma=1.0,
-                          gae_lambda=0.9, use_proper_time_limits=False),
-            vae=VAEConfig(buffer_size=2500, batch_num_trajs=50, kl_weight=0.05, precollect_len=208_000,
-                          pretrain_len=5000, subsample_elbos=0, subsample_decodes=0, encoder_max_grad_norm=0.0,
-                          decoder_max_grad_norm=0.0),
-        )
+        return _table_c2(base, 10_000_000, num_steps=130, num_minibatch=8, batch_num_trajs=50,
+                         precollect_len=208_000, pretrain_len=5000)
+    if env_id == "TreasureHunt":
+        return _table_c2(base, 25_000_000, num_steps=100, num_minibatch=4, batch_num_trajs=15,
+                         precollect_len=32_000, pretrain_len=1000)
     # The sparse task distributions of chapter 8, from the HyperX tables. Where the table reads
     # 150 rollout steps for Treasure Mountain's H = 100, 200 keeps whole BAMDPs per rollout. Its
     # policy acts in [-1, 1], a tenth of which is the step, and its critic has layers of its own,
@@ -368,6 +369,20 @@ def _thesis_settings(base: TrainConfig, table: str) -> TrainConfig:
     if _is_meta_world(env_id):
         return _table_b4_meta_world_settings(base) if table == "b4" else _meta_world_settings(base)
     return base  # MuJoCo locomotion: the CheetahDir column of table B.4
+
+
+def _table_c2(base: TrainConfig, num_frames: int, num_steps: int, num_minibatch: int, batch_num_trajs: int,
+              precollect_len: int, pretrain_len: int) -> TrainConfig:
+    """MeLIBA's table C.2 (all its methods): PPO with Adam for its RMSProp, its value clip (0.1) the
+    PPO clip, entropy 0.2, gamma 1; the VAE on 2,500 unique games, KL weight 0.05, pretrained."""
+    return replace(
+        base, num_frames=num_frames, episodes_per_task=1,
+        ppo=PPOConfig(num_steps=num_steps, epochs=2, num_minibatch=num_minibatch, clip=0.1, entropy_coef=0.2,
+                      gamma=1.0, gae_lambda=0.9, use_proper_time_limits=False),
+        vae=VAEConfig(buffer_size=2500, batch_num_trajs=batch_num_trajs, kl_weight=0.05,
+                      precollect_len=precollect_len, pretrain_len=pretrain_len, subsample_elbos=0,
+                      subsample_decodes=0, encoder_max_grad_norm=0.0, decoder_max_grad_norm=0.0),
+    )
 
 
 def _meta_world_settings(base: TrainConfig) -> TrainConfig:

@@ -265,7 +265,7 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
     with ``checkpoint`` (a snapshot, the agent one ships) its test plots instead, into a directory
     named after it beside it, so that the run's own plots stay as they are."""
     from sim_bridge.registry import make_env
-    from training.evaluate import default_eval_episodes, test_rollout
+    from training.evaluate import default_eval_episodes, task_set_size, test_rollout
 
     agent, info = load_checkpoint(checkpoint or run_dir / "agent.safetensors")
     config = run_dir / "config.json"
@@ -281,11 +281,12 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
              plot_episode_returns(rollout, out / "episode_returns.png", trained)]
     if not agent.is_oracle:
         paths.append(plot_belief_rollout(rollout, out / "belief_rollout.png", env.task_names))
-        if agent.action_decoder is not None and rollout.tasks.shape[0] <= 10:  # a belief over another agent
+        if agent.action_decoder is not None and task_set_size(info.env_id):  # a belief over other agents' types
             encoder = agent.arch.encoder
             names = (latent_names(encoder.latent_dim, encoder.temporal_latent_dim).split(",")
                      if encoder.temporal_latent_dim else [f"latent_{i}" for i in range(encoder.belief_size)])
-            paths.append(plot_belief_per_task(rollout, out / "other_agent_belief.png", env.task_names, names))
+            each_type = test_rollout(agent, info.env_id, None, trained, seed, deterministic=True)
+            paths.append(plot_belief_per_task(each_type, out / "other_agent_belief.png", env.task_names, names))
         if info.env_id == "Gridworld" and agent.reward_decoder is not None:
             paths.append(plot_gridworld_belief(agent, rollout, out / "gridworld_belief.png", env.horizon))
     if info.env_id in PATH_PLOTS:
