@@ -24,6 +24,7 @@ setup(
         "console_scripts": [
             "policy_node = fastadapt_ros.policy_node:main",
             "sim_node = sim_bridge.sim_node:main",
+            "partner_node = sim_bridge.partner_node:main",
             "make_checkpoint = fastadapt_ros.make_checkpoint:main",
             "recorder_node = fastadapt_ros.recorder_node:main",
             "replay = fastadapt_ros.replay:main",

@@ -165,6 +165,17 @@ class AgentArchitecture:
                    data.get("belief_input", "mean_logvar"))
 
 
+def _table_c2(latent_dim: int, state_embedding_size: int, gru_hidden_size: int) -> AgentArchitecture:
+    """MeLIBA's table C.2 (its variBAD-style defaults; ``training.config`` makes the MeLIBA model)."""
+    return AgentArchitecture(
+        EncoderArchitecture(latent_dim=latent_dim, state_embedding_size=state_embedding_size, action_embedding_size=16,
+                            reward_embedding_size=16, gru_hidden_size=gru_hidden_size),
+        PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
+                           squash_action_mean=False),
+        RewardDecoderArchitecture(input_prev_state=False, input_action=True, action_embedding_size=16),
+    )
+
+
 _MUJOCO = AgentArchitecture()
 DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
     # Where table B.4 is silent, as the thesis's code has it: the critic on layers of its own, the
@@ -182,21 +193,9 @@ DEFAULT_ARCHITECTURES: dict[str, AgentArchitecture] = {
     # two-dimensional latent (its m and m_t), the policy on [128, 128] tanh; the GRU's size, not
     # legible in the table, 64. The payoff depends on both moves: the agent's own, and the
     # other's, which the next observation holds.
-    "GameOfChicken": AgentArchitecture(
-        EncoderArchitecture(latent_dim=2, state_embedding_size=32, action_embedding_size=16,
-                            reward_embedding_size=16, gru_hidden_size=64),
-        PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
-                           squash_action_mean=False),
-        RewardDecoderArchitecture(input_prev_state=False, input_action=True, action_embedding_size=16),
-    ),
+    "GameOfChicken": _table_c2(latent_dim=2, state_embedding_size=32, gru_hidden_size=64),
     # Table C.2's Treasure Hunt column: embeddings of 64, 16 and 16, a GRU of 128.
-    "TreasureHunt": AgentArchitecture(
-        EncoderArchitecture(latent_dim=5, state_embedding_size=64, action_embedding_size=16,
-                            reward_embedding_size=16, gru_hidden_size=128),
-        PolicyArchitecture(state_embedding_dim=0, belief_embedding_dim=0, layers=(128, 128),
-                           squash_action_mean=False),
-        RewardDecoderArchitecture(input_prev_state=False, input_action=True, action_embedding_size=16),
-    ),
+    "TreasureHunt": _table_c2(latent_dim=5, state_embedding_size=64, gru_hidden_size=128),
     "SparsePointRobot": replace(
         _MUJOCO, policy=replace(_MUJOCO.policy, layers=(128, 128, 128), squash_action_mean=False),
         reward_decoder=RewardDecoderArchitecture(input_prev_state=False, input_action=False),

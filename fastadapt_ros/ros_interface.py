@@ -40,6 +40,9 @@ RCLError = _rclpy.RCLError  # rcl's failures, e.g. arguments it cannot parse
 
 TRANSITION_TOPIC = "transition"
 ACTION_TOPIC = "action"
+#: A multi-agent sim's other agent (a partner node): its view of each step, and its move.
+PARTNER_TRANSITION_TOPIC = "partner/transition"
+PARTNER_ACTION_TOPIC = "partner/action"
 BELIEF_TOPIC = "belief"
 ENV_INFO_TOPIC = "env_info"
 TASK_TOPIC = "task"

@@ -100,8 +100,10 @@ class MultiEpisodeEnv:
         self._episode += 1
         return self._reset(new_task=False)
 
-    def step(self, action) -> StepResult:
-        obs, reward, terminated, truncated, info = self.env.step(action)
+    def step(self, action, other_action: int | None = None) -> StepResult:
+        """One step; ``other_action``, where given, is the other agent's move (a multi-agent env's)."""
+        obs, reward, terminated, truncated, info = (self.env.step(action) if other_action is None
+                                                    else self.env.step(action, other_action))
         self._t += 1
         truncated = bool(truncated or self._t >= self.env.horizon)
         return StepResult(np.asarray(obs, dtype=np.float64), float(reward), bool(terminated),

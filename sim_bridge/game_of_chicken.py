@@ -82,14 +82,20 @@ class GameOfChicken(TaskEnv):
         self._swerves_in_a_row, self._history = 0, []
         return self._observation(), {}
 
-    def step(self, action):
+    def step(self, action, other_action: int | None = None):
         action = int(action)
         if action not in (SWERVE, STRAIGHT):
             raise ValueError(f"GameOfChicken action must be 0 (swerve) or 1 (straight), got {action}")
-        other = tit_for_tat(self._k, self._swerves_in_a_row)
+        other = (tit_for_tat(self._k, self._swerves_in_a_row) if other_action is None
+                 else self._check_other_action(other_action))
         self._swerves_in_a_row = self._swerves_in_a_row + 1 if action == SWERVE else 0
         self._history.append((action, other))
-        return self._observation(), PAYOFF[action][other], False, False, {"other_action": other}
+        info = {"other_action": other, "other_reward": PAYOFF[other][action]}
+        return self._observation(), PAYOFF[action][other], False, False, info
+
+    def other_observation(self) -> np.ndarray:
+        obs = self._observation()
+        return np.concatenate((obs[2:4], obs[:2], obs[4:]))
 
     def exact_belief(self) -> np.ndarray:
         """The posterior over T4T-1/2/3: uniform over the types that would have moved as the other did."""

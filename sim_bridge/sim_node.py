@@ -2,7 +2,10 @@
 
 It publishes one ``transition`` per step and advances only when an ``action`` arrives: after
 each action it steps the simulation (or starts the next episode after a terminal step) and
-publishes that step's result. See ``fastadapt_ros.wire_format`` for the message layout and
+publishes that step's result. With ``partner`` on, a multi-agent task distribution's other agent
+is a node of its own too: the sim also sends it its view of each step on ``partner/transition``
+and advances once both the action and the partner's move (``partner/action``) for the pending
+step are in, still with exactly one step outstanding. See ``fastadapt_ros.wire_format`` for the message layout and
 ``fastadapt_ros.ros_interface`` for the QoS of every topic.
 """
 from __future__ import annotations
@@ -11,6 +14,7 @@ import json
 import math
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 from rclpy.node import Node
@@ -23,8 +27,11 @@ from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.wire_format import (
     SAFE_ACTION_LABEL, Transition, answered, array_label, new_stream_id, transition_label,
 )
+from fastadapt_ros.spaces import SpaceSpec
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import ENV_IDS, make_env
+
+AGENT, PARTNER = "agent", "partner"
 
 
 def _describe(text: str, within=None):
@@ -68,12 +75,22 @@ class SimNode(Node):
             ri.described("re-send the pending transition this often while no action comes", within=(0.01, 60.0)))
         self.declare_parameter("wait_warning_s", 5.0,
                                ri.described("warn when no action came for this long", within=(0.1, 3600.0)))
+        self._partner = self.declare_parameter(
+            "partner", False,
+            _describe("the other agent of a multi-agent env is a partner node: wait for its move on "
+                      "partner/action at every step, sending it its view on partner/transition"),
+        ).value
+        if self._partner and not self.env.other_agent_actions:
+            raise ValueError(f"partner: {env_id} has no other agent")
         fixed_task = None if any(math.isnan(v) for v in task) else list(task)
         self.bamdp = MultiEpisodeEnv(self.env, episodes, seed, fixed_task, outside_support)
 
         self._obs_label = transition_label(self.env.observation_spec.names)
         self.stream_id = new_stream_id()  # tells this run's transitions from any other's
         self._action_spec = self.env.action_spec
+        self._specs = {AGENT: self._action_spec}
+        self._awaited = (AGENT, PARTNER) if self._partner else (AGENT,)
+        self._answers: dict[str, object] = {}
         self._transition_pub = self.create_publisher(Float64MultiArray, ri.TRANSITION_TOPIC, ri.STREAM_QOS)
         self._task_pub = self.create_publisher(Float64MultiArray, ri.TASK_TOPIC, ri.LATCHED_QOS)
         self._clock_pub = self.create_publisher(Clock, "/clock", ri.CLOCK_QOS)
@@ -81,6 +98,11 @@ class SimNode(Node):
         env_info_pub = self.create_publisher(String, ri.ENV_INFO_TOPIC, ri.LATCHED_QOS)
         env_info_pub.publish(String(data=json.dumps(self.env_info())))
         self.create_subscription(Float64MultiArray, ri.ACTION_TOPIC, self._on_action, ri.STREAM_QOS)
+        if self._partner:
+            self._specs[PARTNER] = SpaceSpec.discrete([f"move_{i}" for i in range(self.env.other_agent_actions)])
+            self._partner_pub = self.create_publisher(Float64MultiArray, ri.PARTNER_TRANSITION_TOPIC, ri.STREAM_QOS)
+            self.create_subscription(Float64MultiArray, ri.PARTNER_ACTION_TOPIC, self._on_partner_action,
+                                     ri.STREAM_QOS)
         self.create_service(Trigger, "~/reset_episode", self._on_reset_episode)
         self.create_service(Trigger, "~/new_task", self._on_new_task)
         ri.steady_timer(self, 0.1, self._while_waiting)
@@ -92,6 +114,7 @@ class SimNode(Node):
         self.steps_published = 0
         self.actions_applied = 0
         self.actions_rejected = 0
+        self.partner_moves_rejected = 0
         self.stale_actions = 0
         self.other_stream_actions = 0
         self.resends = 0
@@ -102,6 +125,7 @@ class SimNode(Node):
         self._sim_steps = 0
         self._pending: StepResult | None = None
         self._pending_msg: Float64MultiArray | None = None
+        self._pending_partner_msg: Float64MultiArray | None = None
         self._published_at = self._sent_at = time.monotonic()
         self._first_result = self.bamdp.start_task()
         if not self._min_subscribers:
@@ -110,6 +134,8 @@ class SimNode(Node):
             f"{env_id} (stream {self.stream_id}): {episodes} episode(s) per task of {self.env.horizon} steps, "
             f"task {'fixed at ' + str(fixed_task) if fixed_task else 'sampled'}; waiting for actions on "
             f"'{self.resolve_topic_name(ri.ACTION_TOPIC)}'"
+            + (f" and the partner's moves on '{self.resolve_topic_name(ri.PARTNER_ACTION_TOPIC)}'"
+               if self._partner else "")
             + (f" once {self._min_subscribers} subscriber(s) listen" if self._min_subscribers else "")
         )
 
@@ -126,7 +152,8 @@ class SimNode(Node):
         rate = self.actions_applied / seconds if seconds > 0 else 0.0
         return (f"{self.actions_applied} actions applied in {seconds:.2f} s ({rate:.0f} steps/s); "
                 f"{self.steps_published} transitions, {self.resends} re-sent, {self.stale_actions} stale, "
-                f"{self.other_stream_actions} for another stream and {self.actions_rejected} refused actions")
+                f"{self.other_stream_actions} for another stream and {self.actions_rejected} refused actions"
+                + (f", {self.partner_moves_rejected} refused partner moves" if self._partner else ""))
 
     def env_info(self) -> dict:
         return {
@@ -138,11 +165,19 @@ class SimNode(Node):
             "episodes_per_task": self.bamdp.episodes_per_task,
             "dt": self.env.dt,
             "stream": self.stream_id,
+            "partner": self._partner,
         }
 
     # -- the lockstep loop -------------------------------------------------------------------
 
     def _on_action(self, msg: Float64MultiArray) -> None:
+        self._on_answer(msg, AGENT)
+
+    def _on_partner_action(self, msg: Float64MultiArray) -> None:
+        self._on_answer(msg, PARTNER)
+
+    def _on_answer(self, msg: Float64MultiArray, who: str) -> None:
+        """An action (or the partner's move) for the pending step; the step goes once all are in."""
         if self.finished.is_set():
             return
         label = array_label(msg)
@@ -154,9 +189,13 @@ class SimNode(Node):
         if self._pending is None or label == SAFE_ACTION_LABEL or late:
             self.stale_actions += 1  # nothing to answer yet, a late repeat, or a stall's stand-in
             return
-        action = self._parse_action(msg.data)
-        if action is None:
+        answer = self._parse_action(msg.data, who)
+        if answer is None:
             return
+        self._answers[who] = answer  # a repeat for the same step (after a re-send) replaces it
+        if len(self._answers) < len(self._awaited):
+            return
+        action, partner_move = self._answers[AGENT], self._answers.get(PARTNER)
         self.actions_applied += 1
         if self._first_action_at is None:
             self._first_action_at = time.monotonic()
@@ -175,15 +214,15 @@ class SimNode(Node):
                 return
             result = self.bamdp.next_episode()
         else:
-            result = self.bamdp.step(action)
+            result = self.bamdp.step(action, partner_move)
             self._sim_steps += 1
             self._episode_return += result.reward
             self._episode_success |= bool(result.info.get("success", False))
         self._publish(result)
 
-    def _parse_action(self, data) -> np.ndarray | None:
+    def _parse_action(self, data, who: str = AGENT) -> np.ndarray | int | None:
         action = np.asarray(data, dtype=np.float64)
-        spec = self._action_spec
+        spec = self._specs[who]
         problem = None
         if action.shape != (spec.size,):
             problem = f"{action.size} elements, expected {spec.size}"
@@ -192,8 +231,12 @@ class SimNode(Node):
         elif spec.is_discrete and (action[0] != round(action[0]) or not 0 <= action[0] < spec.n):
             problem = f"discrete action {action[0]} is not an index in [0, {spec.n})"
         if problem:
-            self.actions_rejected += 1
-            self.get_logger().warn(f"ignoring action with {problem}; still waiting", throttle_duration_sec=1.0)
+            if who == PARTNER:
+                self.partner_moves_rejected += 1
+            else:
+                self.actions_rejected += 1
+            what = "action" if who == AGENT else "partner move"
+            self.get_logger().warn(f"ignoring {what} with {problem}; still waiting", throttle_duration_sec=1.0)
             return None
         return int(action[0]) if spec.is_discrete else np.clip(action, spec.low, spec.high)
 
@@ -214,7 +257,13 @@ class SimNode(Node):
                         result.terminated, result.truncated, result.episode_start, result.new_task, result.obs,
                         self.stream_id)
         self._pending_msg = ri.transition_msg(tr, self._obs_label)
+        self._answers = {}
         self._transition_pub.publish(self._pending_msg)
+        if self._partner:  # the same step from the other agent's side: its view, its reward
+            partner_reward = 0.0 if result.episode_start else float(result.info["other_reward"])
+            self._pending_partner_msg = ri.transition_msg(
+                replace(tr, reward=partner_reward, obs=self.env.other_observation()), self._obs_label)
+            self._partner_pub.publish(self._pending_partner_msg)
         self.steps_published += 1
         self._published_at = self._sent_at = time.monotonic()
 
@@ -254,11 +303,21 @@ class SimNode(Node):
         # A policy node that starts (or restarts) after a transition was sent never saw it:
         # send the same step again. One that did see it ignores the repeat.
         if now - self._sent_at > self.get_parameter("resend_period_s").value:
-            self._transition_pub.publish(self._pending_msg)
+            if AGENT not in self._answers:
+                self._transition_pub.publish(self._pending_msg)
+            if self._partner and PARTNER not in self._answers:
+                self._partner_pub.publish(self._pending_partner_msg)
             self._sent_at = now
             self.resends += 1
         waited = now - self._published_at
-        if waited > self.get_parameter("wait_warning_s").value:
+        if waited > self.get_parameter("wait_warning_s").value and AGENT in self._answers:
+            self.get_logger().warn(
+                f"no partner move for step {self.steps_published - 1} for {waited:.0f} s "
+                f"({self.count_subscribers(ri.PARTNER_TRANSITION_TOPIC)} subscriber(s) on "
+                f"'{self.resolve_topic_name(ri.PARTNER_TRANSITION_TOPIC)}'); is a partner node running?",
+                throttle_duration_sec=5.0,
+            )
+        elif waited > self.get_parameter("wait_warning_s").value:
             self.get_logger().warn(
                 f"no action for step {self.steps_published - 1} for {waited:.0f} s "
                 f"({self.count_subscribers(ri.TRANSITION_TOPIC)} subscriber(s) on "

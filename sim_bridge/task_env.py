@@ -27,7 +27,9 @@ class TaskEnv(gym.Env, abc.ABC):
     #: Every step's info carries a ``success`` flag (Meta-World's benchmarks).
     reports_success: bool = False
     #: Moves of the other agent the agent plays with, whose move every step's info carries as
-    #: ``other_action`` (the multi-agent settings of thesis chapter 7); 0: there is none.
+    #: ``other_action``, and its reward as ``other_reward`` (the multi-agent settings of thesis
+    #: chapter 7); 0: there is none. Such an env's ``step(action, other_action)`` takes the other
+    #: agent's move from outside (a partner node) instead of its own hard-coded partner's.
     other_agent_actions: int = 0
 
     @abc.abstractmethod
@@ -79,6 +81,15 @@ class TaskEnv(gym.Env, abc.ABC):
         Only task distributions simple enough to compute it have one.
         """
         raise NotImplementedError(f"{self.env_id} has no exact belief")
+
+    def other_observation(self) -> np.ndarray:
+        """What the other agent sees now, laid out as the agent's observation with the two swapped."""
+        raise NotImplementedError(f"{self.env_id} has no other agent")
+
+    def _check_other_action(self, other_action) -> int:
+        if other_action not in range(self.other_agent_actions):
+            raise ValueError(f"{self.env_id}'s other agent moves 0-{self.other_agent_actions - 1}, got {other_action}")
+        return int(other_action)
 
     def joint_state(self):
         """(names, positions, velocities) of the robot's joints, or None for non-robots."""

@@ -6,7 +6,7 @@ coins, one only blue, or one that alternates, starting with red. Either agent pi
 stepping onto it empty-handed (+0.1) and drops it by stepping onto a bank (+1 at the bank of its
 colour, -1 at the other); a dropped coin comes back at a random free cell. An agent that would
 walk off the grid or into the other agent stays where it is, and the two colliding costs 0.1.
-The game is collaborative: the reward is both agents' together. 100 steps an episode.
+The game is collaborative: the reward, the two agents' together, is each one's. 100 steps an episode.
 
 A partner goes straight for the nearest coin of the colour it prefers, along the longer axis
 first, without avoiding the other agent or other coins; with a coin in hand (also one of the
@@ -46,6 +46,18 @@ HORIZON = 100
 NOTHING = -1
 
 
+def hard_coded_move(cell, held_colour: int | None, wanted_colour: int, coins) -> int:
+    """A hard-coded partner's move from ``cell``: with a coin of ``held_colour`` in hand, towards its
+    bank; else towards the nearest of ``coins`` ((colour, cell) on the grid) of ``wanted_colour``;
+    with none of those, no-op."""
+    if held_colour is not None:
+        return _step_towards(cell, BANKS[held_colour])
+    wanted = [c for colour, c in coins if colour == wanted_colour]
+    if not wanted:
+        return 0
+    return _step_towards(cell, min(wanted, key=lambda c: abs(c[0] - cell[0]) + abs(c[1] - cell[1])))
+
+
 def _step_towards(position, target) -> int:
     """The move that closes the longer of the two distances to ``target`` (x on ties); no-op there."""
     dx, dy = target[0] - position[0], target[1] - position[1]
@@ -65,13 +77,13 @@ class TreasureHunt(TaskEnv):
     other_agent_actions = len(ACTION_NAMES)
 
     def __init__(self):
-        self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(len(self._names()),), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(len(self.observation_names()),), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
         self._type = 0
         self._reset_state()
 
     @staticmethod
-    def _names() -> tuple[str, ...]:
+    def observation_names() -> tuple[str, ...]:
         names = []
         for who in ("agent", "partner"):
             names += [f"{who}_x", f"{who}_y", f"{who}_carries_nothing", f"{who}_carries_red", f"{who}_carries_blue"]
@@ -82,7 +94,7 @@ class TreasureHunt(TaskEnv):
 
     @property
     def observation_spec(self) -> SpaceSpec:
-        return SpaceSpec.box(self._names(), 0.0, 1.0)
+        return SpaceSpec.box(self.observation_names(), 0.0, 1.0)
 
     @property
     def action_spec(self) -> SpaceSpec:
@@ -126,27 +138,27 @@ class TreasureHunt(TaskEnv):
 
     def partner_move(self, kind: str) -> int:
         """The move a partner of type ``kind`` makes now."""
-        cell, held = self._cells[1], self._carrying[1]
-        if held != NOTHING:
-            return _step_towards(cell, BANKS[self.colour(held)])
-        wanted = [c for i, c in enumerate(self._coins) if c is not None and self.colour(i) == self._wanted[kind]]
-        if not wanted:
-            return 0
-        nearest = min(wanted, key=lambda c: abs(c[0] - cell[0]) + abs(c[1] - cell[1]))
-        return _step_towards(cell, nearest)
+        held = self._carrying[1]
+        coins = [(self.colour(i), c) for i, c in enumerate(self._coins) if c is not None]
+        return hard_coded_move(self._cells[1], None if held == NOTHING else self.colour(held), self._wanted[kind],
+                               coins)
 
-    def step(self, action):
+    def step(self, action, other_action: int | None = None):
         action = int(action)
         if action not in range(len(ACTION_NAMES)):
             raise ValueError(f"TreasureHunt action must be 0-4 {ACTION_NAMES}, got {action}")
         moves = [self.partner_move(kind) for kind in PARTNER_TYPES]
-        other = moves[self._type]
+        other = moves[self._type] if other_action is None else self._check_other_action(other_action)
         self._consistent = {k for k in self._consistent if moves[k] == other}
         reward = self._move((action, other))
         for who in (0, 1):
             reward += self._pick_up_or_drop(who)
         self._t += 1
-        return self._observation(), reward, False, False, {"other_action": other}
+        return self._observation(), reward, False, False, {"other_action": other, "other_reward": reward}
+
+    def other_observation(self) -> np.ndarray:
+        obs = self._observation()
+        return np.concatenate((obs[5:10], obs[:5], obs[10:]))
 
     def _move(self, actions) -> float:
         targets = []

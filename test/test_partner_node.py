@@ -1,0 +1,103 @@
+"""The other agent as a node of its own: sim, partner and policy nodes in lockstep over DDS."""
+from __future__ import annotations
+
+import time
+
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
+
+from fastadapt_ros import ros_interface as ri
+from fastadapt_ros.package_files import shipped_file
+from fastadapt_ros.policy_node import PolicyNode
+from fastadapt_ros.wire_format import array_label, decode_transition, obs_names_from_label, step_label
+from ros_harness import wait_for
+from sim_bridge.game_of_chicken import ROUNDS, STRAIGHT, SWERVE, tit_for_tat
+from sim_bridge.partner_node import PartnerNode
+from sim_bridge.sim_node import SimNode
+
+MELIBA = shipped_file("checkpoints", "GameOfChicken-meliba.safetensors")
+
+
+def chicken_sim(ros, task: int):
+    return ros.start(SimNode, parameter_overrides=[
+        Parameter("env", value="GameOfChicken"), Parameter("partner", value=True),
+        Parameter("task", value=[float(task)]), Parameter("max_episodes", value=1)])
+
+
+def test_the_partner_node_plays_the_other_driver_and_the_agent_adapts_to_it(ros):
+    # The sim's own T4T-3 stays out of it: the partner node, playing T4T-1, makes the other's moves.
+    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(MELIBA))])
+    sim = chicken_sim(ros, task=3)
+    wait_for(lambda: policy.transitions_processed >= 1, 20, "the policy node's first answer")
+    time.sleep(0.5)
+    assert sim.actions_applied == 0  # no partner yet: the sim waits with the step pending
+    partner = ros.start(PartnerNode, parameter_overrides=[Parameter("strategy", value="t4t-1")])
+    wait_for(sim.finished.is_set, 60, "a game against the partner node")
+    history = sim.env._history
+    assert len(history) == ROUNDS and sim.partner_moves_rejected == 0
+    run = 0
+    for agent_move, other_move in history:  # every move T4T-1's, paired with the agent's of its round
+        assert other_move == tit_for_tat(1, run)
+        run = run + 1 if agent_move == SWERVE else 0
+    assert sim.episode_returns == [49.0]  # the Bayes-optimal play against T4T-1
+    assert partner.moves_sent >= ROUNDS + 1
+
+
+class ScriptedPartner(Node):
+    """Answers each partner transition with junk and strays first, then straight, for its step."""
+
+    def __init__(self, **kwargs):
+        super().__init__("scripted_partner", **kwargs)
+        self.pub = self.create_publisher(Float64MultiArray, ri.PARTNER_ACTION_TOPIC, ri.STREAM_QOS)
+        self.create_subscription(Float64MultiArray, ri.PARTNER_TRANSITION_TOPIC, self._on_transition, ri.STREAM_QOS)
+        self.answered: set[int] = set()
+
+    def _send(self, values, label):
+        self.pub.publish(ri.labelled_array(Float64MultiArray, values, label))
+
+    def _on_transition(self, msg):
+        label = array_label(msg)
+        tr = decode_transition(msg.data, len(obs_names_from_label(label)))
+        if tr.step in self.answered:
+            self._send([float(STRAIGHT)], step_label(tr.step, tr.stream))
+            return
+        self.answered.add(tr.step)
+        for junk in ([1.0, 0.0], [5.0], [float("nan")], [0.5]):  # refused: not one of the two moves
+            self._send(junk, step_label(tr.step, tr.stream))
+        if tr.step > 0:
+            self._send([float(SWERVE)], step_label(tr.step - 1, tr.stream))  # late: for the step before
+        self._send([float(SWERVE)], step_label(tr.step, tr.stream + 1))  # another sim's
+        self._send([float(STRAIGHT)], step_label(tr.step, tr.stream))
+
+
+def test_lockstep_pairs_each_move_with_its_own_step_and_counts_refused_ones(ros):
+    ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(MELIBA))])
+    scripted = ros.start(ScriptedPartner)
+    sim = chicken_sim(ros, task=1)
+    wait_for(sim.finished.is_set, 60, "a game against the scripted partner")
+    assert [other for _, other in sim.env._history] == [STRAIGHT] * ROUNDS  # never a stray swerve
+    assert sim.partner_moves_rejected == 4 * len(scripted.answered)
+    assert sim.other_stream_actions >= len(scripted.answered)
+
+
+def test_a_sim_without_another_agent_refuses_a_partner(ros):
+    with pytest.raises(ValueError, match="partner: Gridworld has no other agent"):
+        ros.start(SimNode, parameter_overrides=[Parameter("env", value="Gridworld"), Parameter("partner", value=True)])
+
+
+def test_a_trained_policy_node_can_be_the_partner_remapped_onto_the_partner_topics(ros):
+    remap = ["--ros-args", "-r", f"{ri.TRANSITION_TOPIC}:={ri.PARTNER_TRANSITION_TOPIC}",
+             "-r", f"{ri.ACTION_TOPIC}:={ri.PARTNER_ACTION_TOPIC}", "-r", f"{ri.BELIEF_TOPIC}:=partner/belief",
+             "-r", "__node:=partner_policy"]
+    checkpoint = [Parameter("checkpoint", value=str(MELIBA))]
+    agent = ros.start(PolicyNode, parameter_overrides=checkpoint)
+    partner = ros.start(PolicyNode, parameter_overrides=checkpoint, cli_args=remap)
+    sim = chicken_sim(ros, task=2)
+    wait_for(sim.finished.is_set, 60, "a game between two MeLIBA agents")
+    assert len(sim.env._history) == ROUNDS
+    assert agent.transitions_processed == partner.transitions_processed == ROUNDS + 1
+    # Each played from its own side: the partner's first move answers the same empty history.
+    first_agent_move, first_partner_move = sim.env._history[0]
+    assert first_agent_move == first_partner_move
