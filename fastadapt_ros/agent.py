@@ -122,6 +122,8 @@ class Agent(nn.Module):
             return task.to(torch.float32)
         if self.arch.belief_input == "mean_logvar":
             return belief.features
+        if self.arch.belief_input == "none":
+            return belief.mean[..., :0]
         return belief.mean + torch.exp(0.5 * belief.logvar) * torch.randn_like(belief.mean) if sample else belief.mean
 
     def act(self, obs: torch.Tensor, belief: Belief, deterministic: bool,

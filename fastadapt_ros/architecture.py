@@ -114,6 +114,10 @@ class ActionDecoderArchitecture:
     output_layers: tuple[int, ...] = (32,)
 
 
+#: AgentArchitecture.belief_input: how many numbers it takes of each latent element.
+BELIEF_INPUT_WIDTHS = {"mean_logvar": 2, "sample": 1, "none": 0}
+
+
 @dataclass(frozen=True)
 class AgentArchitecture:
     encoder: EncoderArchitecture = field(default_factory=EncoderArchitecture)
@@ -133,20 +137,21 @@ class AgentArchitecture:
     vae_normalised_states: bool = False
     #: MeLIBA's decoder of the other agent's actions (then there is no reward decoder).
     action_decoder: ActionDecoderArchitecture | None = None
-    #: What the policy sees of the belief: "mean_logvar", or "sample", one draw from it per step
-    #: (LIOM's, thesis section 7.4), which is its mean when acting deterministically.
+    #: What the policy sees of the belief: "mean_logvar"; "sample", one draw from it per step
+    #: (LIOM's, thesis section 7.4), which is its mean when acting deterministically; or "none",
+    #: the feed-forward policy on the state alone (the thesis's average policy).
     belief_input: str = "mean_logvar"
 
     def __post_init__(self):
-        if self.belief_input not in ("mean_logvar", "sample"):
-            raise ValueError(f"belief_input must be mean_logvar or sample, got {self.belief_input!r}")
+        if self.belief_input not in BELIEF_INPUT_WIDTHS:
+            raise ValueError(f"belief_input must be one of {', '.join(BELIEF_INPUT_WIDTHS)}, got {self.belief_input!r}")
 
     @property
     def policy_condition_size(self) -> int:
         """Width of what the policy conditions on besides the state."""
         if self.oracle_task_dim:
             return self.oracle_task_dim
-        return self.encoder.belief_size * (1 if self.belief_input == "sample" else 2)
+        return self.encoder.belief_size * BELIEF_INPUT_WIDTHS[self.belief_input]
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

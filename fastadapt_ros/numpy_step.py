@@ -116,7 +116,7 @@ class NumpyStep:
         self.obs_normaliser, self.belief_normaliser = _Normaliser(agent.obs_normaliser), \
             _Normaliser(agent.belief_normaliser)
         self.vae_normalised_states = agent.arch.vae_normalised_states
-        self.belief_is_sampled = agent.arch.belief_input == "sample"  # deterministic: its mean
+        self.belief_input = agent.arch.belief_input  # deterministic, a sampled one is its mean
         self.policy_state, self.policy_belief = _Chain(policy.state_embedding), _Chain(policy.belief_embedding)
         self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
         self.squash = not self.discrete and policy.arch.squash_action_mean
@@ -151,7 +151,11 @@ class NumpyStep:
         return hidden, np.concatenate((mean, mean_head(deeper))), np.concatenate((logvar, logvar_head(deeper)))
 
     def _act(self, normalised_obs, mean, logvar) -> np.ndarray:
-        condition = self.belief_normaliser(mean if self.belief_is_sampled else np.concatenate((mean, logvar)))
+        if self.belief_input == "mean_logvar":
+            condition = np.concatenate((mean, logvar))
+        else:
+            condition = mean if self.belief_input == "sample" else mean[:0]
+        condition = self.belief_normaliser(condition)
         x = np.concatenate((self.policy_state(normalised_obs), self.policy_belief(condition)))
         logits = self.action_head(self.trunk(x))
         if self.discrete:

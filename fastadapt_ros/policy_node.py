@@ -89,6 +89,11 @@ class LoadedModel:
         return follower_for(self.agent, self.info, deterministic, seed, inner_steps or None)
 
     @property
+    def acts_on_belief(self) -> bool:
+        """Whether it has a belief to publish: not the average policy (state alone), nor CAVIA or MAML."""
+        return not self.adapts_by_gradient and self.info.architecture.belief_input != "none"
+
+    @property
     def latent_label(self) -> str:
         """The ``belief`` message's label of its latent dimension (a belief agent's)."""
         encoder = self.info.architecture.encoder
@@ -410,6 +415,8 @@ class PolicyNode(Node):
                 return
             self._stream_watchdog.reset()
             mean, logvar = out.belief_mean, out.belief_logvar
+            if not self._model.acts_on_belief:
+                mean = logvar = None
             if mean is not None:
                 self.belief_pub.publish(ri.belief_msg(tr.step, mean, logvar, tr.stream, self._model.latent_label))
             surprise = self._online.last_surprise() if self._publish_surprise else None

@@ -206,23 +206,24 @@ def test_normalised_actions_map_minus_one_to_one_onto_the_action_box():
     ("Gridworld", None), ("HalfCheetahDir", None), ("SparsePointRobot", None), ("MultiStageGridworld", None),
     ("HalfCheetahDir", "vae_normalised_states"), ("SparsePointRobot", "normalised_actions"),
     ("TreasureMountain", "separate_critic"), ("Gridworld", "learned_prior"), ("GameOfChicken", "meliba"),
-    ("GameOfChicken", "liom")])
+    ("GameOfChicken", "liom"), ("GameOfChicken", "average")])
 def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
     from training.config import default_config
 
     arch = default_architecture(env_id)
-    meliba = default_config(env_id, variant).architecture if variant in ("meliba", "liom") else None
+    meliba = default_config(env_id, variant).architecture if variant in ("meliba", "liom", "average") else None
     options = {"vae_normalised_states": {"vae_normalised_states": True},
                "normalised_actions": {"policy": replace(arch.policy, normalised_actions=True)},
                "separate_critic": {"policy": replace(arch.policy, separate_critic=True)},
                "learned_prior": {"encoder": replace(arch.encoder, learned_prior=True)},
                **{name: {"encoder": meliba.encoder, "reward_decoder": None, "action_decoder": meliba.action_decoder,
                          "belief_input": meliba.belief_input}
-                  for name in ("meliba", "liom") if meliba}}.get(variant, {})
+                  for name in ("meliba", "liom", "average") if meliba}}.get(variant, {})
     agent, _ = make_agent(env_id, seed=4, **options)
     with torch.no_grad():  # non-trivial normaliser statistics, so that they are part of the check
         agent.obs_normaliser.update(torch.randn(50, agent.observation_space.size) * 3 + 1)
-        agent.belief_normaliser.update(torch.randn(50, agent.arch.policy_condition_size) * 2)
+        if agent.arch.policy_condition_size:  # the average policy has no belief input
+            agent.belief_normaliser.update(torch.randn(50, agent.arch.policy_condition_size) * 2)
     step = NumpyStep(agent)
     predict_reward = None if agent.reward_decoder is None else NumpyRewardPrediction(agent, step)
     obs, actions, rewards = random_transitions(agent, 1, 12, seed=3)

@@ -161,3 +161,15 @@ def test_liom_refuses_the_rl_loss_through_its_encoder():
     config = replace(default_config("GameOfChicken", "liom"), rl_loss_through_encoder=True)
     with pytest.raises(ValueError, match="not samples of the belief"):
         Trainer(config)
+
+
+def test_the_average_policy_acts_on_the_state_alone_and_learns_no_belief():
+    config = default_config("GameOfChicken", "average")
+    trainer = Trainer(replace(config, num_threads=1, ppo=replace(config.ppo, num_processes=2, num_steps=13)))
+    assert trainer.vae_optimiser is None and trainer.agent.arch.policy_condition_size == 0
+    agent, obs = trainer.agent, torch.rand(3, 5)
+    one, other = agent.prior(3), agent.prior(3)
+    other.mean, other.logvar = torch.randn(3, 2), torch.randn(3, 2)
+    first, second = agent.act(obs, one, deterministic=True), agent.act(obs, other, deterministic=True)
+    torch.testing.assert_close(first.value, second.value)  # the belief makes no difference
+    assert "vae/loss" not in trainer.iterate()

@@ -160,7 +160,7 @@ def test_an_unknown_value_loss_is_refused_in_one_line():
                                               ("HalfCheetahDir", "oracle"), ("Gridworld", "rl2"),
                                               ("TreasureMountain", "hyperx"), ("ML1Reach", "hyperx"),
                                               ("GameOfChicken", "varibad"), ("GameOfChicken", "rl2"),
-                                              ("GameOfChicken", "meliba")])
+                                              ("GameOfChicken", "meliba"), ("GameOfChicken", "average")])
 def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     small = ["ppo.num_processes=2", "log_interval=1", "save_period_s=0", "vae.precollect_len=0", "vae.pretrain_len=0",
              "ppo.epochs=1", "vae.batch_num_trajs=2", "vae.buffer_size=10", "eval_tasks=4", "snapshot_interval=2"]
@@ -194,7 +194,8 @@ def test_a_short_run_logs_and_writes_a_checkpoint(tmp_path, env_id, algorithm):
     assert info.algorithm == algorithm and info.frames == trainer.frames
     assert agent.is_oracle == (algorithm == "oracle")
     assert TrainConfig.from_dict(info.training_config) == config
-    plots = {"learning_curve.png", "episode_returns.png"} | (set() if algorithm == "oracle" else {"belief_rollout.png"})
+    plots = {"learning_curve.png", "episode_returns.png"} | (
+        set() if algorithm in ("oracle", "average") else {"belief_rollout.png"})
     if env_id == "Gridworld" and algorithm == "varibad":  # the decoder's belief per cell
         plots.add("gridworld_belief.png")
     if algorithm == "meliba":  # the belief over the other driver, per type (thesis figure 7.2b)

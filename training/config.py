@@ -27,9 +27,10 @@ from sim_bridge.registry import ENV_IDS
 #: chapter 7): meliba, a belief over its character m and mental state m_t learned by predicting
 #: its moves; its ablations of section 7.4, meliba_m (m alone, a feed-forward decoder) and
 #: meliba_flat (one latent of the same size from one layer, no hierarchy); and the LIOM baseline
-#: (meliba_m's model, the policy given a sample of the belief). All share the PPO settings.
+#: (meliba_m's model, the policy given a sample of the belief). average: the feed-forward policy
+#: on the state alone, no belief (the best response to the average task). All share the PPO settings.
 MELIBA_ALGORITHMS = ("meliba", "meliba_m", "meliba_flat", "liom")
-ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle", "belief_oracle", *MELIBA_ALGORITHMS)
+ALGORITHMS = ("varibad", "hyperx", "rl2", "oracle", "belief_oracle", *MELIBA_ALGORITHMS, "average")
 
 #: The thesis gives Meta-World ML1 settings twice: the HyperX table's ML1 columns (appendix D.3,
 #: reach, push and pick-place; the default) and variBAD's table B.4 (its ML1-Push column, which
@@ -222,6 +223,8 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[
                                state_decoder=None)
     if algorithm in MELIBA_ALGORITHMS:
         architecture = _meliba_architecture(env_id, algorithm, architecture)
+    if algorithm == "average":
+        architecture = replace(architecture, reward_decoder=None, state_decoder=None, belief_input="none")
     if algorithm == "rl2":
         # The policy reads the GRU through a wide head, not a 5-d bottleneck (thesis: RL² with a
         # 128-dimensional hidden state).
@@ -234,7 +237,7 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[
     if algorithm == "belief_oracle":  # no bonus unless asked for; HyperX's state elements if it is
         elements = _HYPERX_BONUSES.get(env_id, ExplorationConfig()).novelty_state_elements
         config = replace(config, exploration=ExplorationConfig(novelty_state_elements=elements))
-    if algorithm == "rl2":  # learned end to end, the features need no running normalisation
+    if algorithm in ("rl2", "average"):  # learned end to end, the features need no running normalisation; none
         config = replace(config, ppo=replace(config.ppo, normalise_belief=False))
     return config
 

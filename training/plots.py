@@ -279,7 +279,7 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
     env = make_env(info.env_id)
     paths = [plot_learning_curve(run_dir, reference, out, None if checkpoint is None else info.frames),
              plot_episode_returns(rollout, out / "episode_returns.png", trained)]
-    if not agent.is_oracle:
+    if not agent.is_oracle and agent.arch.belief_input != "none":
         paths.append(plot_belief_rollout(rollout, out / "belief_rollout.png", env.task_names))
         if agent.action_decoder is not None and task_set_size(info.env_id):  # a belief over other agents' types
             encoder = agent.arch.encoder

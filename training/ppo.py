@@ -136,8 +136,8 @@ class PPO:
 
 
 def _flat(x: torch.Tensor) -> torch.Tensor:
-    """[T, N, ...] -> [T * N, ...]."""
-    return x.reshape(-1, *x.shape[2:])
+    """[T, N, ...] -> [T * N, ...] (also where ... is empty: the average policy's belief)."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
 
 
 def _select(x: torch.Tensor, idx: torch.Tensor, by_env: bool) -> torch.Tensor:
