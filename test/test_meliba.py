@@ -173,3 +173,27 @@ def test_the_average_policy_acts_on_the_state_alone_and_learns_no_belief():
     first, second = agent.act(obs, one, deterministic=True), agent.act(obs, other, deterministic=True)
     torch.testing.assert_close(first.value, second.value)  # the belief makes no difference
     assert "vae/loss" not in trainer.iterate()
+
+
+def test_the_type_probe_reads_a_type_the_features_hold_and_not_one_they_do_not():
+    from training.agent_type_probe import probe_accuracy
+
+    rng = np.random.default_rng(0)
+    labels = rng.integers(3, size=200)
+    informative = np.eye(3)[labels] * 2 + rng.normal(size=(200, 3))  # the type plus noise
+    assert probe_accuracy(informative[:160], labels[:160], informative[160:], labels[160:], 3) > 0.8
+    noise = rng.normal(size=(200, 3))
+    assert probe_accuracy(noise[:160], labels[:160], noise[160:], labels[160:], 3) < 0.6
+
+
+def test_the_type_probe_runs_on_the_shipped_meliba_agent(capsys, tmp_path):
+    from fastadapt_ros.package_files import shipped_file
+    from training.agent_type_probe import main
+
+    main([str(shipped_file("checkpoints", "GameOfChicken-meliba.safetensors")), "--fit", "40", "--test", "20",
+          "--plot", str(tmp_path / "probe.png")])
+    lines = capsys.readouterr().out.splitlines()
+    accuracy = {int(line.split()[1].rstrip(":")): float(line.split()[-1]) for line in lines if "step" in line}
+    assert len(accuracy) == 14 and accuracy[0] < 0.6  # before the first round: the prior, whatever the type
+    assert accuracy[13] > 0.9  # by the end the belief names the driver
+    assert (tmp_path / "probe.png").is_file()

@@ -116,6 +116,20 @@ def plot_belief_per_task(rollout: TestRollout, path: Path, task_names, latent_na
     return _save(fig, path)
 
 
+def plot_probe_accuracy(accuracies: np.ndarray, chance: float, path, title: str) -> Path:
+    """A probe's accuracy at telling the other agent's type per step (thesis figure 7.3c)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(accuracies, marker=".", label="logistic regression on the belief")
+    ax.axhline(chance, color="grey", linestyle=":", label="chance")
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("step")
+    ax.set_ylabel("test accuracy")
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, Path(path))
+
+
 @torch.no_grad()
 def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizon: int, panels: int = 8) -> Path:
     """The decoder's probability of the goal reward in each cell, at moments of a test rollout: of
