@@ -10,6 +10,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
@@ -484,3 +485,16 @@ def test_a_test_rollout_records_the_actions_that_replay_it(tmp_path):
     assert rollout.actions.shape == (len(rollout.obs), 2, 2) and np.abs(rollout.actions).max() > 0
     np.testing.assert_allclose(torch.stack(observations).numpy(), rollout.obs, rtol=0, atol=1e-6)
     np.testing.assert_allclose(torch.stack(rewards).numpy(), rollout.rewards, rtol=0, atol=1e-6)
+
+
+def test_a_sampled_test_rollout_is_the_same_for_the_same_seed():
+    from training.evaluate import test_rollout
+
+    agent, _ = load_checkpoint(Path(__file__).resolve().parents[1] / "checkpoints" / "GameOfChicken-meliba.safetensors")
+    torch.manual_seed(0)
+    first = test_rollout(agent, "GameOfChicken", 12, 1, seed=3, deterministic=False)
+    torch.manual_seed(1)  # whatever the global generator holds
+    again = test_rollout(agent, "GameOfChicken", 12, 1, seed=3, deterministic=False)
+    other = test_rollout(agent, "GameOfChicken", 12, 1, seed=4, deterministic=False)
+    np.testing.assert_array_equal(first.actions, again.actions)
+    assert not np.array_equal(first.actions, other.actions)

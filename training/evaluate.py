@@ -99,6 +99,13 @@ def test_rollout(agent: Agent, env_id: str, num_tasks: int | None, episodes: int
             raise ValueError("fixed_tasks are the tasks to run; leave num_tasks at their number")
         fixed_tasks = task_set(env_id, train_tasks)
         num_tasks = len(fixed_tasks)
+    # Sampled actions come from the seed too, and the caller's generator (a run's) is left as it was.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed + HELD_OUT_SEED_OFFSET)
+        return _rollout(agent, env_id, num_tasks, episodes, seed, deterministic, train_tasks, override, fixed_tasks)
+
+
+def _rollout(agent, env_id, num_tasks, episodes, seed, deterministic, train_tasks, override, fixed_tasks):
     envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks,
                     fixed_tasks=fixed_tasks)
     n = len(envs)
