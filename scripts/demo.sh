@@ -4,6 +4,7 @@
 #   scripts/demo.sh [EPISODES] [extra sim_node --ros-args ...]
 #   RECORD=run.mcap scripts/demo.sh ...   # also record the run, then replay it and report on it
 #   DEMO_ENV=TreasureMountain scripts/demo.sh   # the shipped agent of another environment (HyperX here)
+#   PARTNER=t4t-2 DEMO_ENV=GameOfChicken BELIEF_LOG_PERIOD=1 scripts/demo.sh 2   # the other driver a partner_node
 # It ends when the sim has run its episodes, or at once, non-zero, when any node fails.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -65,10 +66,16 @@ if [[ -n "${RECORD:-}" ]]; then
   # once it has matched the publishers of the policy node's and the sim's per-step topics.
   listeners=2
 fi
-start_node policy_node fastadapt_ros.policy_node --ros-args -p checkpoint:="${checkpoints[0]}" -p belief_log_period:=25
+sim_args=()
+if [[ -n "${PARTNER:-}" ]]; then  # the other agent of a two-agent game as a node of its own
+  start_node partner_node sim_bridge.partner_node --ros-args -p env:="$env_id" -p strategy:="$PARTNER"
+  sim_args=(-p partner:=true)
+fi
+start_node policy_node fastadapt_ros.policy_node --ros-args -p checkpoint:="${checkpoints[0]}" \
+  -p belief_log_period:="${BELIEF_LOG_PERIOD:-25}"
 # Seed 2 draws "run forwards", then "run backwards": the agent must tell them apart online.
 start_node sim_node sim_bridge.sim_node --ros-args -p env:="$env_id" -p seed:=2 -p max_episodes:="$episodes" \
-  -p min_subscribers:=$listeners "$@"
+  -p min_subscribers:=$listeners "${sim_args[@]}" "$@"
 sim=$!
 status=0
 wait -n -p ended "${!names[@]}" || status=$?

@@ -286,7 +286,9 @@ class SimNode(Node):
         if "goals_reached" in result.info:  # goals that open in order (MultiStageGridworld's G1, G2, G3)
             outcome += ", goals reached: " + (", ".join(f"G{k + 1}" for k in range(result.info["goals_reached"]))
                                               or "none")
-        task = ", ".join(f"{n}={v:+.3g}" for n, v in zip(self.env.task_names, self.bamdp.task))
+        # With a partner node the other agent is whoever that node plays, not the task drawn.
+        task = "the other agent a partner node" if self._partner else ", ".join(
+            f"{n}={v:+.3g}" for n, v in zip(self.env.task_names, self.bamdp.task))
         self.get_logger().info(
             f"task {result.task_index} ({task}) episode {result.episode + 1}/{self.bamdp.episodes_per_task}: "
             f"return {self._episode_return:.2f} over {result.t} steps{outcome}{note}"

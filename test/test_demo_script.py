@@ -73,3 +73,12 @@ def test_the_recorded_multistage_demo_holds_every_step_and_explains_the_left_han
     steps = list(range(102))  # two episodes of 50 steps, each with its reset observation
     assert [tr.step for _, tr in rec.transitions] == steps
     assert sorted(rec.actions) == sorted(rec.beliefs) == steps and rec.missing_steps() == {}
+
+
+def test_the_chicken_demo_with_a_partner_node_plays_each_game_bayes_optimally(ros_domain):
+    # Whatever type the sim draws, the partner node (T4T-2) is the other driver.
+    status, out, _ = run_demo("2", timeout=90, DEMO_ENV="GameOfChicken", PARTNER="t4t-2", BELIEF_LOG_PERIOD="1")
+    assert status == 0, out
+    assert "[partner_node]: playing t4t-2 in GameOfChicken" in out
+    assert out.count("episode 1/1: return 33.00 over 13 steps") == 2  # T4T-2's Bayes-optimal return, twice
+    assert "belief mean" in out and "0 refused partner moves" in out
