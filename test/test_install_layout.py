@@ -47,7 +47,8 @@ def site_packages(prefix: Path) -> Path:
 
 def test_executables_and_ament_index_where_ros2_run_looks(colcon_install):
     prefix = colcon_install
-    for exe in ("policy_node", "sim_node", "recorder_node", "make_checkpoint", "replay", "recording_report"):
+    for exe in ("policy_node", "sim_node", "partner_node", "recorder_node", "make_checkpoint", "replay",
+                "recording_report"):
         path = prefix / "lib" / "fastadapt_ros" / exe
         assert path.is_file() and os.access(path, os.X_OK), path
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "fastadapt_ros").is_file()
@@ -58,14 +59,14 @@ def test_executables_and_ament_index_where_ros2_run_looks(colcon_install):
         assert (site_packages(prefix) / package / "__init__.py").is_file()
 
 
-@pytest.mark.parametrize("executable", ["policy_node", "sim_node", "recorder_node"])
+@pytest.mark.parametrize("executable", ["policy_node", "sim_node", "partner_node", "recorder_node"])
 def test_installed_nodes_start_with_their_defaults_and_stop_on_ctrl_c(colcon_install, ros_domain, executable,
                                                                      tmp_path):
     prefix = colcon_install
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     checkpoint = prefix / "share" / "fastadapt_ros" / "checkpoints" / "HalfCheetahDir-varibad.safetensors"
     expected = {"policy_node": f"loaded {checkpoint}", "sim_node": "HalfCheetahDir (stream ",
-                "recorder_node": f"to {tmp_path}/fastadapt_"}
+                "partner_node": "playing t4t-1 in GameOfChicken", "recorder_node": f"to {tmp_path}/fastadapt_"}
     # As `ros2 run fastadapt_ros <executable>` in a shell that sourced the workspace.
     command = f"source {prefix.parent / 'setup.bash'} && exec {prefix / 'lib' / 'fastadapt_ros' / executable}"
     proc = subprocess.Popen(["bash", "-c", command], env=env, cwd=tmp_path,

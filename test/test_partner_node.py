@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -11,7 +12,9 @@ from std_msgs.msg import Float64MultiArray
 from fastadapt_ros import ros_interface as ri
 from fastadapt_ros.package_files import shipped_file
 from fastadapt_ros.policy_node import PolicyNode
-from fastadapt_ros.wire_format import array_label, decode_transition, obs_names_from_label, step_label
+from fastadapt_ros.wire_format import (
+    Transition, array_label, decode_transition, obs_names_from_label, step_label, transition_label,
+)
 from ros_harness import wait_for
 from sim_bridge.game_of_chicken import ROUNDS, STRAIGHT, SWERVE, tit_for_tat
 from sim_bridge.partner_node import PartnerNode
@@ -101,3 +104,28 @@ def test_a_trained_policy_node_can_be_the_partner_remapped_onto_the_partner_topi
     # Each played from its own side: the partner's first move answers the same empty history.
     first_agent_move, first_partner_move = sim.env._history[0]
     assert first_agent_move == first_partner_move
+
+
+class Sender(Node):
+    def __init__(self, **kwargs):
+        super().__init__("sender", **kwargs)
+        self.pub = self.create_publisher(Float64MultiArray, ri.PARTNER_TRANSITION_TOPIC, ri.STREAM_QOS)
+        self.moves = []
+        self.create_subscription(Float64MultiArray, ri.PARTNER_ACTION_TOPIC, self.moves.append, ri.STREAM_QOS)
+
+
+def test_the_partner_node_refuses_malformed_transitions_and_counts_them(ros):
+    partner = ros.start(PartnerNode, parameter_overrides=[Parameter("strategy", value="t4t-2")])
+    sender = ros.start(Sender)
+    wait_for(lambda: sender.pub.get_subscription_count() == 1 and partner._move_pub.get_subscription_count() == 1,
+             20, "sender matched to partner_node")
+    names = ("agent_swerved", "agent_straight", "other_swerved", "other_straight", "rounds_played")
+    good = ri.transition_msg(Transition(0, 0, 0, 0, 0.0, False, False, True, True, np.zeros(5), 7),
+                             transition_label(names))
+    sender.pub.publish(ri.labelled_array(Float64MultiArray, list(good.data)[:-1], array_label(good)))  # short
+    sender.pub.publish(ri.labelled_array(Float64MultiArray, list(good.data), transition_label(("x",) * 5)))
+    sender.pub.publish(ri.labelled_array(Float64MultiArray, list(good.data), "no,header"))
+    sender.pub.publish(good)
+    wait_for(lambda: len(sender.moves) == 1, 10, "the partner's one move")
+    assert partner.transitions_rejected == 3 and partner.moves_sent == 1
+    assert list(sender.moves[0].data) == [float(STRAIGHT)] and array_label(sender.moves[0]) == step_label(0, 7)
