@@ -61,23 +61,26 @@ def test_the_belief_is_m_then_m_t_with_m_t_from_deeper_layers():
     assert agent.arch.policy_condition_size == 8  # the policy sees both means and log-variances
 
 
-def test_elbo_decodes_each_beliefs_future_moves_and_chains_the_kl():
+@pytest.mark.parametrize("subsampled", [0, 4])
+def test_elbo_decodes_each_beliefs_future_moves_and_chains_the_kl(subsampled):
     config, agent = chicken_agent()
-    vae = replace(config.vae, subsample_elbos=0)
+    vae = replace(config.vae, subsample_elbos=subsampled)
     data = chicken_games(4)
     loss, stats = other_action_elbo_loss(agent, vae, data, torch.Generator().manual_seed(3))
 
-    # By hand: q_t (t = 0..T-1) decodes the other driver's moves at steps t..T-1, one at a time
-    # through the decoder's GRU from the states s_t, s_t+1, ...
+    # By hand: q_t (t = 0..T-1, or the sampled t) decodes the other driver's moves at steps
+    # t..T-1, one at a time through the decoder's GRU from the states s_t, s_t+1, ...
     steps, batch = data["rewards"].shape
+    generator = torch.Generator().manual_seed(3)
+    starts = torch.randperm(steps, generator=generator)[:subsampled].sort().values if subsampled else range(steps)
     beliefs = agent.encoder.sequence(agent.prior(batch), data["actions"], data["rewards"][..., None],
                                      data["next_obs"])
     means = [agent.prior(batch).mean] + [b.mean for b in beliefs]
     logvars = [agent.prior(batch).logvar] + [b.logvar for b in beliefs]
-    noise = torch.randn((steps, batch, 4), generator=torch.Generator().manual_seed(3))
+    noise = torch.randn((len(starts), batch, 4), generator=generator)
     decoder, rec, kl = agent.action_decoder, 0.0, 0.0
-    for t in range(steps):
-        z = means[t] + (0.5 * logvars[t]).exp() * noise[t]
+    for i, t in enumerate(int(t) for t in starts):
+        z = means[t] + (0.5 * logvars[t]).exp() * noise[i]
         logits = decoder(z, data["prev_obs"][t:])
         rec = rec + torch.nn.functional.cross_entropy(logits.reshape(-1, 2), data["other_actions"][t:].reshape(-1),
                                                       reduction="sum") / batch

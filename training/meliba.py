@@ -33,18 +33,20 @@ def other_action_elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, tor
     std = torch.exp(0.5 * logvars[starts])
     latent = means[starts] + std * torch.randn(std.shape, generator=generator)  # [E, B, L]
 
-    # Row (e, j) of the future of start t_e is step t_e + j, where that is before T. The padding
-    # after the last step comes after every real one, so the decoder's GRU never reads it first.
-    future = starts[:, None] + torch.arange(steps)[None]  # [E, K]
+    # Row (e, j) of the future of start t_e is step t_e + j, where that is before T: K = T - t_0
+    # rows, the earliest start's future. The padding after the last step comes after every real
+    # one, so the decoder's GRU never reads it first.
+    horizon = steps - int(starts[0])
+    future = starts[:, None] + torch.arange(horizon)[None]  # [E, K]
     valid = (future < steps).to(torch.float32)
     future = future.clamp(max=steps - 1)
     states = agent.vae_states(batch["prev_obs"])[future]  # [E, K, B, D]
     ends = len(starts) * trajectories
     logits = agent.action_decoder(latent.reshape(ends, -1),
-                                  states.permute(1, 0, 2, 3).reshape(steps, ends, -1))  # [K, E*B, A]
-    targets = batch["other_actions"][future].permute(1, 0, 2).reshape(steps, ends)
+                                  states.permute(1, 0, 2, 3).reshape(horizon, ends, -1))  # [K, E*B, A]
+    targets = batch["other_actions"][future].permute(1, 0, 2).reshape(horizon, ends)
     nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), reduction="none")
-    nll = nll.reshape(steps, len(starts), trajectories).permute(1, 0, 2) * valid[..., None]  # [E, K, B]
+    nll = nll.reshape(horizon, len(starts), trajectories).permute(1, 0, 2) * valid[..., None]  # [E, K, B]
     rec = nll.sum(1) / valid.sum(1, keepdim=True) if config.avg_reconstruction_terms else nll.sum(1)  # [E, B]
 
     kl = filtering_kl(agent, means, logvars)[starts]  # [E, B]
