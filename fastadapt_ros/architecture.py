@@ -20,6 +20,9 @@ class EncoderArchitecture:
     reward_embedding_size: int = 16
     layers_before_gru: tuple[int, ...] = ()
     gru_hidden_size: int = 128
+    #: GRU layers stacked, each of gru_hidden_size (table C.2's RL²: three of 128); the hidden
+    #: state is all of theirs, the layers after read the top one.
+    gru_layers: int = 1
     layers_after_gru: tuple[int, ...] = ()
     #: The GRU's weights orthogonal and biases 0, as the thesis's code starts them (else
     #: PyTorch's default, uniform).

@@ -18,7 +18,8 @@ from fastadapt_ros.architecture import EncoderArchitecture
 
 @dataclass
 class Belief:
-    """A batch of beliefs: GRU hidden state [B, H], mean [B, L] and log-variance [B, L]."""
+    """A batch of beliefs: GRU hidden state [B, H] (of every layer, the bottom one first), mean
+    [B, L] and log-variance [B, L]."""
 
     hidden: torch.Tensor
     mean: torch.Tensor
@@ -57,12 +58,17 @@ class BeliefEncoder(nn.Module):
         self.before_gru = relu_layers([embedded, *arch.layers_before_gru])
         gru_input = arch.layers_before_gru[-1] if arch.layers_before_gru else embedded
         self.gru = nn.GRU(gru_input, arch.gru_hidden_size)
+        # The layers above the first as GRUs of their own, so that every step's hidden state of each
+        # is there to carry (nn.GRU's num_layers gives the lower layers' at the last step only).
+        self.upper_grus = nn.ModuleList(nn.GRU(arch.gru_hidden_size, arch.gru_hidden_size)
+                                        for _ in range(arch.gru_layers - 1))
         if arch.orthogonal_gru:
-            for name, parameter in self.gru.named_parameters():
-                if name.startswith("weight"):
-                    nn.init.orthogonal_(parameter)
-                else:
-                    nn.init.zeros_(parameter)
+            for gru in (self.gru, *self.upper_grus):
+                for name, parameter in gru.named_parameters():
+                    if name.startswith("weight"):
+                        nn.init.orthogonal_(parameter)
+                    else:
+                        nn.init.zeros_(parameter)
         self.after_gru = relu_layers([arch.gru_hidden_size, *arch.layers_after_gru])
         head_input = arch.layers_after_gru[-1] if arch.layers_after_gru else arch.gru_hidden_size
         self.mean_head = nn.Linear(head_input, arch.latent_dim)
@@ -76,7 +82,7 @@ class BeliefEncoder(nn.Module):
     def prior(self, batch_size: int) -> Belief:
         p = next(self.parameters())
         zeros = lambda n: torch.zeros(batch_size, n, dtype=p.dtype, device=p.device)  # noqa: E731
-        hidden = zeros(self.arch.gru_hidden_size)
+        hidden = zeros(self.arch.gru_hidden_size * self.arch.gru_layers)
         if self.arch.learned_prior:
             return Belief(hidden, *self._heads(hidden))
         return Belief(hidden, zeros(self.arch.belief_size), zeros(self.arch.belief_size))
@@ -89,7 +95,7 @@ class BeliefEncoder(nn.Module):
         return self.before_gru(torch.cat(parts, dim=-1))
 
     def _heads(self, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.after_gru(hidden)
+        features = self.after_gru(hidden[..., -self.arch.gru_hidden_size:])  # the top layer's
         mean, logvar = self.mean_head(features), self.logvar_head(features)
         if not self.arch.temporal_latent_dim:
             return mean, logvar
@@ -109,7 +115,11 @@ class BeliefEncoder(nn.Module):
         The same GRU weights run once over the whole sequence, which is what training uses;
         ``update`` is this with T = 1, so deployment and training compute the same beliefs.
         """
-        embedded = self._embed(actions, rewards, next_obs)
-        hiddens, _ = self.gru(embedded, belief.hidden[None].contiguous())
+        x = self._embed(actions, rewards, next_obs)
+        layers = []
+        for gru, hidden in zip((self.gru, *self.upper_grus), belief.hidden.split(self.arch.gru_hidden_size, dim=-1)):
+            x, _ = gru(x, hidden[None].contiguous())
+            layers.append(x)
+        hiddens = torch.cat(layers, dim=-1) if len(layers) > 1 else x
         means, logvars = self._heads(hiddens)
         return [Belief(h, m, lv) for h, m, lv in zip(hiddens, means, logvars)]

@@ -108,8 +108,8 @@ class NumpyStep:
         self.state_embedding = _Linear(encoder.state_embedding)
         self.action_embedding = None if encoder.action_embedding is None else _Linear(encoder.action_embedding)
         self.reward_embedding = _Linear(encoder.reward_embedding)
-        self.before_gru, self.gru, self.after_gru = _Chain(encoder.before_gru), _GRUCell(encoder.gru), \
-            _Chain(encoder.after_gru)
+        self.before_gru, self.after_gru = _Chain(encoder.before_gru), _Chain(encoder.after_gru)
+        self.grus = [_GRUCell(gru) for gru in (encoder.gru, *encoder.upper_grus)]
         self.mean_head, self.logvar_head = _Linear(encoder.mean_head), _Linear(encoder.logvar_head)
         self.temporal = None if not encoder.arch.temporal_latent_dim else (
             _Chain(encoder.temporal_layers), _Linear(encoder.temporal_mean_head), _Linear(encoder.temporal_logvar_head))
@@ -141,8 +141,16 @@ class NumpyStep:
         if self.action_embedding is not None:
             parts.append(_relu(self.action_embedding(self.encoder_action(prev_action))))
         parts.append(_relu(self.reward_embedding(np.array([reward], dtype=np.float32))))
-        hidden = self.gru(self.before_gru(np.concatenate(parts)), hidden)
-        features = self.after_gru(hidden)
+        x = self.before_gru(np.concatenate(parts))
+        if len(self.grus) == 1:  # the usual case, without the split and join (a few us a message)
+            hidden = x = self.grus[0](x, hidden)
+        else:
+            hiddens = []
+            for gru, h in zip(self.grus, np.split(hidden, len(self.grus))):
+                x = gru(x, h)
+                hiddens.append(x)
+            hidden = np.concatenate(hiddens)
+        features = self.after_gru(x)
         mean, logvar = self.mean_head(features), self.logvar_head(features)
         if self.temporal is None:
             return hidden, mean, logvar

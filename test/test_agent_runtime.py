@@ -206,7 +206,7 @@ def test_normalised_actions_map_minus_one_to_one_onto_the_action_box():
     ("Gridworld", None), ("HalfCheetahDir", None), ("SparsePointRobot", None), ("MultiStageGridworld", None),
     ("HalfCheetahDir", "vae_normalised_states"), ("SparsePointRobot", "normalised_actions"),
     ("TreasureMountain", "separate_critic"), ("Gridworld", "learned_prior"), ("GameOfChicken", "meliba"),
-    ("GameOfChicken", "liom"), ("GameOfChicken", "average")])
+    ("GameOfChicken", "liom"), ("GameOfChicken", "average"), ("Gridworld", "three_gru_layers")])
 def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
     from training.config import default_config
 
@@ -216,6 +216,7 @@ def test_the_numpy_deployment_step_equals_the_pytorch_one(env_id, variant):
                "normalised_actions": {"policy": replace(arch.policy, normalised_actions=True)},
                "separate_critic": {"policy": replace(arch.policy, separate_critic=True)},
                "learned_prior": {"encoder": replace(arch.encoder, learned_prior=True)},
+               "three_gru_layers": {"encoder": replace(arch.encoder, gru_layers=3)},
                **{name: {"encoder": meliba.encoder, "reward_decoder": None, "action_decoder": meliba.action_decoder,
                          "belief_input": meliba.belief_input}
                   for name in ("meliba", "liom", "average") if meliba}}.get(variant, {})

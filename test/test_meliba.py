@@ -200,3 +200,24 @@ def test_the_type_probe_runs_on_the_shipped_meliba_agent(capsys, tmp_path):
     assert len(accuracy) == 14 and accuracy[0] < 0.6  # before the first round: the prior, whatever the type
     assert accuracy[13] > 0.9  # by the end the belief names the driver
     assert (tmp_path / "probe.png").is_file()
+
+
+def test_stacked_gru_layers_carry_every_layers_state_from_step_to_step():
+    config = default_config("GameOfChicken", "rl2")
+    assert (config.architecture.encoder.gru_layers, config.architecture.encoder.gru_hidden_size) == (3, 128)
+    env = GameOfChicken()
+    agent = Agent(config.architecture, env.observation_spec, env.action_spec)
+    data = chicken_games(2)
+    prior = agent.prior(2)
+    assert prior.hidden.shape == (2, 3 * 128)
+    whole = agent.encoder.sequence(prior, data["actions"], data["rewards"][..., None], data["next_obs"])
+    belief = prior
+    for t in range(ROUNDS):  # one step at a time, as the node runs it, from the carried hidden state
+        belief = agent.encoder.update(belief, data["actions"][t], data["rewards"][t][:, None], data["next_obs"][t])
+        torch.testing.assert_close(belief.hidden, whole[t].hidden)
+        torch.testing.assert_close(belief.mean, whole[t].mean)
+    # The lower layers' state matters: zeroing it changes what the next step gives.
+    cut = replace(belief, hidden=torch.cat((torch.zeros(2, 256), belief.hidden[:, 256:]), dim=-1))
+    a, b = (agent.encoder.update(x, data["actions"][0], data["rewards"][0][:, None], data["next_obs"][0])
+            for x in (belief, cut))
+    assert not torch.allclose(a.mean, b.mean)

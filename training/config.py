@@ -227,8 +227,9 @@ def default_config(env_id: str, algorithm: str = "varibad", table: str = TABLES[
         architecture = replace(architecture, reward_decoder=None, state_decoder=None, belief_input="none")
     if algorithm == "rl2":
         # The policy reads the GRU through a wide head, not a 5-d bottleneck (thesis: RL² with a
-        # 128-dimensional hidden state).
-        architecture = replace(architecture, encoder=replace(architecture.encoder, latent_dim=128),
+        # 128-dimensional hidden state); table C.2's RL² has three GRU layers of 128.
+        layers = {"gru_hidden_size": 128, "gru_layers": 3} if env_id in _MELIBA_LATENTS else {}
+        architecture = replace(architecture, encoder=replace(architecture.encoder, latent_dim=128, **layers),
                                reward_decoder=None, state_decoder=None)
     config = replace(base, architecture=architecture, rl_loss_through_encoder=algorithm == "rl2")
     if algorithm == "hyperx":
