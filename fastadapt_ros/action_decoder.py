@@ -17,8 +17,9 @@ class OtherAgentDecoder(nn.Module):
     """p(u_k | s_k, m, m_k) for the steps k = t, t+1, ... after a belief q_t: logits of the other
     agent's move at each of them, from one sample (m, m_t) of q_t and the states s_k in between.
 
-    The sample enters once; a GRU over the states (from a zero hidden state) carries the mental
-    state m_k on from m_t, as the other agent's own memory of the game would.
+    The sample's features join every future state's embedding; a GRU over them, from a zero
+    hidden state, carries the mental state on from m_t to each m_k, as the other agent's own
+    memory of the game would.
     """
 
     def __init__(self, arch: ActionDecoderArchitecture, permanent_dim: int, temporal_dim: int, obs_size: int):

@@ -18,8 +18,8 @@ from fastadapt_ros.architecture import EncoderArchitecture
 
 @dataclass
 class Belief:
-    """A batch of beliefs: GRU hidden state [B, H] (of every layer, the bottom one first), mean
-    [B, L] and log-variance [B, L]."""
+    """A batch of beliefs: GRU hidden state [B, H * layers] (every layer's, the bottom one first),
+    mean [B, L] and log-variance [B, L]."""
 
     hidden: torch.Tensor
     mean: torch.Tensor

@@ -133,12 +133,14 @@ class Recording:
         The sim numbers its transitions from 0, the policy node answers each with an action and a
         belief, and each with a reward (not an episode start) with a surprise where the agent
         publishes surprises at all (RL² has no reward decoder). A CAVIA or MAML agent publishes a
-        context only at task starts and inner steps, so no step lacks a belief there.
+        context only at task starts and inner steps, so no step lacks a belief there, and the
+        average policy, which has no belief, none.
         """
         steps = range(self.transitions[-1][1].step + 1)
         rewarded = [tr.step for _, tr in self.transitions if not tr.episode_start] if self.surprises else []
         expected = {"transition": ({tr.step for _, tr in self.transitions}, steps), "action": (self.actions, steps),
-                    "belief": (self.beliefs, [] if self.contexts else steps), "surprise": (self.surprises, rewarded)}
+                    "belief": (self.beliefs, steps if self.beliefs and not self.contexts else []),
+                    "surprise": (self.surprises, rewarded)}
         missing = {name: [s for s in wanted if s not in have] for name, (have, wanted) in expected.items()}
         return {name: gaps for name, gaps in missing.items() if gaps}
 

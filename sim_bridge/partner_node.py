@@ -52,7 +52,12 @@ class PartnerNode(Node):
             self.transitions_rejected += 1
             self.get_logger().warn(f"ignoring a partner transition: {error}", throttle_duration_sec=5.0)
             return
-        move = self.follower.answer(tr)
+        try:
+            move = self.follower.answer(tr)
+        except ValueError as error:
+            self.transitions_rejected += 1
+            self.get_logger().warn(f"not answering: {error}", throttle_duration_sec=5.0)
+            return
         self._move_pub.publish(ri.labelled_array(Float64MultiArray, [float(move)], step_label(tr.step, tr.stream)))
         self.moves_sent += 1
 

@@ -71,19 +71,29 @@ def make_partner(env_id: str, strategy: str):
 
 
 class PartnerFollower:
-    """A partner answering a stream of transitions from its view: a new episode restarts it, and a
-    step sent again (the sim re-sends while it waits) gets the same move without moving it on."""
+    """A partner answering one sim's stream of transitions from its view, step after step: a new
+    episode restarts it, and a step sent again (the sim re-sends while it waits) gets the same
+    move without moving it on. A step out of order, or another stream's step other than an
+    episode start (a new sim taking over), is refused: its memory of the game would not fit."""
 
     def __init__(self, partner):
         self.partner = partner
-        self._last: tuple[tuple[int | None, int], int] | None = None  # ((stream, step), move)
+        self._last: tuple[int, int, int] | None = None  # (stream, step, move)
 
     def answer(self, tr: Transition) -> int:
-        key = (tr.stream, tr.step)
-        if self._last is not None and self._last[0] == key:
-            return self._last[1]
+        """The move for ``tr``; ValueError saying why for a step it cannot answer."""
+        if self._last is not None:
+            stream, step, move = self._last
+            if (tr.stream, tr.step) == (stream, step):
+                return move
+            if tr.stream == stream and tr.step != step + 1:
+                raise ValueError(f"step {tr.step} of stream {tr.stream} after step {step}: out of order")
+            if tr.stream != stream and not tr.episode_start:
+                raise ValueError(f"step {tr.step} of stream {tr.stream}, mid-episode, while following stream {stream}")
+        elif not tr.episode_start:
+            raise ValueError(f"step {tr.step} of stream {tr.stream} is mid-episode: waiting for an episode start")
         if tr.episode_start:
             self.partner.start()
         move = self.partner.act(np.asarray(tr.obs))
-        self._last = (key, move)
+        self._last = (tr.stream, tr.step, move)
         return move

@@ -49,3 +49,19 @@ def test_an_external_move_outside_the_other_agents_moves_is_refused():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="other agent moves 0-1, got 2"):
         env.step(0, 2)
+
+
+def test_the_follower_keeps_to_one_stream_in_order_and_joins_only_at_an_episode_start():
+    follower = PartnerFollower(make_partner("GameOfChicken", "t4t-1"))
+    swerved = np.array([0, 1, 1, 0, 1 / 13])  # its own straight, the other's swerve, after round 1
+    with pytest.raises(ValueError, match="mid-episode: waiting for an episode start"):
+        follower.answer(transition(5, swerved, stream=1))
+    follower.answer(transition(0, np.zeros(5), episode_start=True, stream=1))
+    assert follower.answer(transition(1, swerved, stream=1)) == 0  # T4T-1 swerves after one swerve
+    with pytest.raises(ValueError, match="out of order"):
+        follower.answer(transition(3, swerved, stream=1))
+    with pytest.raises(ValueError, match="mid-episode, while following stream 1"):
+        follower.answer(transition(2, swerved, stream=2))
+    assert follower.answer(transition(1, swerved, stream=1)) == 0  # a re-send: the same move
+    # A new sim's episode start takes over, from a fresh memory.
+    assert follower.answer(transition(0, np.zeros(5), episode_start=True, stream=2)) == 1

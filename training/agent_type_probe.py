@@ -4,8 +4,8 @@
 
 Rolls out ``--fit`` + ``--test`` games with sampled actions against fresh draws of the other
 agent, then at every step fits a multinomial logistic regression (L2, C = 1, as scikit-learn's
-default the thesis used) from what the policy sees of the belief (MeLIBA's means and
-log-variances of m and m_t; RL²'s GRU head) to the other agent's type on the first ``--fit``
+default the thesis used) from the belief's means and log-variances (MeLIBA's m and m_t; RL²'s
+GRU head; LIOM's policy sees a sample of it) to the other agent's type on the first ``--fit``
 games, and prints its accuracy on the other ``--test``. Chance is one over the number of types.
 """
 from __future__ import annotations

@@ -29,7 +29,8 @@ def without_buffers(state: dict) -> dict:
     if "buffer" not in state:
         return {**state, "carried_at_frames": state["frames"]}
     buffer = state["buffer"]
-    carried = {**state, "buffer": {"data": {k: v[:, :0] for k, v in buffer["data"].items()}, "size": 0, "next": 0},
+    carried = {**state, "buffer": {"data": {k: v[:, :0] for k, v in buffer["data"].items()}, "size": 0, "next": 0,
+                                                  "frames_added": 0},
                "carried_at_frames": state["frames"]}
     exploration = state.get("exploration")
     if exploration and "buffer" in exploration:

@@ -6,6 +6,8 @@ still to come, u_t, ..., u_{T-1}, from one sample of q_t and the states s_t, ...
 made in, and regularises q_t towards q_{t-1}. Unlike variBAD's, only the future is decoded: the
 past has been seen (the thesis's choice, section 7.5). The loss is the sum over t = 0..T-1 of
 -ELBO_t (optionally on subsampled t), averaged over trajectories. The RL loss stays out of it.
+Of ``VAEConfig``, ``subsample_decodes`` and the reward and state loss weights are variBAD's and
+go unused: every future move of a sampled t is decoded, with weight 1.
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@
 
 Each iteration rolls out ``ppo.num_processes`` BAMDPs in lockstep through ``Agent.step`` (the
 function the policy node runs), adds the finished trajectories to the VAE buffer, trains the
-VAE (encoder + reward decoder; MeLIBA's: + the other agent's action decoder) on its own
+VAE (encoder + reward decoder; MeLIBA's: + the other agent's action decoder instead) on its own
 optimiser, then the policy with PPO on detached beliefs; HyperX adds its exploration bonuses to
 the rewards (``training.exploration``). The run directory gets ``config.json``, ``progress.csv``
 and checkpoints that ``policy_node`` loads. Ctrl-C or SIGTERM stops a run after its current
@@ -204,9 +204,10 @@ class Trainer:
     def update_vae(self) -> dict[str, float]:
         c = self.config.vae
         # The oracle has no belief to learn; and until a whole trajectory is in (a BAMDP can be
-        # longer than one rollout, as Meta-World's), there is nothing to train on. The frames
-        # collected count towards precollect_len, not the buffer's: it can hold fewer (table C.2).
-        if self.vae_optimiser is None or self.buffer.size == 0 or self.frames < c.precollect_len:
+        # longer than one rollout, as Meta-World's), there is nothing to train on. Every frame the
+        # buffer was given counts towards precollect_len, not only those it holds: it can hold
+        # fewer (table C.2). A run carried without its buffer collects them again.
+        if self.vae_optimiser is None or self.buffer.size == 0 or self.buffer.frames_added < c.precollect_len:
             return {}
         stats: dict[str, float] = {}
         updates = c.num_updates if self._pretrained else c.pretrain_len

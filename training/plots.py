@@ -97,7 +97,8 @@ def plot_belief_rollout(rollout: TestRollout, path: Path, task_names) -> Path:
 
 def plot_belief_per_task(rollout: TestRollout, path: Path, task_names, latent_names: list[str]) -> Path:
     """Each latent element's mean (line) and standard deviation (band) over every task's rollout,
-    one colour per task: for a belief over another agent, thesis figure 7.2b (m above, m_t below)."""
+    one colour per task: for a belief over another agent, thesis figure 7.2b (row by row, m's
+    elements first, then m_t's)."""
     columns = math.ceil(len(latent_names) / 2)
     fig, axes = plt.subplots(2, columns, figsize=(4 * columns, 5), sharex=True, squeeze=False)
     steps = np.arange(rollout.means.shape[0])

@@ -97,6 +97,8 @@ class TrajectoryBuffer:
             self.data["other_actions"] = torch.zeros(*shape, dtype=torch.long)
         self.size = 0
         self._next = 0
+        #: Frames of every trajectory added, the overwritten ones too (what precollect_len counts).
+        self.frames_added = 0
 
     def add(self, trajectories: dict[str, torch.Tensor]) -> None:
         """Add [T, N, ...] trajectories, overwriting the oldest when full."""
@@ -106,15 +108,19 @@ class TrajectoryBuffer:
             self.data[key][:, index] = value
         self._next = int((self._next + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
+        self.frames_added += n * trajectories["rewards"].shape[0]
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         index = torch.randint(self.size, (n,), generator=generator)
         return {key: value[:, index] for key, value in self.data.items()}
 
     def state(self) -> dict:
-        return {"data": {k: v[:, : self.size] for k, v in self.data.items()}, "size": self.size, "next": self._next}
+        return {"data": {k: v[:, : self.size] for k, v in self.data.items()}, "size": self.size, "next": self._next,
+                "frames_added": self.frames_added}
 
     def load_state(self, state: dict) -> None:
         self.size, self._next = state["size"], state["next"]
+        # A save from before the count: what it held.
+        self.frames_added = state.get("frames_added", self.size * self.data["rewards"].shape[0])
         for key, value in state["data"].items():
             self.data[key][:, : self.size] = value
