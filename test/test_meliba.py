@@ -221,3 +221,19 @@ def test_stacked_gru_layers_carry_every_layers_state_from_step_to_step():
     a, b = (agent.encoder.update(x, data["actions"][0], data["rewards"][0][:, None], data["next_obs"][0])
             for x in (belief, cut))
     assert not torch.allclose(a.mean, b.mean)
+
+
+def test_the_buffer_counts_every_frame_it_was_given_and_a_carried_one_starts_again():
+    from training.carry_run import without_buffers
+    from training.vae import TrajectoryBuffer
+
+    buffer = TrajectoryBuffer(2, ROUNDS, 5, 2, other_actions=True)
+    for _ in range(3):
+        buffer.add({key: value[:, :2] for key, value in chicken_games(2).items()})
+    assert (buffer.size, buffer.frames_added) == (2, 3 * 2 * ROUNDS)
+    state = {"buffer": buffer.state(), "frames": 78}
+    old = {k: v for k, v in buffer.state().items() if k != "frames_added"}  # saved before the count existed
+    for saved, expected in ((state["buffer"], 78), (without_buffers(state)["buffer"], 0), (old, 2 * ROUNDS)):
+        restored = TrajectoryBuffer(2, ROUNDS, 5, 2, other_actions=True)
+        restored.load_state(saved)
+        assert restored.frames_added == expected
