@@ -19,6 +19,7 @@ a file that cannot be used is rejected with the reason and the old model keeps a
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -88,12 +89,12 @@ class LoadedModel:
     def follower(self, deterministic: bool, seed: int, inner_steps: int = 0) -> StreamFollower:
         return follower_for(self.agent, self.info, deterministic, seed, inner_steps or None)
 
-    @property
+    @functools.cached_property  # read at every transition
     def acts_on_belief(self) -> bool:
         """Whether it has a belief to publish: not the average policy (state alone), nor CAVIA or MAML."""
         return not self.adapts_by_gradient and self.info.architecture.belief_input != "none"
 
-    @property
+    @functools.cached_property  # read at every transition
     def latent_label(self) -> str:
         """The ``belief`` message's label of its latent dimension (a belief agent's)."""
         encoder = self.info.architecture.encoder

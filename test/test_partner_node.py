@@ -1,8 +1,6 @@
 """The other agent as a node of its own: sim, partner and policy nodes in lockstep over DDS."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from rclpy.node import Node
@@ -34,7 +32,8 @@ def test_the_partner_node_plays_the_other_driver_and_the_agent_adapts_to_it(ros)
     policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(MELIBA))])
     sim = chicken_sim(ros, task=3)
     wait_for(lambda: policy.transitions_processed >= 1, 20, "the policy node's first answer")
-    time.sleep(0.5)
+    resends = sim.resends
+    wait_for(lambda: sim.resends >= resends + 2, 10, "the sim re-sending the partner's view while it waits")
     assert sim.actions_applied == 0  # no partner yet: the sim waits with the step pending
     partner = ros.start(PartnerNode, parameter_overrides=[Parameter("strategy", value="t4t-1")])
     wait_for(sim.finished.is_set, 60, "a game against the partner node")
