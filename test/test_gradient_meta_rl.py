@@ -16,7 +16,7 @@ from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitectur
 from training.gradient_meta_rl import (
     GradientMetaConfig, GradientMetaTrainer, default_gradient_config, evaluation_trainer,
 )
-from training.trpo import TRPOConfig, conjugate_gradient, trpo_step
+from training.trpo import TRPOConfig, conjugate_gradient, kl_hessian_vector_product, mean_kl, trpo_step
 
 
 def random_episodes(tasks=2, rollouts=3, steps=5, obs_size=2, action_size=2, seed=0, dtype=torch.float64):
@@ -132,17 +132,47 @@ def test_trpo_improves_the_surrogate_within_the_kl_constraint():
     def surrogate():
         return ((mean - target) ** 2).sum()
 
-    def kl():
-        return torch.distributions.kl_divergence(torch.distributions.Normal(mean, 1.0), old).sum()
+    def distribution():
+        return torch.distributions.Normal(mean, torch.ones_like(mean))
 
     before = float(surrogate().detach())
     config = TRPOConfig(max_kl=0.01)
-    step = trpo_step([mean], surrogate, kl, config)
+    step = trpo_step([mean], surrogate, distribution, old, config)
     assert 0 < step.kl <= config.max_kl and step.step_fraction > 0
     assert float(surrogate().detach()) == pytest.approx(before - step.improvement) and step.improvement > 0
-    # The full step sits on the trust region's edge: for unit Gaussians KL = |Δμ|² / 2.
-    assert float((mean.detach() ** 2).sum() / 2) == pytest.approx(step.kl)
+    # The full step sits on the trust region's edge: for unit Gaussians the mean KL is |Δμ|² / (2 · 3).
+    assert float((mean.detach() ** 2).mean() / 2) == pytest.approx(step.kl)
     assert step.kl == pytest.approx(config.max_kl * step.step_fraction ** 2, rel=1e-3)
+
+
+@pytest.mark.parametrize("method,context,learn_std", [("cavia", 2, True), ("cavia", 2, False), ("maml", 1, True)])
+def test_the_fisher_product_is_the_kl_hessian_through_the_inner_step(method, context, learn_std):
+    """At the old policy the Gauss-Newton product equals differentiating the mean KL twice, its
+    path through the second-order inner step included."""
+    policy = tiny_policy(method, context, learn_std=learn_std)
+    with torch.no_grad():
+        policy.log_std.uniform_(-0.5, 0.5)  # standard deviations that differ per action dimension
+    before, after = random_episodes(seed=1), random_episodes(seed=2)
+    obs = after.obs.flatten(1, 2)
+
+    def distribution():
+        start, start_context = policy.start(2)
+        parameters, adapted = policy.adapted_parameters(before, start, start_context, create_graph=True)
+        return policy.distribution(parameters, adapted, obs)
+
+    current = distribution()
+    old = torch.distributions.Normal(current.mean.detach(), current.scale.detach())
+    parameters = list(policy.parameters())
+    kl_gradient = torch.nn.utils.parameters_to_vector(
+        torch.autograd.grad(mean_kl(distribution(), old), parameters, create_graph=True))
+    product = kl_hessian_vector_product(parameters, distribution, old)
+    g = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        vector = torch.randn(kl_gradient.shape, generator=g, dtype=torch.float64)
+        exact = torch.nn.utils.parameters_to_vector(torch.autograd.grad(kl_gradient @ vector, parameters,
+                                                                        retain_graph=True))
+        assert float(exact.norm()) > 1e-3
+        torch.testing.assert_close(product(vector), exact, rtol=1e-8, atol=1e-10)
 
 
 def test_the_thesis_settings():

@@ -27,7 +27,6 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import kl_divergence
 
 from fastadapt_ros import linear_baseline
 from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
@@ -203,12 +202,7 @@ class GradientMetaTrainer:
             ratio = torch.exp(adapted_distribution().log_prob(actions).sum(-1) - old_log_probs)
             return -(ratio * advantages).mean()
 
-        def kl():
-            # Averaged over the action's dimensions too, as the thesis's code does: its max_kl
-            # bounds the KL per dimension.
-            return kl_divergence(adapted_distribution(), old).mean()
-
-        step = trpo_step(list(policy.parameters()), surrogate, kl, config.trpo)
+        step = trpo_step(list(policy.parameters()), surrogate, adapted_distribution, old, config.trpo)
         self.iteration += 1
         self.frames += self.frames_per_iteration
         returns_before, returns_after = (float(e.rewards.sum(-1).mean()) for e in (before, after))
