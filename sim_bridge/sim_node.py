@@ -66,7 +66,8 @@ class SimNode(Node):
         self._min_subscribers = self.declare_parameter(
             "min_subscribers", 0,
             _describe("hold the first transition until this many subscribers (the policy node, a recorder) "
-                      "match 'transition', so that none misses the start", (0, 1_000)),
+                      "match 'transition' (and, with partner, a partner node 'partner/transition'), so that "
+                      "none misses the start", (0, 1_000)),
         ).value
         self.declare_parameter("max_episodes", 0,
                                ri.described("stop after this many episodes (0 runs forever)", within=(0, 2**31 - 1)))
@@ -136,7 +137,8 @@ class SimNode(Node):
             f"'{self.resolve_topic_name(ri.ACTION_TOPIC)}'"
             + (f" and the partner's moves on '{self.resolve_topic_name(ri.PARTNER_ACTION_TOPIC)}'"
                if self._partner else "")
-            + (f" once {self._min_subscribers} subscriber(s) listen" if self._min_subscribers else "")
+            + (f" once {self._min_subscribers} subscriber(s) listen" + (" and a partner node" if self._partner else "")
+               if self._min_subscribers else "")
         )
 
     def destroy_node(self):
@@ -294,11 +296,16 @@ class SimNode(Node):
             f"return {self._episode_return:.2f} over {result.t} steps{outcome}{note}"
         )
 
+    def _all_subscribed(self) -> bool:
+        """``min_subscribers`` match 'transition', and a partner node its topic where one plays."""
+        return (self._transition_pub.get_subscription_count() >= self._min_subscribers
+                and not (self._partner and self._partner_pub.get_subscription_count() == 0))
+
     def _while_waiting(self) -> None:
         if self.finished.is_set():
             return
         if self._pending is None:
-            if self._transition_pub.get_subscription_count() >= self._min_subscribers:
+            if self._all_subscribed():
                 self._publish(self._first_result)
             return
         now = time.monotonic()

@@ -47,6 +47,32 @@ def test_the_partner_node_plays_the_other_driver_and_the_agent_adapts_to_it(ros)
     assert partner.moves_sent >= ROUNDS + 1
 
 
+class CountingSim(SimNode):
+    """A sim node that counts its waiting loop's ticks."""
+
+    def __init__(self, **kwargs):
+        self.ticks = 0
+        super().__init__(**kwargs)
+
+    def _while_waiting(self) -> None:
+        self.ticks += 1
+        super()._while_waiting()
+
+
+def test_min_subscribers_holds_the_first_step_for_the_partner_node_too(ros):
+    ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(MELIBA))])
+    sim = ros.start(CountingSim, parameter_overrides=[
+        Parameter("env", value="GameOfChicken"), Parameter("partner", value=True),
+        Parameter("task", value=[1.0]), Parameter("max_episodes", value=1), Parameter("min_subscribers", value=1)])
+    wait_for(lambda: sim._transition_pub.get_subscription_count() == 1, 20, "the policy node matched")
+    ticks = sim.ticks
+    wait_for(lambda: sim.ticks >= ticks + 5, 10, "the sim's waiting loop")
+    assert sim.steps_published == 0  # the agent listens, the partner not yet: the first step is held
+    ros.start(PartnerNode, parameter_overrides=[Parameter("strategy", value="t4t-1")])
+    wait_for(sim.finished.is_set, 60, "a game once the partner node listens")
+    assert len(sim.env._history) == ROUNDS
+
+
 class ScriptedPartner(Node):
     """Answers each partner transition with junk and strays first, then straight, for its step."""
 
