@@ -1,6 +1,6 @@
 """Where the trainer's time goes, per iteration, for one task distribution (default ML1Reach).
 
-    python benchmarks/trainer_speed.py [--env ML1Reach] [--iterations 3] [--algorithm varibad]
+    python benchmarks/trainer_speed.py [--env ML1Reach] [--iterations 3] [--algorithm varibad] [--set KEY=VALUE]
 
 Prints the environment's step alone (one env, random actions: the simulator's limit), then the
 trainer at the env's thesis settings: frames/s, and each iteration split into the rollout
@@ -44,13 +44,16 @@ def main(argv=None) -> None:
     parser.add_argument("--algorithm", default="varibad")
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (training runs use 1 or 2)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field, as meta_train's --set (repeatable)")
     args = parser.parse_args(argv)
 
     alone = env_steps_per_second(args.env, 3000)
     print(f"{args.env} step alone (one env, random actions): {alone:,.0f} steps/s")
-    # The VAE trains from the first iteration on, as it does after the thesis's precollection.
+    # The VAE trains from the first iteration on, as it does after the thesis's precollection,
+    # and skips MeLIBA's one-off pretraining.
     config = apply_overrides(default_config(args.env, args.algorithm),
-                             ["vae.precollect_len=0", f"num_threads={args.threads}"])
+                             ["vae.precollect_len=0", "vae.pretrain_len=0", f"num_threads={args.threads}", *args.set])
     trainer = Trainer(config)
     frames = config.ppo.num_processes * config.ppo.num_steps
     trainer.iterate()  # warm-up: buffers, first trajectories

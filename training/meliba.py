@@ -20,6 +20,9 @@ from training.vae import filtering_kl, posteriors, subsample
 
 #: What ``other_action_elbo_loss`` reports, in this order.
 STATS = ("vae/action_reconstruction", "vae/kl", "vae/loss")
+#: Starts decoded per call of the decoder: each call's rows reach from its earliest start to the
+#: end, so decoding all T starts at once would spend half the decoder's work on padding.
+STARTS_PER_DECODE = 10
 
 
 def other_action_elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, torch.Tensor],
@@ -35,6 +38,22 @@ def other_action_elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, tor
     std = torch.exp(0.5 * logvars[starts])
     latent = means[starts] + std * torch.randn(std.shape, generator=generator)  # [E, B, L]
 
+    rec = torch.cat([_future_nll(agent, batch, starts[chunk], latent[chunk], config.avg_reconstruction_terms)
+                     for chunk in torch.arange(len(starts)).split(STARTS_PER_DECODE)])  # [E, B]
+
+    kl = filtering_kl(agent, means, logvars)[starts]  # [E, B]
+    reduce = (lambda x: x.mean(0)) if config.avg_elbo_terms else (lambda x: x.sum(0))  # noqa: E731
+    rec_loss, kl_loss = reduce(rec).mean(), reduce(kl).mean()
+    loss = rec_loss + config.kl_weight * kl_loss
+    return loss, dict(zip(STATS, (rec_loss.item(), kl_loss.item(), loss.item())))
+
+
+def _future_nll(agent: Agent, batch: dict[str, torch.Tensor], starts: torch.Tensor, latent: torch.Tensor,
+                average: bool) -> torch.Tensor:
+    """Each trajectory's negative log-likelihood [E, B] of the other agent's moves after each of
+    ``starts`` (ascending), from ``latent`` [E, B, L] sampled from those beliefs; ``average``: the
+    mean over the moves instead of their sum."""
+    steps, trajectories = batch["rewards"].shape
     # Row (e, j) of the future of start t_e is step t_e + j, where that is before T: K = T - t_0
     # rows, the earliest start's future. The padding after the last step comes after every real
     # one, so the decoder's GRU never reads it first.
@@ -49,10 +68,4 @@ def other_action_elbo_loss(agent: Agent, config: VAEConfig, batch: dict[str, tor
     targets = batch["other_actions"][future].permute(1, 0, 2).reshape(horizon, ends)
     nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), reduction="none")
     nll = nll.reshape(horizon, len(starts), trajectories).permute(1, 0, 2) * valid[..., None]  # [E, K, B]
-    rec = nll.sum(1) / valid.sum(1, keepdim=True) if config.avg_reconstruction_terms else nll.sum(1)  # [E, B]
-
-    kl = filtering_kl(agent, means, logvars)[starts]  # [E, B]
-    reduce = (lambda x: x.mean(0)) if config.avg_elbo_terms else (lambda x: x.sum(0))  # noqa: E731
-    rec_loss, kl_loss = reduce(rec).mean(), reduce(kl).mean()
-    loss = rec_loss + config.kl_weight * kl_loss
-    return loss, dict(zip(STATS, (rec_loss.item(), kl_loss.item(), loss.item())))
+    return nll.sum(1) / valid.sum(1, keepdim=True) if average else nll.sum(1)
