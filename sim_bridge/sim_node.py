@@ -32,6 +32,8 @@ from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import ENV_IDS, make_env
 
 AGENT, PARTNER = "agent", "partner"
+#: How often the sim checks on a pending step: re-sends, warnings, subscribers to start for.
+WAIT_CHECK_PERIOD_S = 0.1
 
 
 def _describe(text: str, within=None):
@@ -73,7 +75,8 @@ class SimNode(Node):
                                ri.described("stop after this many episodes (0 runs forever)", within=(0, 2**31 - 1)))
         self.declare_parameter(
             "resend_period_s", 0.25,
-            ri.described("re-send the pending transition this often while no action comes", within=(0.01, 60.0)))
+            ri.described(f"re-send the pending transition this often while no action comes (the wait is checked "
+                         f"every {WAIT_CHECK_PERIOD_S} s)", within=(WAIT_CHECK_PERIOD_S, 60.0)))
         self.declare_parameter("wait_warning_s", 5.0,
                                ri.described("warn when no action came for this long", within=(0.1, 3600.0)))
         self._partner = self.declare_parameter(
@@ -106,7 +109,7 @@ class SimNode(Node):
                                      ri.STREAM_QOS)
         self.create_service(Trigger, "~/reset_episode", self._on_reset_episode)
         self.create_service(Trigger, "~/new_task", self._on_new_task)
-        ri.steady_timer(self, 0.1, self._while_waiting)
+        ri.steady_timer(self, WAIT_CHECK_PERIOD_S, self._while_waiting)
 
         self.finished = threading.Event()
         self.episode_returns: list[float] = []

@@ -87,6 +87,7 @@ def test_parameters_have_ranges_and_refuse_values_outside_them(ros, tmp_path):
                                                   Parameter("min_subscribers", value=5)])
     for node, name, bad in ((policy, "stall_timeout_s", -5.0), (policy, "belief_log_period", -1),
                             (sim, "resend_period_s", -1.0), (sim, "wait_warning_s", 0.0),
+                            (sim, "resend_period_s", 0.05),  # faster than the sim checks on its wait
                             (sim, "max_episodes", -3)):
         descriptor = node.describe_parameter(name)
         assert descriptor.floating_point_range or descriptor.integer_range, name

@@ -27,7 +27,7 @@ def start_sim(ros, **params):
 
 def test_steps_only_on_valid_actions_for_the_pending_step(ros):
     fake = ros.start(FakePolicy)
-    sim = start_sim(ros, resend_period_s=0.05)
+    sim = start_sim(ros, resend_period_s=0.1)
     wait_for(lambda: 0 in fake.transitions, 20, "the first transition (re-sent until seen)")
     wait_for(lambda: fake.action_pub.get_subscription_count() == 1, 20, "the sim subscribed to actions")
     fake.act([2.0], step=0)  # right
@@ -48,7 +48,7 @@ def test_steps_only_on_valid_actions_for_the_pending_step(ros):
 
 def test_services_reset_the_episode_and_start_a_new_task_at_the_next_action(ros):
     fake = ros.start(FakePolicy)
-    sim = start_sim(ros, resend_period_s=0.05, episodes_per_task=4)
+    sim = start_sim(ros, resend_period_s=0.1, episodes_per_task=4)
     wait_for(lambda: 0 in fake.transitions, 20, "the first transition")
     wait_for(lambda: fake.action_pub.get_subscription_count() == 1, 20, "the sim subscribed to actions")
     step = 0
