@@ -121,6 +121,8 @@ class SimNode(Node):
         self.partner_moves_rejected = 0
         self.stale_actions = 0
         self.other_stream_actions = 0
+        self.partner_stale_moves = 0  # the partner's answers, counted apart from the agent's
+        self.partner_other_stream_moves = 0
         self.resends = 0
         self._first_action_at: float | None = None
         self._restart_request: str | None = None
@@ -158,7 +160,8 @@ class SimNode(Node):
         return (f"{self.actions_applied} actions applied in {seconds:.2f} s ({rate:.0f} steps/s); "
                 f"{self.steps_published} transitions, {self.resends} re-sent, {self.stale_actions} stale, "
                 f"{self.other_stream_actions} for another stream and {self.actions_rejected} refused actions"
-                + (f", {self.partner_moves_rejected} refused partner moves" if self._partner else ""))
+                + (f"; partner moves: {self.partner_stale_moves} stale, {self.partner_other_stream_moves} for "
+                   f"another stream and {self.partner_moves_rejected} refused" if self._partner else ""))
 
     def env_info(self) -> dict:
         return {
@@ -187,12 +190,19 @@ class SimNode(Node):
             return
         label = array_label(msg)
         step, stream = answered(label)
-        if stream is not None and stream != self.stream_id:
-            self.other_stream_actions += 1  # a policy node's answer to another sim
+        partner = who == PARTNER
+        if stream is not None and stream != self.stream_id:  # a node's answer to another sim
+            if partner:
+                self.partner_other_stream_moves += 1
+            else:
+                self.other_stream_actions += 1
             return
         late = step is not None and step != self.steps_published - 1  # for a step already applied
         if self._pending is None or label == SAFE_ACTION_LABEL or late:
-            self.stale_actions += 1  # nothing to answer yet, a late repeat, or a stall's stand-in
+            if partner:  # nothing to answer yet, a late repeat, or a stall's stand-in
+                self.partner_stale_moves += 1
+            else:
+                self.stale_actions += 1
             return
         answer = self._parse_action(msg.data, who)
         if answer is None:

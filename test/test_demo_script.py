@@ -3,6 +3,7 @@ seconds when a node fails, leaves no node behind, and records every step of the 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import time
@@ -81,4 +82,4 @@ def test_the_chicken_demo_with_a_partner_node_plays_each_game_bayes_optimally(ro
     assert status == 0, out
     assert "[partner_node]: playing t4t-2 in GameOfChicken" in out
     assert out.count("episode 1/1: return 33.00 over 13 steps") == 2  # T4T-2's Bayes-optimal return, twice
-    assert "belief mean" in out and "0 refused partner moves" in out
+    assert "belief mean" in out and re.search(r"partner moves: \d+ stale, \d+ for another stream and 0 refused", out)

@@ -107,7 +107,9 @@ def test_lockstep_pairs_each_move_with_its_own_step_and_counts_refused_ones(ros)
     wait_for(sim.finished.is_set, 60, "a game against the scripted partner")
     assert [other for _, other in sim.env._history] == [STRAIGHT] * ROUNDS  # never a stray swerve
     assert sim.partner_moves_rejected == 4 * len(scripted.answered)
-    assert sim.other_stream_actions >= len(scripted.answered)
+    # The partner's strays are counted as its own, apart from the agent's answers.
+    assert sim.partner_other_stream_moves >= len(scripted.answered) and sim.other_stream_actions == 0
+    assert sim.partner_stale_moves >= len(scripted.answered) - 1 and sim.actions_rejected == 0
 
 
 def test_a_sim_without_another_agent_refuses_a_partner(ros):
