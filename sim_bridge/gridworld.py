@@ -33,7 +33,7 @@ class Gridworld(TaskEnv):
         self.observation_space = gym.spaces.Box(0.0, SIZE - 1.0, shape=(2,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
         self._goal = np.array(GOAL_CELLS[-1], dtype=np.float64)
-        self._position = np.array(START, dtype=np.int64)
+        self._position = START  # (x, y) as Python ints: NumPy's clip costs more than the step
 
     @property
     def observation_spec(self) -> SpaceSpec:
@@ -60,15 +60,15 @@ class Gridworld(TaskEnv):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        self._position = np.array(START, dtype=np.int64)
+        self._position = START
         return self._observation(), {}
 
     def step(self, action):
-        move = MOVES[int(action)]
-        self._position = np.clip(self._position + move, 0, SIZE - 1)
-        at_goal = bool(np.all(self._position == self._goal))
+        (dx, dy), (x, y) = MOVES[int(action)], self._position
+        self._position = x, y = min(max(x + dx, 0), SIZE - 1), min(max(y + dy, 0), SIZE - 1)
+        at_goal = bool(x == self._goal[0] and y == self._goal[1])
         reward = GOAL_REWARD if at_goal else STEP_REWARD
         return self._observation(), reward, False, False, {"at_goal": at_goal}
 
     def _observation(self) -> np.ndarray:
-        return self._position.astype(np.float32)
+        return np.array(self._position, dtype=np.float32)
