@@ -155,7 +155,8 @@ def loop_summary(sim_output: str) -> tuple[int, float, dict[str, int]]:
     if not match:
         raise RuntimeError(f"sim_node did not report its loop:\n{sim_output[-2000:]}")
     # "1005 transitions, 11 re-sent, 0 stale, 0 for another stream and 0 refused actions"
-    counts = {name: int(n) for n, name in re.findall(r"(\d+) ([a-z -]+?)(?:,| and| actions|$)", match.group(3))}
+    agent = match.group(3).split("; partner moves:")[0]  # a partner's counts follow the agent's
+    counts = {name: int(n) for n, name in re.findall(r"(\d+) ([a-z -]+?)(?:,| and| actions|$)", agent)}
     return int(match.group(1)), float(match.group(2)), counts
 
 

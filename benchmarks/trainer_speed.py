@@ -1,10 +1,12 @@
 """Where the trainer's time goes, per iteration, for one task distribution (default ML1Reach).
 
     python benchmarks/trainer_speed.py [--env ML1Reach] [--iterations 3] [--algorithm varibad] [--set KEY=VALUE]
+                                       [--pytorch-step]
 
 Prints the environment's step alone (one env, random actions: the simulator's limit), then the
 trainer at the env's thesis settings: frames/s, and each iteration split into the rollout
 (environment steps plus the batched agent step), the VAE update and the PPO update.
+``--pytorch-step`` steps the agent in PyTorch during rollouts instead of in NumPy.
 """
 from __future__ import annotations
 
@@ -46,6 +48,8 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (training runs use 1 or 2)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, as meta_train's --set (repeatable)")
+    parser.add_argument("--pytorch-step", action="store_true",
+                        help="step the agent in PyTorch during rollouts (Agent.step), not in NumPy")
     args = parser.parse_args(argv)
 
     alone = env_steps_per_second(args.env, 3000)
@@ -55,6 +59,7 @@ def main(argv=None) -> None:
     config = apply_overrides(default_config(args.env, args.algorithm),
                              ["vae.precollect_len=0", "vae.pretrain_len=0", f"num_threads={args.threads}", *args.set])
     trainer = Trainer(config)
+    trainer.use_numpy_step &= not args.pytorch_step
     frames = config.ppo.num_processes * config.ppo.num_steps
     trainer.iterate()  # warm-up: buffers, first trajectories
     parts = {"rollout": [], "VAE update": [], "PPO update": []}
@@ -70,8 +75,10 @@ def main(argv=None) -> None:
         parts["PPO update"].append(time.perf_counter() - trained_vae)
     total = sum(np.mean(v) for v in parts.values())
     env_share = frames / alone / np.mean(parts["rollout"])
+    step = "NumPy" if trainer.use_numpy_step else "PyTorch"
     print(f"trainer ({args.algorithm}, {config.ppo.num_processes} x {config.ppo.num_steps} steps per iteration, "
-          f"{args.threads} thread(s)): {frames / total:,.0f} frames/s, {total:.2f} s per iteration")
+          f"{args.threads} thread(s), agent stepped in {step}): {frames / total:,.0f} frames/s, "
+          f"{total:.2f} s per iteration")
     for name, times in parts.items():
         print(f"  {name}: {np.mean(times):.2f} s ({np.mean(times) / total:.0%})")
     print(f"  of the rollout, environment steps take about {env_share:.0%} (at the rate of the step alone); "

@@ -88,10 +88,13 @@ class ActorCritic(nn.Module):
         x = torch.cat((self.state_embedding(obs), self.belief_embedding(belief_features)), dim=-1)
         features = self.trunk(x)
         value = self.value_head(features if self.critic_trunk is None else self.critic_trunk(x)).squeeze(-1)
-        logits = self.action_head(features)
+        return self.distribution(self.action_head(features)), value
+
+    def distribution(self, logits: torch.Tensor) -> Distribution:
+        """The action distribution given the action head's output."""
         # The network's outputs are valid parameters by construction: checking them every call
         # costs a fifth of a deployed agent's step.
         if self.discrete:
-            return Categorical(logits=logits, validate_args=False), value
+            return Categorical(logits=logits, validate_args=False)
         mean = torch.tanh(logits) if self.arch.squash_action_mean else logits
-        return DiagonalGaussian(mean, self.log_std.exp().expand_as(mean), validate_args=False), value
+        return DiagonalGaussian(mean, self.log_std.exp().expand_as(mean), validate_args=False)

@@ -1,13 +1,15 @@
-"""The deployed agent's deterministic step, and its reward prediction, in NumPy for one message.
+"""The agent's step, and its reward prediction, in NumPy: for one message, and for a batch.
 
 For a batch of one, PyTorch's per-operation dispatch costs more than the arithmetic of these
 small networks (a TorchScript trace of ``Agent.step`` still took ~0.15 ms, twice that inside
-a busy node). The same weights run here as plain float32 NumPy in about a fifth of that.
+a busy node). The same weights run here as plain float32 NumPy in about a fifth of that; for the
+trainer's batches of 16 it is still several times faster.
 
-``NumpyStep`` mirrors ``Agent.step(..., deterministic=True)`` and ``NumpyRewardPrediction``
-mirrors ``RewardDecoder.forward`` layer for layer; the tests hold them to the PyTorch modules
-for every architecture. Sums are ordered differently, so results agree to float32 rounding,
-not bit for bit. Sampling (``deterministic=False``) stays in PyTorch.
+``NumpyStep`` mirrors ``Agent.step(..., deterministic=True)`` for one message and, through
+``update``, ``condition`` and ``policy_outputs``, the same layers for a batch [N, ...] (which
+``training.rollout_step`` samples from in PyTorch); ``NumpyRewardPrediction`` mirrors
+``RewardDecoder.forward``. The tests hold them to the PyTorch modules for every architecture.
+Sums are ordered differently, so results agree to float32 rounding, not bit for bit.
 """
 from __future__ import annotations
 
@@ -34,10 +36,11 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 
 class _Linear:
     def __init__(self, linear: nn.Linear):
-        self.weight, self.bias = _f32(linear.weight), _f32(linear.bias)
+        self.weight_t, self.bias = np.ascontiguousarray(_f32(linear.weight).T), _f32(linear.bias)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return self.weight @ x + self.bias
+        """x [..., in] -> [..., out]."""
+        return x @ self.weight_t + self.bias
 
 
 class _Chain:
@@ -80,15 +83,15 @@ class _GRUCell:
     def __init__(self, gru: nn.GRU):
         if gru.num_layers != 1 or gru.bidirectional:
             raise TypeError("only a one-layer, one-directional GRU has a NumPy version")
-        self.w_ih, self.b_ih = _f32(gru.weight_ih_l0), _f32(gru.bias_ih_l0)
-        self.w_hh, self.b_hh = _f32(gru.weight_hh_l0), _f32(gru.bias_hh_l0)
+        self.w_ih, self.b_ih = np.ascontiguousarray(_f32(gru.weight_ih_l0).T), _f32(gru.bias_ih_l0)
+        self.w_hh, self.b_hh = np.ascontiguousarray(_f32(gru.weight_hh_l0).T), _f32(gru.bias_hh_l0)
         self.size = gru.hidden_size
 
     def __call__(self, x: np.ndarray, h: np.ndarray) -> np.ndarray:
-        gx, gh, n = self.w_ih @ x + self.b_ih, self.w_hh @ h + self.b_hh, self.size
-        gates = _sigmoid(gx[:2 * n] + gh[:2 * n])  # reset and update together: fewer NumPy calls
-        reset, update = gates[:n], gates[n:]
-        candidate = np.tanh(gx[2 * n:] + reset * gh[2 * n:])
+        gx, gh, n = x @ self.w_ih + self.b_ih, h @ self.w_hh + self.b_hh, self.size
+        gates = _sigmoid(gx[..., :2 * n] + gh[..., :2 * n])  # reset and update together: fewer NumPy calls
+        reset, update = gates[..., :n], gates[..., n:]
+        candidate = np.tanh(gx[..., 2 * n:] + reset * gh[..., 2 * n:])
         return candidate + update * (h - candidate)  # (1 - update) * candidate + update * h
 
 
@@ -119,6 +122,8 @@ class NumpyStep:
         self.belief_input = agent.arch.belief_input  # deterministic, a sampled one is its mean
         self.policy_state, self.policy_belief = _Chain(policy.state_embedding), _Chain(policy.belief_embedding)
         self.trunk, self.action_head = _Chain(policy.trunk), _Linear(policy.action_head)
+        self.critic_trunk = None if policy.critic_trunk is None else _Chain(policy.critic_trunk)
+        self.value_head = _Linear(policy.value_head)
         self.squash = not self.discrete and policy.arch.squash_action_mean
         if not self.discrete:
             self.action_map = tuple(a.numpy() for a in agent.action_map)
@@ -135,37 +140,53 @@ class NumpyStep:
         one_hot[int(action[0])] = 1.0
         return one_hot
 
-    def _update(self, hidden, prev_action, reward, obs):
-        """The encoder's step; ``obs`` as the encoder takes it (normalised or raw)."""
+    def update(self, hidden, encoder_action, reward, obs):
+        """The encoder's step, for one message or a batch: hidden [..., H * layers], the previous
+        action as the encoder takes it [..., A], reward [..., 1] and ``obs`` as the encoder takes it
+        (normalised or raw) [..., D]; returns (hidden, mean, logvar)."""
         parts = [_relu(self.state_embedding(obs))]
         if self.action_embedding is not None:
-            parts.append(_relu(self.action_embedding(self.encoder_action(prev_action))))
-        parts.append(_relu(self.reward_embedding(np.array([reward], dtype=np.float32))))
-        x = self.before_gru(np.concatenate(parts))
+            parts.append(_relu(self.action_embedding(encoder_action)))
+        parts.append(_relu(self.reward_embedding(reward)))
+        x = self.before_gru(np.concatenate(parts, axis=-1))
         if len(self.grus) == 1:  # the usual case, without the split and join (a few us a message)
             hidden = x = self.grus[0](x, hidden)
         else:
             hiddens = []
-            for gru, h in zip(self.grus, np.split(hidden, len(self.grus))):
+            for gru, h in zip(self.grus, np.split(hidden, len(self.grus), axis=-1)):
                 x = gru(x, h)
                 hiddens.append(x)
-            hidden = np.concatenate(hiddens)
+            hidden = np.concatenate(hiddens, axis=-1)
         features = self.after_gru(x)
         mean, logvar = self.mean_head(features), self.logvar_head(features)
         if self.temporal is None:
             return hidden, mean, logvar
         layers, mean_head, logvar_head = self.temporal
         deeper = layers(features)
-        return hidden, np.concatenate((mean, mean_head(deeper))), np.concatenate((logvar, logvar_head(deeper)))
+        return (hidden, np.concatenate((mean, mean_head(deeper)), axis=-1),
+                np.concatenate((logvar, logvar_head(deeper)), axis=-1))
+
+    def condition(self, mean, logvar):
+        """What the policy conditions on, unnormalised, acting deterministically (a sampled
+        belief's mean)."""
+        if self.belief_input == "mean_logvar":
+            return np.concatenate((mean, logvar), axis=-1)
+        return mean if self.belief_input == "sample" else mean[..., :0]
+
+    def policy_outputs(self, normalised_obs, condition, with_value: bool = False):
+        """The action head's output [..., A] (logits, or the Gaussian's mean before squashing) and
+        with ``with_value`` the critic's value [...] too."""
+        x = np.concatenate((self.policy_state(normalised_obs), self.policy_belief(self.belief_normaliser(condition))),
+                           axis=-1)
+        features = self.trunk(x)
+        logits = self.action_head(features)
+        if not with_value:
+            return logits
+        critic = self.value_head(features if self.critic_trunk is None else self.critic_trunk(x))
+        return logits, critic[..., 0]
 
     def _act(self, normalised_obs, mean, logvar) -> np.ndarray:
-        if self.belief_input == "mean_logvar":
-            condition = np.concatenate((mean, logvar))
-        else:
-            condition = mean if self.belief_input == "sample" else mean[:0]
-        condition = self.belief_normaliser(condition)
-        x = np.concatenate((self.policy_state(normalised_obs), self.policy_belief(condition)))
-        logits = self.action_head(self.trunk(x))
+        logits = self.policy_outputs(normalised_obs, self.condition(mean, logvar))
         if self.discrete:
             return np.array([np.argmax(logits)], dtype=np.int64)
         mean_action = np.tanh(logits) if self.squash else logits
@@ -175,12 +196,14 @@ class NumpyStep:
 
     def __call__(self, belief: tuple, obs: np.ndarray, prev_action: np.ndarray | None, reward: float,
                  is_transition: bool, new_task: bool) -> tuple[np.ndarray, ...]:
-        """The step from ``belief`` (hidden, mean, logvar); obs float32; prev_action as applied."""
+        """The step for one message from ``belief`` (hidden, mean, logvar); obs float32;
+        prev_action as applied."""
         hidden, mean, logvar = self.prior if new_task else belief
         normalised = self.obs_normaliser(obs)  # once, for the policy and, where it takes them so, the encoder
         if is_transition:
-            hidden, mean, logvar = self._update(hidden, prev_action, reward,
-                                                normalised if self.vae_normalised_states else obs)
+            hidden, mean, logvar = self.update(hidden, self.encoder_action(prev_action),
+                                               np.array([reward], dtype=np.float32),
+                                               normalised if self.vae_normalised_states else obs)
         return hidden, mean, logvar, self._act(normalised, mean, logvar)
 
 

@@ -427,6 +427,39 @@ def test_resume_refuses_a_damaged_training_state(tmp_path):
         train(config, tmp_path, log=lambda line: None, plots=False, resume=True)
 
 
+@pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),
+                                              ("GameOfChicken", "rl2"), ("GameOfChicken", "liom"),
+                                              ("TreasureHunt", "meliba"), ("TreasureMountain", "hyperx")])
+def test_the_numpy_rollout_step_gives_pytorchs_rollout(env_id, algorithm):
+    """Two rollouts from one seed, the agent stepped in PyTorch and in NumPy, after the same
+    update (so that the normalisers and weights have moved): the same trajectories, to float32."""
+    steps = {"Gridworld": 120, "GameOfChicken": 26, "TreasureHunt": 100}.get(env_id, 400)
+    config = apply_overrides(default_config(env_id, algorithm), [
+        "ppo.num_processes=3", f"ppo.num_steps={steps}", "vae.precollect_len=0", "vae.pretrain_len=0",
+        "vae.batch_num_trajs=2", "ppo.epochs=1", "num_threads=1"])
+    rollouts = []
+    for numpy_step in (False, True):
+        trainer = Trainer(config)
+        assert trainer.use_numpy_step
+        trainer.use_numpy_step = False
+        trainer.iterate()
+        trainer.use_numpy_step = numpy_step
+        rollouts.append(trainer.collect())
+    # The cheetah's dynamics amplify float32 rounding (1e-9 in the first action, 1e-7 by step 25,
+    # 1e-2 by step 75): its first 25 steps; every step of the others.
+    compared = slice(0, 25 if env_id == "HalfCheetahDir" else None)
+    torch_rollout, numpy_rollout = rollouts
+    if torch_rollout.actions.dtype == torch.long:
+        assert torch.equal(torch_rollout.actions, numpy_rollout.actions)
+    for name in ("actions", "obs", "beliefs", "log_probs", "values", "rewards"):
+        torch.testing.assert_close(getattr(numpy_rollout, name)[compared].float(),
+                                   getattr(torch_rollout, name)[compared].float(), rtol=1e-4, atol=1e-4, msg=name)
+
+
+def test_an_oracle_steps_in_pytorch():
+    assert not Trainer(apply_overrides(default_config("Gridworld", "oracle"), ["num_threads=1"])).use_numpy_step
+
+
 def test_rl2_recomputes_the_beliefs_it_acted_on_and_trains_the_encoder_by_rl():
     config = apply_overrides(default_config("Gridworld", "rl2"), ["ppo.num_processes=4", "ppo.num_steps=120"])
     trainer = Trainer(config)

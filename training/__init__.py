@@ -1,5 +1,5 @@
 """Offline meta-training and evaluation of agents (``python -m training.meta_train``).
 
-Not written yet: the trainer builds on ``fastadapt_ros.agent.Agent.step`` and the checkpoint
-format, so what it trains is what ``policy_node`` runs.
+The trainers build on ``fastadapt_ros.agent.Agent`` and its checkpoint format, so what they
+train is what ``policy_node`` runs.
 """

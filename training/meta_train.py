@@ -40,6 +40,7 @@ from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
 from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
+from training.rollout_step import NumpyRolloutStep, has_numpy_rollout_step
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
 from training.vae import TrajectoryBuffer, elbo_loss
@@ -83,6 +84,9 @@ class Trainer:
         self.exploration = bonuses if bonuses.enabled else None
         self.buffer = TrajectoryBuffer(config.vae.buffer_size, self.envs.bamdp_steps, obs_spec.size,
                                        action_spec.network_size, other_actions=models_other_agent)
+        #: Step the agent in NumPy during rollouts (``training.rollout_step``) where it can be.
+        self.use_numpy_step = has_numpy_rollout_step(self.agent)
+        self._numpy_step: NumpyRolloutStep | None = None
         self.frames = 0
         self.iteration = 0
         self._episode_returns: dict[int, list[float]] = defaultdict(list)
@@ -99,9 +103,9 @@ class Trainer:
         n = len(self.envs)
         self.obs = obs
         self.task = self._oracle_task()
-        self.belief, self.out = self.agent.step(
+        self.belief, self.out = self._agent_step(
             self.agent.prior(n), obs, self.agent.null_action(n), torch.zeros(n), torch.zeros(n, dtype=torch.bool),
-            new_task, deterministic=False, task=self.task)
+            new_task)
         self._trajectory: list[dict[str, torch.Tensor]] = []
         self._episode = 0
         self._running_return = torch.zeros(n)
@@ -109,9 +113,18 @@ class Trainer:
     def _oracle_task(self) -> torch.Tensor | None:
         return oracle_input(self.agent, self.envs)
 
+    def _agent_step(self, belief, obs, prev_action, reward, is_transition, new_task):
+        """``Agent.step`` sampling, in NumPy where the agent has a NumPy step (not an oracle's)."""
+        if self._numpy_step is not None:
+            return self._numpy_step(belief, obs, prev_action, reward, is_transition, new_task)
+        return self.agent.step(belief, obs, prev_action, reward, is_transition, new_task, deterministic=False,
+                               task=self.task)
+
     @torch.no_grad()
     def collect(self) -> Rollout:
         steps, n = self.config.ppo.num_steps, len(self.envs)
+        # This rollout's weights and normalisers; the updates after it change them.
+        self._numpy_step = NumpyRolloutStep(self.agent) if self.use_numpy_step else None
         record = defaultdict(list)
         for _ in range(steps):
             if self._needs_tasks:
@@ -133,9 +146,8 @@ class Trainer:
             record["transitions"].append(transition)
             self._running_return += reward
             # The transition updates the belief; the policy then acts from next_obs, as the node does.
-            self.belief, self.out = self.agent.step(self.belief, next_obs, applied, reward,
-                                                    torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool),
-                                                    deterministic=False, task=self.task)
+            self.belief, self.out = self._agent_step(self.belief, next_obs, applied, reward,
+                                                     torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool))
             bamdp_over = episode_over and self._episode + 1 == self.envs.episodes_per_task
             ppo_reward = self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards else reward
             record["rewards"].append(ppo_reward)
@@ -154,9 +166,8 @@ class Trainer:
                     # An episode start within the task: no transition, the belief is kept.
                     next_obs, new_task = self.envs.next_episodes()
                     self.task = self._oracle_task()
-                    self.belief, self.out = self.agent.step(self.belief, next_obs, applied, torch.zeros(n),
-                                                            torch.zeros(n, dtype=torch.bool), new_task,
-                                                            deterministic=False, task=self.task)
+                    self.belief, self.out = self._agent_step(self.belief, next_obs, applied, torch.zeros(n),
+                                                             torch.zeros(n, dtype=torch.bool), new_task)
             record["masks"].append(torch.full((n,), 0.0 if bamdp_over else 1.0))
             self.obs = next_obs
         transitions = record.pop("transitions")
