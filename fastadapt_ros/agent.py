@@ -3,9 +3,10 @@
 A MeLIBA agent is the same with a hierarchical belief over another agent and, for training, a
 decoder of that agent's actions in place of the reward decoder.
 
-``Agent.step`` is the single place where a transition turns into a new belief and an action.
-Training rollouts call it on batches of environments; ``policy_node`` calls it with a batch
-of one, so the deployed agent computes exactly what was trained.
+``Agent.step`` defines how a transition turns into a new belief and an action, for a batch.
+Training rollouts and ``policy_node`` run the same layers in NumPy for speed
+(``fastadapt_ros.numpy_step``; ``training.rollout_step`` samples from them), and tests hold
+both to this function, so the deployed agent computes what was trained.
 """
 from __future__ import annotations
 
