@@ -40,7 +40,7 @@ from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
 from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
-from training.rollout_step import NumpyRolloutStep, has_numpy_rollout_step
+from training.rollout_step import NumpyRolloutStep, has_numpy_rollout_step, limit_blas_threads
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
 from training.vae import TrajectoryBuffer, elbo_loss
@@ -86,6 +86,8 @@ class Trainer:
                                        action_spec.network_size, other_actions=models_other_agent)
         #: Step the agent in NumPy during rollouts (``training.rollout_step``) where it can be.
         self.use_numpy_step = has_numpy_rollout_step(self.agent)
+        if self.use_numpy_step:
+            limit_blas_threads()
         self._numpy_step: NumpyRolloutStep | None = None
         self.frames = 0
         self.iteration = 0

@@ -9,8 +9,9 @@ LIOM's belief sample, from the same PyTorch distributions with the same random n
 a rollout is the one ``Agent.step`` gives to float32 rounding (``test_training.py`` compares
 them). It is rebuilt from the agent's weights and normalisers before every rollout.
 
-NumPy's OpenBLAS runs one thread here: for matrices this small its threads cost more than they
-save, and beside other runs on the cores they spin (a HalfCheetahDir rollout took 6x the CPU time).
+NumPy's OpenBLAS should run one thread for it (``limit_blas_threads``): for matrices this small
+its threads cost more than they save, and beside other runs on the cores they spin (a
+HalfCheetahDir rollout took 6x the CPU time).
 """
 from __future__ import annotations
 
@@ -22,6 +23,11 @@ from fastadapt_ros.actor_critic import PolicyOutput
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.belief_encoder import Belief
 from fastadapt_ros.numpy_step import NumpyStep
+
+
+def limit_blas_threads() -> None:
+    """One OpenBLAS thread for NumPy, for the rest of the process (a few ms: once, not per rollout)."""
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def has_numpy_rollout_step(agent: Agent) -> bool:
@@ -39,7 +45,6 @@ class NumpyRolloutStep:
     def __init__(self, agent: Agent):
         self.agent, self.numpy = agent, NumpyStep(agent)
         self.prior = tuple(part[None] for part in self.numpy.prior)
-        threadpool_limits(limits=1, user_api="blas")  # for the whole process; cheap next to a rollout
 
     @torch.no_grad()
     def __call__(self, belief: Belief, obs: torch.Tensor, prev_action: torch.Tensor, reward: torch.Tensor,
