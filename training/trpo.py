@@ -12,7 +12,7 @@ with respect to the policy's parameters is exactly the Gauss-Newton matrix Jᵀ 
 of the distribution's means and log standard deviations (through whatever inner loop produces
 them), M the Gaussian's Fisher information, 1/σ² per mean and 2 per log standard deviation. Each
 product F v is then two backward passes through one graph built once, which for CAVIA and MAML is
-about 1.5x faster than differentiating the KL's gradient again (``benchmarks/trpo_fisher.py``).
+1.6-1.9x faster than differentiating the KL's gradient again (``benchmarks/trpo_fisher.py``).
 """
 from __future__ import annotations
 
