@@ -75,7 +75,7 @@ def plot_recording(rec: Recording, trace: BeliefTrace, path: Path, title: str) -
         ax_b.plot(trace.steps, trace.means[:, i], linewidth=0.9, label=f"latent {i}")
         ax_b.fill_between(trace.steps, trace.means[:, i] - std[:, i], trace.means[:, i] + std[:, i], alpha=0.2)
     ax_b.set_ylabel("belief mean ± std")
-    if trace.means.shape[1] <= 8:
+    if 0 < trace.means.shape[1] <= 8:  # a recording without beliefs has nothing to label
         ax_b.legend(loc="upper right", fontsize=7, ncol=4)
     ax_s.plot(trace.surprise_steps, trace.surprises, color="C3", linewidth=0.8)
     ax_s.set_ylabel("surprise (reward NLL)")
