@@ -52,12 +52,16 @@ def main(argv=None) -> None:
                         help="step the agent in PyTorch during rollouts (Agent.step), not in NumPy")
     args = parser.parse_args(argv)
 
-    alone = env_steps_per_second(args.env, 3000)
-    print(f"{args.env} step alone (one env, random actions): {alone:,.0f} steps/s")
     # The VAE trains from the first iteration on, as it does after the thesis's precollection,
     # and skips MeLIBA's one-off pretraining.
-    config = apply_overrides(default_config(args.env, args.algorithm),
-                             ["vae.precollect_len=0", "vae.pretrain_len=0", f"num_threads={args.threads}", *args.set])
+    try:
+        config = apply_overrides(default_config(args.env, args.algorithm),
+                                 ["vae.precollect_len=0", "vae.pretrain_len=0", f"num_threads={args.threads}",
+                                  *args.set])
+    except ValueError as error:  # an unknown env, algorithm or config field, or a bad value
+        parser.error(str(error))
+    alone = env_steps_per_second(args.env, 3000)
+    print(f"{args.env} step alone (one env, random actions): {alone:,.0f} steps/s")
     trainer = Trainer(config)
     trainer.use_numpy_step &= not args.pytorch_step
     frames = config.ppo.num_processes * config.ppo.num_steps

@@ -52,8 +52,7 @@ def measure(method: str, products: int) -> None:
         parameters, adapted = policy.adapted_parameters(before, start, context, create_graph=True)
         return policy.distribution(parameters, adapted, obs)
 
-    with torch.no_grad(), torch.enable_grad():
-        current = distribution()
+    current = distribution()
     old = torch.distributions.Normal(current.mean.detach(), current.scale.detach())
     parameters = list(policy.parameters())
     vectors = [torch.randn(sum(p.numel() for p in parameters)) for _ in range(products)]
