@@ -86,6 +86,8 @@ class ScriptedPartner(Node):
         self.pub.publish(ri.labelled_array(Float64MultiArray, values, label))
 
     def _on_transition(self, msg):
+        if self.pub.get_subscription_count() == 0:  # the sim cannot hear it yet: wait for the re-send
+            return
         label = array_label(msg)
         tr = decode_transition(msg.data, len(obs_names_from_label(label)))
         if tr.step in self.answered:
