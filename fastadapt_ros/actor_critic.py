@@ -14,6 +14,7 @@ from torch import nn
 from torch.distributions import Categorical, Distribution, Normal
 
 from fastadapt_ros.architecture import PolicyArchitecture
+from fastadapt_ros.fast_tanh import Tanh, tanh
 
 
 def normc_(linear: nn.Linear, gain: float = 1.0) -> nn.Linear:
@@ -76,13 +77,13 @@ class ActorCritic(nn.Module):
     def _tanh_layers(width: int, sizes: tuple[int, ...], gain: float) -> tuple[nn.Sequential, int]:
         layers: list[nn.Module] = []
         for hidden in sizes:
-            layers += [normc_(nn.Linear(width, hidden), gain), nn.Tanh()]
+            layers += [normc_(nn.Linear(width, hidden), gain), Tanh()]
             width = hidden
         return nn.Sequential(*layers), width
 
     @staticmethod
     def _embedding(size: int, dim: int, initialise) -> nn.Module:
-        return nn.Sequential(initialise(nn.Linear(size, dim)), nn.Tanh()) if dim else nn.Identity()
+        return nn.Sequential(initialise(nn.Linear(size, dim)), Tanh()) if dim else nn.Identity()
 
     def forward(self, obs: torch.Tensor, belief_features: torch.Tensor) -> tuple[Distribution, torch.Tensor]:
         x = torch.cat((self.state_embedding(obs), self.belief_embedding(belief_features)), dim=-1)
@@ -96,5 +97,5 @@ class ActorCritic(nn.Module):
         # costs a fifth of a deployed agent's step.
         if self.discrete:
             return Categorical(logits=logits, validate_args=False)
-        mean = torch.tanh(logits) if self.arch.squash_action_mean else logits
+        mean = tanh(logits) if self.arch.squash_action_mean else logits
         return DiagonalGaussian(mean, self.log_std.exp().expand_as(mean), validate_args=False)

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from fastadapt_ros.agent import Agent
+from fastadapt_ros.fast_tanh import Tanh
 from fastadapt_ros.running_normaliser import RunningNormaliser
 
 
@@ -46,7 +47,7 @@ class _Linear:
 class _Chain:
     """An ``nn.Sequential`` of Linear, ReLU, Tanh and Identity layers (all the agent uses)."""
 
-    _ACTIVATIONS = {nn.ReLU: _relu, nn.Tanh: np.tanh}
+    _ACTIVATIONS = {nn.ReLU: _relu, nn.Tanh: np.tanh, Tanh: np.tanh}
 
     def __init__(self, module: nn.Module):
         modules = list(module) if isinstance(module, nn.Sequential) else [module]

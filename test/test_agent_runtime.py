@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from fastadapt_ros import fast_tanh
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.architecture import StateDecoderArchitecture, default_architecture
 from fastadapt_ros.running_normaliser import RunningNormaliser
@@ -165,6 +166,20 @@ def test_with_a_separate_critic_the_value_loss_leaves_the_actor_alone(separate):
         assert all(p.grad.abs().sum() > 0 for p in agent.policy.critic_trunk.parameters())
     else:
         assert agent.policy.critic_trunk is None and all(g.abs().sum() > 0 for g in actor_grads)
+
+
+def test_the_policys_tanh_is_tanh_with_tanhs_gradients():
+    x = torch.linspace(-20.0, 20.0, 40_001, requires_grad=True)
+    y = fast_tanh.tanh(x)
+    assert (y - torch.tanh(x)).abs().max() < 3e-7
+    grad = torch.randn(x.shape, generator=torch.Generator().manual_seed(0))
+    (ours,) = torch.autograd.grad(y, x, grad)
+    (theirs,) = torch.autograd.grad(torch.tanh(x), x, grad)
+    assert torch.allclose(ours, theirs, atol=2e-6)
+    wide = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradgradcheck(fast_tanh.tanh, wide)
+    policy = make_agent("HalfCheetahDir")[0].policy
+    assert any(isinstance(m, fast_tanh.Tanh) for m in policy.modules())
 
 
 def test_running_normaliser_matches_numpy_statistics():
