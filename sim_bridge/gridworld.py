@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from fastadapt_ros.spaces import SpaceSpec
-from sim_bridge.task_env import TaskEnv
+from sim_bridge.task_env import ArrayTaskEnv, BatchedDynamics
 
 SIZE = 5
 START = (0, 0)
@@ -19,21 +19,38 @@ ACTION_NAMES = ("stay", "up", "right", "down", "left")
 MOVES = ((0, 0), (0, 1), (1, 0), (0, -1), (-1, 0))
 STEP_REWARD = -0.1
 GOAL_REWARD = 1.0
+_MOVE_ARRAY = np.array(MOVES, dtype=np.float64)
 
 
-class Gridworld(TaskEnv):
+class GridworldDynamics(BatchedDynamics):
+    def reset(self, tasks: np.ndarray) -> np.ndarray:
+        self._goals = np.asarray(tasks, dtype=np.float64)
+        self._positions = np.tile(np.array(START, dtype=np.float64), (len(self._goals), 1))
+        self._at_goal = np.zeros(len(self._goals), dtype=bool)
+        return self._positions.astype(np.float32)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self._positions = np.clip(self._positions + _MOVE_ARRAY[np.asarray(actions, dtype=np.int64)], 0, SIZE - 1)
+        self._at_goal = np.all(self._positions == self._goals, axis=1)
+        return self._positions.astype(np.float32), np.where(self._at_goal, GOAL_REWARD, STEP_REWARD)
+
+    def infos(self) -> dict[str, np.ndarray]:
+        return {"at_goal": self._at_goal}
+
+
+class Gridworld(ArrayTaskEnv):
     env_id = "Gridworld"
     #: Simulated seconds per step (for /clock).
     dt = 1.0
     horizon = 15
     default_episodes_per_task = 4
     task_names = ("goal_x", "goal_y")
+    Dynamics = GridworldDynamics
 
     def __init__(self):
         self.observation_space = gym.spaces.Box(0.0, SIZE - 1.0, shape=(2,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
         self._goal = np.array(GOAL_CELLS[-1], dtype=np.float64)
-        self._position = START  # (x, y) as Python ints: NumPy's clip costs more than the step
 
     @property
     def observation_spec(self) -> SpaceSpec:
@@ -57,18 +74,3 @@ class Gridworld(TaskEnv):
 
     def get_task(self) -> np.ndarray:
         return self._goal.copy()
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self._position = START
-        return self._observation(), {}
-
-    def step(self, action):
-        (dx, dy), (x, y) = MOVES[int(action)], self._position
-        self._position = x, y = min(max(x + dx, 0), SIZE - 1), min(max(y + dy, 0), SIZE - 1)
-        at_goal = bool(x == self._goal[0] and y == self._goal[1])
-        reward = GOAL_REWARD if at_goal else STEP_REWARD
-        return self._observation(), reward, False, False, {"at_goal": at_goal}
-
-    def _observation(self) -> np.ndarray:
-        return np.array(self._position, dtype=np.float32)

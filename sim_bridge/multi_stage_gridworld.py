@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from fastadapt_ros.spaces import SpaceSpec
-from sim_bridge.task_env import TaskEnv
+from sim_bridge.task_env import ArrayTaskEnv, BatchedDynamics
 
 ROOM_X = {"left": 0, "middle": 6, "right": 12}  # each room's lowest x; rooms span y 0-2
 CORRIDORS = tuple((x, 1) for x in (*range(3, 6), *range(9, 12)))
@@ -48,22 +48,47 @@ def all_tasks() -> tuple[tuple[int, ...], ...]:
 
 
 TASKS = all_tasks()
+_MOVE_ARRAY = np.array(MOVES, dtype=np.int64)
+_ON_FLOOR = np.zeros((WIDTH + 2, 3 + 2), dtype=bool)  # [x + 1, y + 1]: a border of wall around the map
+for _x, _y in FLOOR:
+    _ON_FLOOR[_x + 1, _y + 1] = True
 
 
-class MultiStageGridworld(TaskEnv):
+class MultiStageGridworldDynamics(BatchedDynamics):
+    def reset(self, tasks: np.ndarray) -> np.ndarray:
+        self._goals = np.asarray(tasks, dtype=np.int64).reshape(-1, 3, 2)
+        self._positions = np.tile(np.array(START, dtype=np.int64), (len(self._goals), 1))
+        self.reached = np.zeros(len(self._goals), dtype=np.int64)  # goal k is open once k goals were
+        return self._positions.astype(np.float32)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        targets = self._positions + _MOVE_ARRAY[np.asarray(actions, dtype=np.int64)]
+        allowed = _ON_FLOOR[targets[:, 0] + 1, targets[:, 1] + 1]
+        self._positions = np.where(allowed[:, None], targets, self._positions)
+        rewards = np.full(len(targets), STEP_REWARD)
+        for k, goal_reward in enumerate(GOAL_REWARDS):
+            on_goal = (k <= self.reached) & np.all(self._positions == self._goals[:, k], axis=1)
+            rewards[on_goal] = goal_reward
+            self.reached[on_goal] = np.maximum(self.reached[on_goal], k + 1)
+        return self._positions.astype(np.float32), rewards
+
+    def infos(self) -> dict[str, np.ndarray]:
+        return {"goals_reached": self.reached}
+
+
+class MultiStageGridworld(ArrayTaskEnv):
     env_id = "MultiStageGridworld"
     #: Simulated seconds per step (for /clock).
     dt = 1.0
     horizon = 50
     default_episodes_per_task = 1
     task_names = ("g1_x", "g1_y", "g2_x", "g2_y", "g3_x", "g3_y")
+    Dynamics = MultiStageGridworldDynamics
 
     def __init__(self):
         self.observation_space = gym.spaces.Box(0.0, WIDTH - 1.0, shape=(2,), dtype=np.float32)
         self.action_space = gym.spaces.Discrete(len(ACTION_NAMES))
         self._goals = np.array(TASKS[0], dtype=np.int64).reshape(3, 2)
-        self._position = START
-        self._reached = 0  # goals reached so far, in order; goal k is open once k goals were
 
     @property
     def observation_spec(self) -> SpaceSpec:
@@ -94,24 +119,5 @@ class MultiStageGridworld(TaskEnv):
 
     @property
     def goals_reached(self) -> int:
-        return self._reached
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self._position, self._reached = START, 0
-        return self._observation(), {}
-
-    def step(self, action):
-        dx, dy = MOVES[int(action)]
-        target = (self._position[0] + dx, self._position[1] + dy)
-        if target in FLOOR:
-            self._position = target
-        reward = STEP_REWARD
-        for k, goal in enumerate(self._goals):
-            if k <= self._reached and self._position == tuple(goal):
-                reward = GOAL_REWARDS[k]
-                self._reached = max(self._reached, k + 1)
-        return self._observation(), reward, False, False, {"goals_reached": self._reached}
-
-    def _observation(self) -> np.ndarray:
-        return np.array(self._position, dtype=np.float32)
+        """Goals reached so far in this episode, in order."""
+        return int(self._dynamics.reached[0])

@@ -12,24 +12,48 @@
 """
 from __future__ import annotations
 
-import abc
-
 import gymnasium as gym
 import numpy as np
 
 from fastadapt_ros.spaces import SpaceSpec
-from sim_bridge.task_env import TaskEnv
+from sim_bridge.task_env import ArrayTaskEnv, BatchedDynamics
 
 GOAL_RADIUS = 0.2
 MAX_STEP = 0.1
 
 
-def sparse_goal_reward(position: np.ndarray, goal: np.ndarray) -> float:
-    distance = float(np.linalg.norm(position - goal))
-    return 1.0 - distance if distance <= GOAL_RADIUS else 0.0
+def sparse_goal_reward(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    distance = np.hypot(positions[..., 0] - goals[..., 0], positions[..., 1] - goals[..., 1])
+    return np.where(distance <= GOAL_RADIUS, 1.0 - distance, 0.0)
 
 
-class _PointRobot(TaskEnv):
+def dense_goal_reward(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    return -np.hypot(positions[..., 0] - goals[..., 0], positions[..., 1] - goals[..., 1])
+
+
+class _PointRobotDynamics(BatchedDynamics):
+    #: The reward at positions [N, 2] for goals [N, 2].
+    reward: staticmethod
+
+    def reset(self, tasks: np.ndarray) -> np.ndarray:
+        self._goals = np.asarray(tasks, dtype=np.float64)
+        self._positions = np.zeros_like(self._goals)
+        return self._positions.astype(np.float32)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self._positions = self._positions + np.clip(np.asarray(actions, dtype=np.float64), -MAX_STEP, MAX_STEP)
+        return self._positions.astype(np.float32), self.reward(self._positions, self._goals)
+
+
+class SparsePointRobotDynamics(_PointRobotDynamics):
+    reward = staticmethod(sparse_goal_reward)
+
+
+class Navigation2DDynamics(_PointRobotDynamics):
+    reward = staticmethod(dense_goal_reward)
+
+
+class _PointRobot(ArrayTaskEnv):
     #: Simulated seconds per step (for /clock).
     dt = 1.0
     horizon = 100
@@ -39,7 +63,6 @@ class _PointRobot(TaskEnv):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-MAX_STEP, MAX_STEP, shape=(2,), dtype=np.float32)
         self._goal = np.array([1.0, 0.0])
-        self._position = np.zeros(2)
 
     @property
     def observation_spec(self) -> SpaceSpec:
@@ -52,22 +75,10 @@ class _PointRobot(TaskEnv):
     def get_task(self) -> np.ndarray:
         return self._goal.copy()
 
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self._position = np.zeros(2)
-        return self._position.astype(np.float32), {}
-
-    def step(self, action):
-        self._position = self._position + np.clip(np.asarray(action, dtype=np.float64), -MAX_STEP, MAX_STEP)
-        return self._position.astype(np.float32), self.reward(), False, False, {}
-
-    @abc.abstractmethod
-    def reward(self) -> float:
-        """The reward at the current position."""
-
 
 class SparsePointRobot(_PointRobot):
     env_id = "SparsePointRobot"
+    Dynamics = SparsePointRobotDynamics
     default_episodes_per_task = 3
 
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
@@ -80,12 +91,10 @@ class SparsePointRobot(_PointRobot):
             raise ValueError(f"SparsePointRobot goal {task} is not on the upper unit semicircle")
         self._goal = task
 
-    def reward(self) -> float:
-        return sparse_goal_reward(self._position, self._goal)
-
 
 class Navigation2D(_PointRobot):
     env_id = "Navigation2D"
+    Dynamics = Navigation2DDynamics
     #: As the thesis evaluates CAVIA and MAML: 20 episodes before the inner step, 20 after it.
     default_episodes_per_task = 40
     GOAL_RANGE = 0.5
@@ -99,5 +108,3 @@ class Navigation2D(_PointRobot):
             raise ValueError(f"Navigation2D goal {task} is outside [-0.5, 0.5]^2")
         self._goal = task
 
-    def reward(self) -> float:
-        return -float(np.linalg.norm(self._position - self._goal))

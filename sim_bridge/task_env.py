@@ -104,6 +104,43 @@ class TaskEnv(gym.Env, abc.ABC):
         return task
 
 
+class BatchedDynamics(abc.ABC):
+    """A task distribution's dynamics for N environments at once, as arrays.
+
+    For the distributions whose state is a few numbers per environment and whose episodes all
+    start in one place: the trainer steps its environments in one call rather than a Python loop
+    over them, and the single environment (``ArrayTaskEnv``, the sim node's) is a batch of one, so
+    both run the same code.
+    """
+
+    @abc.abstractmethod
+    def reset(self, tasks: np.ndarray) -> np.ndarray:
+        """Start an episode in every environment, on its task [N, task size]: observations [N, D]."""
+
+    @abc.abstractmethod
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Actions [N] (discrete) or [N, A]: observations [N, D] and rewards [N]."""
+
+    def infos(self) -> dict[str, np.ndarray]:
+        """Per-environment facts about the last step, one [N] array each (a step's ``info``)."""
+        return {}
+
+
+class ArrayTaskEnv(TaskEnv):
+    """A task environment that runs its ``Dynamics`` for a batch of one."""
+
+    Dynamics: type[BatchedDynamics]
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._dynamics = self.Dynamics()
+        return self._dynamics.reset(self.get_task()[None])[0], {}
+
+    def step(self, action):
+        obs, rewards = self._dynamics.step(np.asarray(action)[None])
+        return obs[0], float(rewards[0]), False, False, {k: v[0].item() for k, v in self._dynamics.infos().items()}
+
+
 class DirectionTaskMixin:
     """Tasks "run forwards" (+1) and "run backwards" (-1), equally likely."""
 

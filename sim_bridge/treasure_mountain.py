@@ -13,13 +13,11 @@ on the mountain top (|p| <= 0.1) and zeros elsewhere. Walking the circle finds t
 """
 from __future__ import annotations
 
-import math
-
 import gymnasium as gym
 import numpy as np
 
 from fastadapt_ros.spaces import SpaceSpec
-from sim_bridge.task_env import TaskEnv
+from sim_bridge.task_env import ArrayTaskEnv, BatchedDynamics
 
 TREASURE_CIRCLE_RADIUS = 1.0
 MOUNTAIN_RADIUS = 0.5
@@ -33,29 +31,46 @@ MAX_STEP = 0.1
 START = (0.0, -1.0)
 
 
-def treasure_mountain_reward(position: np.ndarray, treasure: np.ndarray) -> float:
-    # math.hypot, not np.linalg.norm: this runs at every training step, on two numbers
-    radius = math.hypot(position[0], position[1])
-    if math.hypot(position[0] - treasure[0], position[1] - treasure[1]) <= TREASURE_RADIUS:
-        return TREASURE_REWARD
-    if radius <= MOUNTAIN_RADIUS:
-        return MOUNTAIN_PENALTY + radius
-    return TIME_PENALTY - max(0.0, radius - TREASURE_CIRCLE_RADIUS)
+def treasure_mountain_reward(positions: np.ndarray, treasures: np.ndarray) -> np.ndarray:
+    """The reward at positions [..., 2] for treasures [..., 2]."""
+    radius = np.hypot(positions[..., 0], positions[..., 1])
+    offset = positions - treasures
+    at_treasure = np.hypot(offset[..., 0], offset[..., 1]) <= TREASURE_RADIUS
+    return np.where(at_treasure, TREASURE_REWARD,
+                    np.where(radius <= MOUNTAIN_RADIUS, MOUNTAIN_PENALTY + radius,
+                             TIME_PENALTY - np.maximum(0.0, radius - TREASURE_CIRCLE_RADIUS)))
 
 
-class TreasureMountain(TaskEnv):
+class TreasureMountainDynamics(BatchedDynamics):
+    def reset(self, tasks: np.ndarray) -> np.ndarray:
+        self._treasures = np.asarray(tasks, dtype=np.float64)
+        self._positions = np.tile(np.array(START), (len(self._treasures), 1))
+        return self._observations()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        steps = np.clip(np.asarray(actions, dtype=np.float64), -MAX_STEP, MAX_STEP)
+        self._positions = np.clip(self._positions + steps, -WALL, WALL)
+        return self._observations(), treasure_mountain_reward(self._positions, self._treasures)
+
+    def _observations(self) -> np.ndarray:
+        on_top = np.hypot(self._positions[:, 0], self._positions[:, 1]) <= MOUNTAIN_TOP_RADIUS
+        hints = np.where(on_top[:, None], self._treasures, 0.0)
+        return np.concatenate((self._positions, hints), axis=1).astype(np.float32)
+
+
+class TreasureMountain(ArrayTaskEnv):
     env_id = "TreasureMountain"
     #: Simulated seconds per step (for /clock).
     dt = 1.0
     horizon = 100
     default_episodes_per_task = 1
     task_names = ("treasure_x", "treasure_y")
+    Dynamics = TreasureMountainDynamics
 
     def __init__(self):
         self.observation_space = gym.spaces.Box(-WALL, WALL, shape=(4,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-MAX_STEP, MAX_STEP, shape=(2,), dtype=np.float32)
         self._treasure = np.array([1.0, 0.0])
-        self._position = np.array(START)
 
     @property
     def observation_spec(self) -> SpaceSpec:
@@ -77,21 +92,3 @@ class TreasureMountain(TaskEnv):
 
     def get_task(self) -> np.ndarray:
         return self._treasure.copy()
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self._position = np.array(START)
-        return self._observation(), {}
-
-    def step(self, action):
-        step = np.minimum(np.maximum(np.asarray(action, dtype=np.float64), -MAX_STEP), MAX_STEP)
-        self._position = np.minimum(np.maximum(self._position + step, -WALL), WALL)
-        reward = treasure_mountain_reward(self._position, self._treasure)
-        return self._observation(), reward, False, False, {}
-
-    def _observation(self) -> np.ndarray:
-        observation = np.zeros(4, dtype=np.float32)
-        observation[:2] = self._position
-        if math.hypot(self._position[0], self._position[1]) <= MOUNTAIN_TOP_RADIUS:
-            observation[2:] = self._treasure
-        return observation

@@ -3,10 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from sim_bridge import gridworld
 from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.registry import ENV_IDS, make_env
+from training.vec_env import VecBAMDP
 
 MUJOCO = ("HalfCheetahDir", "HalfCheetahVel", "AntDir", "AntGoal")
 
@@ -219,6 +221,46 @@ def test_bamdp_fixed_task_and_restart(envs):
         MultiEpisodeEnv(env, episodes_per_task=2, fixed_task=[0.3])
     with pytest.raises(ValueError):
         MultiEpisodeEnv(env, episodes_per_task=0)
+
+
+ARRAY_ENVS = ("Gridworld", "MultiStageGridworld", "TreasureMountain", "SparsePointRobot", "Navigation2D")
+
+
+@pytest.mark.parametrize("env_id", ARRAY_ENVS)
+def test_array_dynamics_step_the_batch_as_each_env_alone(env_id):
+    """The trainer's batched step against one BAMDP after another, over tasks, episodes and
+    (where the distribution has them) goals reached: the same observations, rewards, ends and infos."""
+    n, k = 16, 2
+    batch = VecBAMDP(env_id, n, k, seed=3)
+    assert batch._dynamics is not None
+    alone = [MultiEpisodeEnv(make_env(env_id), k, seed=3 * 10_000 + i) for i in range(n)]
+    rng = np.random.default_rng(0)
+    spec = batch.action_spec
+    rewards_seen = set()
+    for task in range(3):
+        obs, new_task = batch.start_tasks()
+        results = [env.start_task() for env in alone]
+        for episode in range(k):
+            if episode:
+                obs, new_task = batch.next_episodes()
+                results = [env.next_episode() for env in alone]
+            assert np.array_equal(obs.numpy(), np.stack([r.obs for r in results]).astype(np.float32))
+            assert new_task.tolist() == [r.new_task for r in results]
+            for _ in range(batch.horizon):
+                if spec.is_discrete:
+                    actions = rng.integers(len(spec.names), size=n)
+                else:  # towards the goal with noise, past the clipping bounds at times
+                    heading = (batch.tasks() - obs[:, :2]).numpy()
+                    heading /= np.linalg.norm(heading, axis=1, keepdims=True) + 1e-9
+                    actions = (0.1 * heading + rng.uniform(-0.08, 0.08, size=(n, 2))).astype(np.float32)
+                obs, rewards, done = batch.step(torch.as_tensor(actions))
+                results = [env.step(a) for env, a in zip(alone, actions)]
+                assert np.array_equal(obs.numpy(), np.stack([r.obs for r in results]).astype(np.float32))
+                assert np.array_equal(rewards.numpy(), np.array([r.reward for r in results], dtype=np.float32))
+                assert done == results[0].done and {r.done for r in results} == {done}
+                assert batch.last_infos == [r.info for r in results]
+                rewards_seen.update(np.unique(rewards.numpy()).tolist())
+    assert len(rewards_seen) >= (2 if spec.is_discrete else 50)  # goals reached, not only steps
 
 
 def test_unknown_env_names_the_choices():

@@ -1,7 +1,9 @@
 """Many BAMDPs of one task distribution stepped together in one process, as batched tensors.
 
 All environments share the horizon and none terminates early, so episode and BAMDP boundaries
-fall on the same step everywhere; the rollout relies on that and checks it.
+fall on the same step everywhere; the rollout relies on that and checks it. A distribution with
+array dynamics (``ArrayTaskEnv``) is stepped for all environments in one call; the others one
+environment after another.
 """
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import torch
 
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
 from sim_bridge.registry import make_env
+from sim_bridge.task_env import ArrayTaskEnv
 
 
 class VecBAMDP:
@@ -35,8 +38,11 @@ class VecBAMDP:
         self.bamdp_steps = episodes_per_task * first.horizon
         self.reports_success = first.reports_success
         self.other_agent_actions = first.other_agent_actions
-        #: Each env's info of the last step (Meta-World's carries ``success``).
-        self.last_infos: list[dict] = []
+        #: The environments' dynamics as arrays, where the distribution has them: the per-env
+        #: wrappers then only draw tasks and count episodes.
+        self._dynamics = type(first).Dynamics() if isinstance(first, ArrayTaskEnv) else None
+        self._t = 0
+        self._last_results: list[StepResult] = []
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -56,15 +62,28 @@ class VecBAMDP:
         Returns next observations [N, D], rewards [N] and whether the episode ended.
         """
         values = actions.numpy()
+        if self._dynamics is not None:
+            obs, rewards = self._dynamics.step(values)
+            self._t += 1
+            return (torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(rewards, dtype=torch.float32),
+                    self._t >= self.horizon)
         if self.action_spec.is_discrete:
             results = [env.step(int(a)) for env, a in zip(self.envs, values)]
         else:
             results = [env.step(a.astype(np.float64)) for env, a in zip(self.envs, values)]
-        self.last_infos = [r.info for r in results]
+        self._last_results = results
         done = {r.done for r in results}
         if len(done) != 1:
             raise RuntimeError("episodes ended on different steps: all envs must share one fixed horizon")
         return self._obs(results), torch.tensor([r.reward for r in results], dtype=torch.float32), done.pop()
+
+    @property
+    def last_infos(self) -> list[dict]:
+        """Each env's info of the last step (Meta-World's carries ``success``)."""
+        if self._dynamics is not None:
+            infos = self._dynamics.infos()
+            return [{k: v[i].item() for k, v in infos.items()} for i in range(len(self))]
+        return [r.info for r in self._last_results]
 
     def other_actions(self) -> torch.Tensor:
         """The other agent's move in every env's last step, [N] (where there is another agent)."""
@@ -83,4 +102,9 @@ class VecBAMDP:
         return torch.as_tensor(np.stack([r.obs for r in results]), dtype=torch.float32)
 
     def _starts(self, results: list[StepResult]):
-        return self._obs(results), torch.tensor([r.new_task for r in results])
+        new_task = torch.tensor([r.new_task for r in results])
+        if self._dynamics is None:
+            return self._obs(results), new_task
+        self._t = 0
+        obs = self._dynamics.reset(np.stack([env.task for env in self.envs]))
+        return torch.as_tensor(obs, dtype=torch.float32), new_task
