@@ -3,7 +3,8 @@
     python benchmarks/trainer_speed.py [--env ML1Reach] [--iterations 3] [--algorithm varibad] [--set KEY=VALUE]
                                        [--pytorch-step]
 
-Prints the environment's step alone (one env, random actions: the simulator's limit), then the
+Prints the environments' step alone (as many as the trainer steps, stepped as it steps them, with
+random actions: the simulator's limit), then the
 trainer at the env's thesis settings: frames/s, and each iteration split into the rollout
 (environment steps plus the batched agent step), the VAE update and the PPO update.
 ``--pytorch-step`` steps the agent in PyTorch during rollouts instead of in NumPy.
@@ -16,28 +17,29 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim_bridge.bamdp import MultiEpisodeEnv  # noqa: E402
-from sim_bridge.registry import make_env  # noqa: E402
 from training.config import apply_overrides, default_config  # noqa: E402
 from training.meta_train import Trainer  # noqa: E402
+from training.vec_env import VecBAMDP  # noqa: E402
 
 
-def env_steps_per_second(env_id: str, steps: int) -> float:
-    env = make_env(env_id)
-    bamdp, rng = MultiEpisodeEnv(env, 1, seed=0), np.random.default_rng(0)
-    bamdp.start_task()
-    spec = env.action_spec
-    # Drawn before the clock starts: drawing one costs more than a cheap environment's step.
-    actions = (rng.integers(spec.n, size=steps) if spec.is_discrete
-               else rng.uniform(spec.low, spec.high, size=(steps, len(spec.low))))
+def env_steps_per_second(env_id: str, num_envs: int, steps: int) -> float:
+    """Environment steps per second of ``num_envs`` environments stepped together, ``steps`` times."""
+    envs, rng = VecBAMDP(env_id, num_envs, 1, seed=0), np.random.default_rng(0)
+    envs.start_tasks()
+    spec = envs.action_spec
+    # Drawn before the clock starts: drawing them costs more than a cheap environment's step.
+    shape = (steps, num_envs) if spec.is_discrete else (steps, num_envs, len(spec.low))
+    actions = torch.as_tensor(rng.integers(spec.n, size=shape) if spec.is_discrete
+                              else rng.uniform(spec.low, spec.high, size=shape).astype(np.float32))
     start = time.perf_counter()
     for action in actions:
-        if bamdp.step(action).done:
-            bamdp.next_episode()
-    return steps / (time.perf_counter() - start)
+        if envs.step(action)[2]:
+            envs.next_episodes()
+    return steps * num_envs / (time.perf_counter() - start)
 
 
 def main(argv=None) -> None:
@@ -60,8 +62,9 @@ def main(argv=None) -> None:
                                   *args.set])
     except ValueError as error:  # an unknown env, algorithm or config field, or a bad value
         parser.error(str(error))
-    alone = env_steps_per_second(args.env, 3000)
-    print(f"{args.env} step alone (one env, random actions): {alone:,.0f} steps/s")
+    alone = env_steps_per_second(args.env, config.ppo.num_processes, max(1, 3000 // config.ppo.num_processes))
+    print(f"{args.env} step alone ({config.ppo.num_processes} envs as the trainer steps them, random actions): "
+          f"{alone:,.0f} env steps/s")
     trainer = Trainer(config)
     trainer.use_numpy_step &= not args.pytorch_step
     frames = config.ppo.num_processes * config.ppo.num_steps
