@@ -30,26 +30,29 @@ class _HalfCheetahTaskEnv(MujocoRobotMixin, TaskEnv, HalfCheetahEnv):
         HalfCheetahEnv.__init__(self, ctrl_cost_weight=CTRL_COST_WEIGHT)
         size = len(self._observation_names())
         self.observation_space = Box(-np.inf, np.inf, shape=(size,), dtype=np.float64)
+        # Looked up once: by name, at every step, it cost a tenth of the step.
+        self._torso = self.model.body("torso").id
+        self._step_seconds = self.dt
 
     def _observation_names(self) -> list[str]:
         return qpos_names(self.model)[1:] + qvel_names(self.model) + ["torso/x", "torso/y", "torso/z"]
 
     def _get_obs(self):
-        torso = self.data.body("torso").xpos
-        return np.concatenate((self.data.qpos[1:], self.data.qvel, torso))
+        return np.concatenate((self.data.qpos[1:], self.data.qvel, self.data.xpos[self._torso]))
 
     @abc.abstractmethod
     def task_reward(self, forward_velocity: float, x: float) -> float:
         """The task-dependent part of the reward, given the velocity and the x reached."""
 
     def step(self, action):
-        x_before = self.data.qpos[0]
+        action = np.asarray(action, dtype=np.float64)
+        x_before = float(self.data.qpos[0])
         self.do_simulation(action, self.frame_skip)
-        forward_velocity = (self.data.qpos[0] - x_before) / self.dt
-        ctrl_cost = self.control_cost(action)
-        reward = self.task_reward(forward_velocity, float(self.data.qpos[0])) - ctrl_cost
-        info = {"x_position": float(self.data.qpos[0]), "x_velocity": forward_velocity,
-                "reward_ctrl": -ctrl_cost}
+        x = float(self.data.qpos[0])
+        forward_velocity = (x - x_before) / self._step_seconds
+        ctrl_cost = CTRL_COST_WEIGHT * float(action @ action)
+        reward = self.task_reward(forward_velocity, x) - ctrl_cost
+        info = {"x_position": x, "x_velocity": forward_velocity, "reward_ctrl": -ctrl_cost}
         return self._get_obs(), reward, False, False, info
 
 
