@@ -34,6 +34,28 @@ def _decode(trunk: nn.Sequential, head: nn.Linear, latent: torch.Tensor,
     return x
 
 
+def take_cells(per_cell: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+    """per_cell[..., cell]: per_cell [..., C] and the cell indices [...] broadcast against each other.
+
+    Along the dimensions where only the cells vary (the ELBO looks up every step's cell in each
+    latent's output) the cells are gathered from one row rather than the row broadcast to them:
+    gathered from the broadcast, the gradient was a zero-filled tensor of the whole broadcast
+    shape times C, most of a Gridworld VAE update.
+    """
+    shape = torch.broadcast_shapes(per_cell.shape[:-1], cell.shape)
+    n = len(shape)
+    per_cell = per_cell.reshape((1,) * (n + 1 - per_cell.dim()) + per_cell.shape)
+    cell = cell.reshape((1,) * (n - cell.dim()) + cell.shape)
+    only_cells = [d for d in range(n) if per_cell.shape[d] == 1 < shape[d]]
+    rest = [d for d in range(n) if d not in only_cells]
+    rest_shape = [shape[d] for d in rest]
+    order = rest + only_cells
+    rows = per_cell.squeeze(only_cells).expand(*rest_shape, per_cell.shape[-1])
+    index = cell.expand(shape).permute(order).reshape(*rest_shape, -1)
+    picked = rows.gather(-1, index).reshape(*rest_shape, *(shape[d] for d in only_cells))
+    return picked.permute([order.index(d) for d in range(n)])
+
+
 class RewardDecoder(nn.Module):
     """p(r | m, s, a, s'): reward from a latent task sample and the transition."""
 
@@ -85,10 +107,7 @@ class RewardDecoder(nn.Module):
         Inputs broadcast against each other, so one latent can decode many transitions.
         """
         if self.arch.cell_grid:
-            per_cell = self.head(self.trunk(latent))
-            cell = self.cell_of(next_obs)
-            shape = torch.broadcast_shapes(per_cell.shape[:-1], cell.shape)
-            return per_cell.expand(*shape, per_cell.shape[-1]).gather(-1, cell.expand(shape)[..., None]).squeeze(-1)
+            return take_cells(self.head(self.trunk(latent)), self.cell_of(next_obs))
         transition = [F.relu(self.state_embedding(next_obs))]
         if self.arch.input_prev_state:
             transition.append(F.relu(self.state_embedding(prev_obs)))

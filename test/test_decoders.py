@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointInfo, load_checkpoint, save_checkpoint
-from fastadapt_ros.reward_decoder import RewardDecoder
+from fastadapt_ros.reward_decoder import RewardDecoder, take_cells
 from sim_bridge.registry import make_env
 from training.config import apply_overrides, default_config
 from training.meta_train import Trainer
@@ -62,6 +62,24 @@ def test_a_per_cell_decoder_reads_the_next_states_cell_from_the_latents_outputs(
         RewardDecoder(arch.reward_decoder, 5, 3, 5)
     with pytest.raises(ValueError, match="reads raw states: vae_normalised_states must be off"):
         Agent(replace(arch, vae_normalised_states=True), env.observation_spec, env.action_spec)
+
+
+@pytest.mark.parametrize("outputs_shape,cells_shape", [
+    ((7, 1, 5, 25), (1, 6, 5)),  # the ELBO's: every step's cell from every latent
+    ((5, 25), (5,)), ((25,), (3, 4)), ((3, 1, 25), (4,)), ((2, 3, 4, 25), (3, 1)), ((1, 1, 25), (2, 3)),
+])
+def test_cells_are_taken_as_from_the_broadcast_outputs_with_the_same_gradients(outputs_shape, cells_shape):
+    generator = torch.Generator().manual_seed(0)
+    outputs = torch.randn(outputs_shape, generator=generator, requires_grad=True)
+    cells = torch.randint(25, cells_shape, generator=generator)
+    shape = torch.broadcast_shapes(outputs.shape[:-1], cells.shape)
+    expected = outputs.expand(*shape, 25).gather(-1, cells.expand(shape)[..., None]).squeeze(-1)
+    taken = take_cells(outputs, cells)
+    assert taken.shape == shape and torch.equal(taken, expected)
+    weights = torch.randn(shape, generator=generator)
+    (ours,) = torch.autograd.grad((taken * weights).sum(), outputs)
+    (theirs,) = torch.autograd.grad((expected * weights).sum(), outputs)
+    torch.testing.assert_close(ours, theirs)
 
 
 def test_the_state_decoder_equals_its_mlp_on_broadcast_inputs(agent):
