@@ -26,9 +26,9 @@ from training.meta_train import Trainer  # noqa: E402
 from training.vec_env import VecBAMDP  # noqa: E402
 
 
-def env_steps_per_second(env_id: str, num_envs: int, steps: int) -> float:
+def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int) -> float:
     """Environment steps per second of ``num_envs`` environments stepped together, ``steps`` times."""
-    envs, rng = VecBAMDP(env_id, num_envs, 1, seed=0), np.random.default_rng(0)
+    envs, rng = VecBAMDP(env_id, num_envs, 1, seed=0, threads=threads), np.random.default_rng(0)
     envs.start_tasks()
     spec = envs.action_spec
     # Drawn before the clock starts: drawing them costs more than a cheap environment's step.
@@ -47,7 +47,8 @@ def main(argv=None) -> None:
     parser.add_argument("--env", default="ML1Reach")
     parser.add_argument("--algorithm", default="varibad")
     parser.add_argument("--iterations", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (training runs use 1 or 2)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="the trainer's num_threads: torch's and the environments' (training runs use 1 or 2)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, as meta_train's --set (repeatable)")
     parser.add_argument("--pytorch-step", action="store_true",
@@ -62,7 +63,8 @@ def main(argv=None) -> None:
                                   *args.set])
     except ValueError as error:  # an unknown env, algorithm or config field, or a bad value
         parser.error(str(error))
-    alone = env_steps_per_second(args.env, config.ppo.num_processes, max(1, 3000 // config.ppo.num_processes))
+    alone = env_steps_per_second(args.env, config.ppo.num_processes, max(1, 3000 // config.ppo.num_processes),
+                                 args.threads)
     print(f"{args.env} step alone ({config.ppo.num_processes} envs as the trainer steps them, random actions): "
           f"{alone:,.0f} env steps/s")
     trainer = Trainer(config)

@@ -263,6 +263,24 @@ def test_array_dynamics_step_the_batch_as_each_env_alone(env_id):
     assert len(rewards_seen) >= (2 if spec.is_discrete else 50)  # goals reached, not only steps
 
 
+@pytest.mark.parametrize("env_id", ["HalfCheetahDir", "TreasureHunt"])
+def test_environments_stepped_in_threads_step_as_in_one(env_id):
+    one, two = (VecBAMDP(env_id, 5, 2, seed=1, threads=threads) for threads in (1, 2))
+    assert two._pool is not None
+    rng = np.random.default_rng(0)
+    for batch in (one, two):
+        batch.start_tasks()
+    spec = one.action_spec
+    for _ in range(2 * one.horizon):
+        actions = torch.as_tensor(rng.integers(spec.n, size=5) if spec.is_discrete
+                                  else rng.uniform(-1, 1, size=(5, len(spec.low))).astype(np.float32))
+        (obs_1, rewards_1, done_1), (obs_2, rewards_2, done_2) = one.step(actions), two.step(actions)
+        assert torch.equal(obs_1, obs_2) and torch.equal(rewards_1, rewards_2) and done_1 == done_2
+        assert one.last_infos == two.last_infos
+        if done_1:
+            assert all(torch.equal(a, b) for a, b in zip(one.next_episodes(), two.next_episodes()))
+
+
 def test_unknown_env_names_the_choices():
     with pytest.raises(ValueError, match="HalfCheetahDir"):
         make_env("HalfCheetahBackflip")

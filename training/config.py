@@ -157,7 +157,7 @@ class TrainConfig:
     #: Let the RL loss train the encoder too (recomputing beliefs through time): RL², or an
     #: ablation of variBAD (thesis B.2). The rollout length must then be a multiple of the BAMDP's.
     rl_loss_through_encoder: bool = False
-    #: Torch threads for training (the machine has 2 cores).
+    #: Threads for training: torch's, and the environments' steps (MuJoCo's run in parallel).
     num_threads: int = 2
     #: A checkpoint whose agent (networks and normalisers) the run starts from instead of a new
     #: one, e.g. a snapshot, to go on from one stage of a run under other settings; the

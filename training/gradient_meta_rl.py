@@ -117,9 +117,9 @@ def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
 class EpisodeSampler:
     """Episodes of given tasks, ``rollouts`` per task, stepped together in one process."""
 
-    def __init__(self, env_id: str, tasks: int, rollouts: int, seed: int):
+    def __init__(self, env_id: str, tasks: int, rollouts: int, seed: int, threads: int = 1):
         self.tasks, self.rollouts = tasks, rollouts
-        self.envs = VecBAMDP(env_id, tasks * rollouts, 1, seed)
+        self.envs = VecBAMDP(env_id, tasks * rollouts, 1, seed, threads=threads)
         space = self.envs.action_spec
         self.low, self.high = (torch.as_tensor(b, dtype=torch.float32) for b in (space.low, space.high))
         self.horizon = self.envs.horizon
@@ -154,7 +154,8 @@ class GradientMetaTrainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.task_rng = np.random.default_rng(config.seed)
         arch = config.policy
-        self.sampler = EpisodeSampler(config.env_id, config.tasks_per_batch, arch.rollouts_per_step, config.seed)
+        self.sampler = EpisodeSampler(config.env_id, config.tasks_per_batch, arch.rollouts_per_step, config.seed,
+                                      threads=config.num_threads)
         spec = self.sampler.envs
         self.observation_spec, self.action_spec = spec.observation_spec, spec.action_spec
         self.policy = ContextPolicy(arch, self.observation_spec.size, self.action_spec.network_size)

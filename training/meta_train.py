@@ -57,7 +57,8 @@ class Trainer:
         torch.set_num_threads(config.num_threads)
         keep_freed_memory()
         self.generator = torch.Generator().manual_seed(config.seed)
-        self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed)
+        self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed,
+                             threads=config.num_threads)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
         decoders = [m for m in (self.agent.reward_decoder, self.agent.state_decoder, self.agent.action_decoder)

@@ -3,9 +3,11 @@
 All environments share the horizon and none terminates early, so episode and BAMDP boundaries
 fall on the same step everywhere; the rollout relies on that and checks it. A distribution with
 array dynamics (``ArrayTaskEnv``) is stepped for all environments in one call; the others one
-environment after another.
+environment after another, in ``threads`` threads (MuJoCo releases the GIL while it steps).
 """
 from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -17,10 +19,11 @@ from sim_bridge.task_env import ArrayTaskEnv
 
 class VecBAMDP:
     def __init__(self, env_id: str, num_envs: int, episodes_per_task: int, seed: int, held_out: bool = False,
-                 fixed_tasks: np.ndarray | None = None):
+                 fixed_tasks: np.ndarray | None = None, threads: int = 1):
         """``held_out``: draw tasks from the distribution's held-out test set, where it has one.
         ``fixed_tasks`` [num_envs, task size]: env i runs task i throughout, in the support or not
-        (for probes that move a task off the distribution)."""
+        (for probes that move a task off the distribution). ``threads``: step the environments in
+        that many threads, each its share of them (the same steps: each env's depend on it alone)."""
         if fixed_tasks is not None and len(fixed_tasks) != num_envs:
             raise ValueError(f"{len(fixed_tasks)} fixed tasks for {num_envs} environments")
         self.envs = []
@@ -43,6 +46,9 @@ class VecBAMDP:
         self._dynamics = type(first).Dynamics() if isinstance(first, ArrayTaskEnv) else None
         self._t = 0
         self._last_results: list[StepResult] = []
+        threads = min(threads, num_envs) if self._dynamics is None else 1
+        self._shares = [list(share) for share in np.array_split(np.arange(num_envs), threads)]
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="env") if threads > 1 else None
 
     def __len__(self) -> int:
         return len(self.envs)
@@ -67,10 +73,12 @@ class VecBAMDP:
             self._t += 1
             return (torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(rewards, dtype=torch.float32),
                     self._t >= self.horizon)
-        if self.action_spec.is_discrete:
-            results = [env.step(int(a)) for env, a in zip(self.envs, values)]
+        actions = [int(a) for a in values] if self.action_spec.is_discrete else list(values.astype(np.float64))
+        if self._pool is None:
+            results = [env.step(a) for env, a in zip(self.envs, actions)]
         else:
-            results = [env.step(a.astype(np.float64)) for env, a in zip(self.envs, values)]
+            shares = self._pool.map(lambda share: [self.envs[i].step(actions[i]) for i in share], self._shares)
+            results = [result for share in shares for result in share]
         self._last_results = results
         done = {r.done for r in results}
         if len(done) != 1:
