@@ -47,8 +47,7 @@ def main(argv=None) -> None:
     parser.add_argument("--env", default="ML1Reach")
     parser.add_argument("--algorithm", default="varibad")
     parser.add_argument("--iterations", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1,
-                        help="the trainer's num_threads: torch's and the environments' (training runs use 1 or 2)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (training runs use 1 or 2)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, as meta_train's --set (repeatable)")
     parser.add_argument("--pytorch-step", action="store_true",
@@ -64,7 +63,7 @@ def main(argv=None) -> None:
     except ValueError as error:  # an unknown env, algorithm or config field, or a bad value
         parser.error(str(error))
     alone = env_steps_per_second(args.env, config.ppo.num_processes, max(1, 3000 // config.ppo.num_processes),
-                                 args.threads)
+                                 config.env_threads)
     print(f"{args.env} step alone ({config.ppo.num_processes} envs as the trainer steps them, random actions): "
           f"{alone:,.0f} env steps/s")
     trainer = Trainer(config)
@@ -86,7 +85,8 @@ def main(argv=None) -> None:
     env_share = frames / alone / np.mean(parts["rollout"])
     step = "NumPy" if trainer.use_numpy_step else "PyTorch"
     print(f"trainer ({args.algorithm}, {config.ppo.num_processes} x {config.ppo.num_steps} steps per iteration, "
-          f"{args.threads} thread(s), agent stepped in {step}): {frames / total:,.0f} frames/s, "
+          f"{args.threads} thread(s), {config.env_threads} env thread(s), agent stepped in {step}): "
+          f"{frames / total:,.0f} frames/s, "
           f"{total:.2f} s per iteration")
     for name, times in parts.items():
         print(f"  {name}: {np.mean(times):.2f} s ({np.mean(times) / total:.0%})")

@@ -59,6 +59,10 @@ def test_a_run_that_cannot_start_says_why_in_one_line_and_writes_nothing(tmp_pat
                                               "--out", str(tmp_path / "run")], capsys)
     assert code == 1 and "no such checkpoint file" in one_error_line(err)
     assert not (tmp_path / "run").exists()
+    code, _, err = run_main(meta_train.main, ["--env", "HalfCheetahDir", "--set", "env_threads=0",
+                                              "--out", str(tmp_path / "run")], capsys)
+    assert code == 1 and "env_threads must be at least 1, got 0" in one_error_line(err)
+    assert not (tmp_path / "run").exists()
 
 
 def test_help_lists_the_environments_and_algorithms_and_how_to_see_the_config_keys(capsys):

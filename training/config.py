@@ -157,8 +157,12 @@ class TrainConfig:
     #: Let the RL loss train the encoder too (recomputing beliefs through time): RL², or an
     #: ablation of variBAD (thesis B.2). The rollout length must then be a multiple of the BAMDP's.
     rl_loss_through_encoder: bool = False
-    #: Threads for training: torch's, and the environments' steps (MuJoCo's run in parallel).
+    #: Torch threads for training (the machine has 2 cores).
     num_threads: int = 2
+    #: Threads that step the environments, each its share (MuJoCo releases the GIL while it
+    #: steps). It pays where MuJoCo's step dominates (AntDir: 2x the steps, the trainer 1.3x on two
+    #: cores) and costs where the step is mostly Python (HalfCheetah, Meta-World: 0.6-0.8x).
+    env_threads: int = 1
     #: A checkpoint whose agent (networks and normalisers) the run starts from instead of a new
     #: one, e.g. a snapshot, to go on from one stage of a run under other settings; the
     #: optimisers, buffers, bonuses and frame count start afresh. Empty: a new agent.

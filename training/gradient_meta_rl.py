@@ -69,6 +69,8 @@ class GradientMetaConfig:
     #: Wall-clock seconds between saves of the training state (and at the end and on a signal).
     save_period_s: float = 120.0
     num_threads: int = 2
+    #: As TrainConfig.env_threads.
+    env_threads: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -155,7 +157,7 @@ class GradientMetaTrainer:
         self.task_rng = np.random.default_rng(config.seed)
         arch = config.policy
         self.sampler = EpisodeSampler(config.env_id, config.tasks_per_batch, arch.rollouts_per_step, config.seed,
-                                      threads=config.num_threads)
+                                      threads=config.env_threads)
         spec = self.sampler.envs
         self.observation_spec, self.action_spec = spec.observation_spec, spec.action_spec
         self.policy = ContextPolicy(arch, self.observation_spec.size, self.action_spec.network_size)

@@ -58,7 +58,7 @@ class Trainer:
         keep_freed_memory()
         self.generator = torch.Generator().manual_seed(config.seed)
         self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed,
-                             threads=config.num_threads)
+                             threads=config.env_threads)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
         decoders = [m for m in (self.agent.reward_decoder, self.agent.state_decoder, self.agent.action_decoder)

@@ -24,6 +24,8 @@ class VecBAMDP:
         ``fixed_tasks`` [num_envs, task size]: env i runs task i throughout, in the support or not
         (for probes that move a task off the distribution). ``threads``: step the environments in
         that many threads, each its share of them (the same steps: each env's depend on it alone)."""
+        if threads < 1:
+            raise ValueError(f"env_threads must be at least 1, got {threads}")
         if fixed_tasks is not None and len(fixed_tasks) != num_envs:
             raise ValueError(f"{len(fixed_tasks)} fixed tasks for {num_envs} environments")
         self.envs = []
