@@ -32,7 +32,6 @@ class _HalfCheetahTaskEnv(MujocoRobotMixin, TaskEnv, HalfCheetahEnv):
         self.observation_space = Box(-np.inf, np.inf, shape=(size,), dtype=np.float64)
         # Looked up once: by name, at every step, it cost a tenth of the step.
         self._torso = self.model.body("torso").id
-        self._step_seconds = self.dt
 
     def _observation_names(self) -> list[str]:
         return qpos_names(self.model)[1:] + qvel_names(self.model) + ["torso/x", "torso/y", "torso/z"]
@@ -49,7 +48,7 @@ class _HalfCheetahTaskEnv(MujocoRobotMixin, TaskEnv, HalfCheetahEnv):
         x_before = float(self.data.qpos[0])
         self.do_simulation(action, self.frame_skip)
         x = float(self.data.qpos[0])
-        forward_velocity = (x - x_before) / self._step_seconds
+        forward_velocity = (x - x_before) / self.dt
         ctrl_cost = CTRL_COST_WEIGHT * float(action @ action)
         reward = self.task_reward(forward_velocity, x) - ctrl_cost
         info = {"x_position": x, "x_velocity": forward_velocity, "reward_ctrl": -ctrl_cost}

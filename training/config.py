@@ -160,8 +160,8 @@ class TrainConfig:
     #: Torch threads for training (the machine has 2 cores).
     num_threads: int = 2
     #: Threads that step the environments, each its share (MuJoCo releases the GIL while it
-    #: steps). It pays where MuJoCo's step dominates (AntDir: 2x the steps, the trainer 1.3x on two
-    #: cores) and costs where the step is mostly Python (HalfCheetah, Meta-World: 0.6-0.8x).
+    #: steps). Two pay where MuJoCo's step dominates (AntDir's steps 1.2-1.6x) and cost where the
+    #: Python around it is as long (HalfCheetah 0.7x, Meta-World 0.8-0.9x; trainer_speed.md).
     env_threads: int = 1
     #: A checkpoint whose agent (networks and normalisers) the run starts from instead of a new
     #: one, e.g. a snapshot, to go on from one stage of a run under other settings; the
