@@ -12,6 +12,7 @@ from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from sim_bridge.gridworld import GOAL_CELLS, GOAL_REWARD, STEP_REWARD, Gridworld
 from training import evaluate, meta_train
 from training.config import TrainConfig
+from training.run_control import RunBusy, RunLock
 from training.run_logger import RunLogger
 
 SMALL = ["ppo.num_processes=2", "ppo.num_steps=60", "num_frames=240", "log_interval=1", "eval_interval=1000",
@@ -104,6 +105,23 @@ def test_overwrite_never_empties_a_directory_that_is_not_a_run(tmp_path, capsys)
     code, _, err = run_main(meta_train.main, ["--env", "Gridworld", "--out", str(tmp_path), "--overwrite"], capsys)
     assert code == 2 and "is not an empty directory nor a run's" in one_error_line(err)
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_no_second_process_trains_in_a_run_directory_and_overwrite_waits_for_it(tmp_path, capsys):
+    run = tmp_path / "run"
+    command = ["--env", "Gridworld", "--out", str(run), *[a for item in SMALL for a in ("--set", item)]]
+    meta_train.main(command)
+    before = {path: path.read_bytes() for path in run.rglob("*") if path.is_file()}
+    capsys.readouterr()
+    with RunLock(run):  # as a live run holds it
+        for argv in (["--resume", str(run)], command + ["--overwrite"]):
+            code, _, err = run_main(meta_train.main, argv, capsys)
+            assert code == RunBusy.EXIT_STATUS
+            assert one_error_line(err) == (f"python -m training.meta_train: error: another process is training in "
+                                           f"{run}; wait for it to stop, or stop it, first")
+            assert {path: path.read_bytes() for path in run.rglob("*") if path.is_file()} == before
+    meta_train.main(command + ["--overwrite"])  # the lock went with its holder
+    assert (run / "training_state.safetensors").is_file()
 
 
 def test_resume_refuses_options_that_only_start_runs(tmp_path, capsys):

@@ -156,6 +156,18 @@ def confidence_interval(values: np.ndarray) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
+def t_interval(values) -> tuple[float, float, float]:
+    """Mean and 95% Student-t interval: for a few values (seeds), where the normal one is too narrow."""
+    values = np.asarray(values, dtype=float)
+    mean = float(values.mean())
+    if len(values) < 2:
+        return mean, float("nan"), float("nan")
+    from scipy.stats import t
+
+    half = float(t.ppf(0.975, len(values) - 1)) * float(values.std(ddof=1)) / math.sqrt(len(values))
+    return mean, mean - half, mean + half
+
+
 def positive_int(text: str) -> int:
     value = int(text)
     if value < 1:

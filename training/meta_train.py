@@ -17,6 +17,7 @@ import argparse
 import json
 import math
 import shutil
+import sys
 import time
 from collections import defaultdict
 from dataclasses import replace
@@ -39,7 +40,7 @@ from training.evaluate import default_eval_episodes, oracle_input, task_set_size
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
-from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
+from training.run_control import RunBusy, RunLock, RunSetupError, StopOnSignal, TrainingStopped
 from training.rollout_step import NumpyRolloutStep, has_numpy_rollout_step, limit_blas_threads
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
@@ -349,7 +350,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config.to_json())
     frames_per_iteration = config.ppo.num_steps * config.ppo.num_processes
-    iterations = math.ceil(config.num_frames / frames_per_iteration)
+    iterations = planned_iterations(config)
     k, eval_episodes = config.episodes_per_task, default_eval_episodes(config.episodes_per_task)
     # A finite task set no larger than eval_tasks is rolled out once per task: the exact figure.
     finite = task_set_size(config.env_id)
@@ -406,12 +407,32 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     return trainer
 
 
+def new_run_config(env_id: str, algorithm: str, table: str | None = None) -> TrainConfig | GradientMetaConfig:
+    """A new run's defaults for ``env_id`` and ``algorithm`` (and a Meta-World ``table``); ValueError
+    says what is wrong with them."""
+    if algorithm in GRADIENT_METHODS:
+        if table:
+            raise ValueError(f"--table is for the PPO-trained algorithms, not {algorithm}")
+        return default_gradient_config(env_id, algorithm)
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS + GRADIENT_METHODS)}")
+    return default_config(env_id, algorithm, table or TABLES[0])
+
+
+def planned_iterations(config: TrainConfig | GradientMetaConfig) -> int:
+    """The iterations a run of ``config`` trains for: it is finished when its saved state has them."""
+    if isinstance(config, GradientMetaConfig):
+        return config.iterations
+    return math.ceil(config.num_frames / (config.ppo.num_steps * config.ppo.num_processes))
+
+
 #: What a run directory holds; a directory with any of these holds a run.
 RUN_FILES = ("config.json", "progress.csv", "agent.safetensors", TRAINING_STATE, "tensorboard", "snapshots")
 
 
-def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, bool]:
-    """The run's config and directory and whether it resumes; a user's mistake exits with one line."""
+def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, bool, bool]:
+    """The run's config and directory, whether it resumes and whether it replaces the run there
+    (``--overwrite``); a user's mistake exits with one line. It changes nothing on disk."""
     parser = argparse.ArgumentParser(
         prog="python -m training.meta_train", description=__doc__.splitlines()[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -449,13 +470,10 @@ def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, 
         except (ValueError, TypeError, KeyError) as error:
             parser.error(f"{args.resume / 'config.json'} is not a run's config: {error}")
     elif args.env:
-        gradient = args.algorithm in GRADIENT_METHODS
-        for option, given in (("--table", args.table), ("--init-from", args.init_from)):
-            if gradient and given:
-                parser.error(f"{option} is for the PPO-trained algorithms, not {args.algorithm}")
+        if args.init_from and args.algorithm in GRADIENT_METHODS:
+            parser.error(f"--init-from is for the PPO-trained algorithms, not {args.algorithm}")
         try:
-            config = (default_gradient_config(args.env, args.algorithm) if gradient
-                      else default_config(args.env, args.algorithm, args.table or TABLES[0]))
+            config = new_run_config(args.env, args.algorithm, args.table)
         except ValueError as error:
             parser.error(str(error))
     else:
@@ -470,25 +488,41 @@ def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, 
         print(config.to_json())
         parser.exit()
     run_dir = args.resume or args.out or Path("runs") / f"{config.env_id}-{config.algorithm}-seed{config.seed}"
+    holds_run = False
     if not args.resume and run_dir.exists():
-        holds_run = any((run_dir / name).exists() for name in RUN_FILES)
+        holds_run = holds_a_run(run_dir)
         if not run_dir.is_dir() or (any(run_dir.iterdir()) and not holds_run):
             parser.error(f"{run_dir} is not an empty directory nor a run's; choose another --out")
         if holds_run and not args.overwrite:
             parser.error(f"{run_dir} holds a run already: continue it with --resume {run_dir}, choose another "
                          "--out, or replace it with --overwrite")
-        if holds_run:
-            shutil.rmtree(run_dir)  # a run's files only (checked above): no stale rows, events or snapshots
-    return config, run_dir, bool(args.resume)
+    return config, run_dir, bool(args.resume), holds_run
+
+
+def holds_a_run(run_dir: Path) -> bool:
+    return any((run_dir / name).exists() for name in RUN_FILES)
+
+
+def remove_run_files(run_dir: Path) -> None:
+    """Empty a run directory that holds a run's files only (checked by ``parse_arguments``), keeping
+    the directory itself: its lock is held. No stale rows, events or snapshots stay."""
+    for entry in run_dir.iterdir():
+        shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
 
 
 def main(argv=None) -> None:
-    config, run_dir, resume = parse_arguments(argv)
+    config, run_dir, resume, replace_run = parse_arguments(argv)
     try:
-        if isinstance(config, GradientMetaConfig):
-            gradient_meta_rl.train(config, run_dir, resume=resume)
-        else:
-            train(config, run_dir, resume=resume)
+        with RunLock(run_dir):
+            if replace_run:
+                remove_run_files(run_dir)
+            if isinstance(config, GradientMetaConfig):
+                gradient_meta_rl.train(config, run_dir, resume=resume)
+            else:
+                train(config, run_dir, resume=resume)
+    except RunBusy as error:
+        print(f"python -m training.meta_train: error: {error}", file=sys.stderr)
+        raise SystemExit(RunBusy.EXIT_STATUS) from None
     except RunSetupError as error:
         raise SystemExit(f"python -m training.meta_train: error: {error}") from None
     except TrainingStopped as stopped:

@@ -241,6 +241,20 @@ def plot_runs_compared(run_dirs: list[Path], path: Path, labels: list[str] | Non
     return _save(fig, path)
 
 
+def plot_seed_curves(curves: dict[str, np.ndarray], path: Path, ylabel: str) -> Path:
+    """Each config's mean over seeds against frames, shaded over its 95% interval across seeds
+    (the thesis's curves); ``curves``: label -> [frames, mean, low, high] rows."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, (frames, mean, low, high) in ((k, np.asarray(v).T) for k, v in curves.items()):
+        line, = ax.plot(frames, mean, label=label)
+        shown = np.isfinite(low)
+        ax.fill_between(frames[shown], low[shown], high[shown], color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set(xlabel="frames", ylabel=ylabel)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def plot_snapshot_sweeps(sweeps: dict[str, list[dict]], path: Path) -> Path:
     """Each run's snapshots evaluated on the same tasks (``training.snapshot_sweep``): the
     episode-1 return with its 95% interval, and where every run has it the success rate per episode."""

@@ -1,8 +1,11 @@
 """What stops or refuses a training run: the signals that stop it saved, and the errors it reports."""
 from __future__ import annotations
 
+import fcntl
+import os
 import signal
 import threading
+from pathlib import Path
 
 
 class TrainingStopped(Exception):
@@ -45,3 +48,46 @@ class StopOnSignal:
 
 class RunSetupError(Exception):
     """The run cannot start: a bad config, checkpoint or training state. Nothing was written."""
+
+
+class RunBusy(RunSetupError):
+    """Another process is training in the run directory."""
+
+    #: The exit status a refused command ends with: EX_TEMPFAIL, try again once the other stops.
+    EXIT_STATUS = 75
+
+
+class RunLock:
+    """Holds an exclusive lock on a run directory (created if missing) while a process trains in
+    it, so that two processes never write one run: a second ``--resume`` of a live run, or a
+    sweep's retry of a run whose first worker has not died yet, is refused. The kernel drops the
+    lock when the holder exits, however it exits, so a killed run leaves no stale lock. It locks
+    the directory itself, which adds no file to the run; one it made and nothing filled (a run
+    that could not start) it removes again. A sweep's driver holds its directory the same way
+    (``doing`` names what the holder does there)."""
+
+    def __init__(self, run_dir: Path, doing: str = "training"):
+        self.run_dir, self.doing = Path(run_dir), doing
+        self._fd: int | None = None
+        self._made = False
+
+    def __enter__(self) -> "RunLock":
+        self._made = not self.run_dir.exists()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.run_dir, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            self._made = False
+            raise RunBusy(f"another process is {self.doing} in {self.run_dir}; wait for it to stop, "
+                          "or stop it, first") from None
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        if self._fd is not None:
+            if self._made and not any(self.run_dir.iterdir()):
+                self.run_dir.rmdir()
+            os.close(self._fd)  # closing the last descriptor releases the lock
+            self._fd = None

@@ -73,16 +73,33 @@ def save_training_state(path, state: dict[str, Any]) -> Path:
     return write_safetensors_atomically(path, tensors, {"training_state": json.dumps(header)})
 
 
-def load_training_state(path) -> dict[str, Any]:
-    path = Path(path)
+def saved_counters(path) -> dict[str, Any]:
+    """The plain top-level values of a training state (``iteration``, ``frames``, ``wall_s``, ...),
+    read from its header alone: a look at how far a run got that loads none of its tensors (a
+    cheetah CAVIA run's state holds gigabytes)."""
+    header = _read_header(Path(path))
+    return {k: v for k, v in header["state"]["__dict__"] if isinstance(k, str) and isinstance(v, (int, float, str))}
+
+
+def _read_header(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"{path}: no training state to resume from")
     try:
         with safe_open(str(path), framework="pt") as f:
             header = json.loads((f.metadata() or {})["training_state"])
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # a damaged file: say so rather than resume from garbage
         raise CheckpointError(f"{path}: not a readable training state: {e}") from e
     if header.get("format") != FORMAT or header.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{path}: not a version {FORMAT_VERSION} {FORMAT} file")
+    return header
+
+
+def load_training_state(path) -> dict[str, Any]:
+    path = Path(path)
+    header = _read_header(path)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:
+        raise CheckpointError(f"{path}: not a readable training state: {e}") from e
     return _restore(header["state"], tensors)

@@ -1,0 +1,212 @@
+"""Seed sweeps on Ray (``training.sweep``) and their aggregation (``training.sweep_report``): a
+local sweep finishes and a re-run skips it, a killed worker's run resumes from its save, Ray
+listens and talks on loopback only, and a user's mistake is one line."""
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from training import sweep, sweep_report
+from training.run_control import RunLock
+from training.training_state import saved_counters
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Runs of a few seconds: 120 frames an iteration, a save after each.
+TINY = ["ppo.num_processes=2", "ppo.num_steps=60", "log_interval=1", "eval_interval=2", "save_period_s=0"]
+
+
+def sweep_command(sweep_dir: Path, frames: int, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "training.sweep", str(sweep_dir), "--env", "Gridworld", "--cpus", "2",
+            "--report-every", "1", *[a for item in TINY + [f"num_frames={frames}"] for a in ("--set", item)], *extra]
+
+
+def start_sweep(command: list[str], out: Path) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(command, cwd=ROOT, env=env, stdout=open(out, "w"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def descendants(pid: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return found | {pid}
+
+
+def _address(hex_address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    host = bytes.fromhex(hex_address.split(":")[0])
+    if len(host) == 4:
+        return ipaddress.IPv4Address(host[::-1])
+    return ipaddress.IPv6Address(b"".join(host[i:i + 4][::-1] for i in range(0, 16, 4)))
+
+
+def inet_sockets(pids: set[int]) -> list[tuple[str, str]]:
+    """(local, remote) addresses of the IP sockets these processes hold."""
+    inodes = set()
+    for pid in pids:
+        try:
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                target = os.readlink(fd)
+                if target.startswith("socket:["):
+                    inodes.add(target[8:-1])
+        except OSError:
+            continue  # the process ended
+    sockets = []
+    for table in ("tcp", "tcp6", "udp", "udp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[9] in inodes:
+                sockets.append((fields[1], fields[2]))
+    return sockets
+
+
+def loopback_only(sockets: list[tuple[str, str]]) -> list[str]:
+    """The addresses among ``sockets`` that are neither loopback nor (for the remote end) unset."""
+    wrong = []
+    for local, remote in sockets:
+        local_ip, remote_ip = _address(local), _address(remote)
+        mapped = lambda ip: getattr(ip, "ipv4_mapped", None) or ip  # noqa: E731
+        if not mapped(local_ip).is_loopback:
+            wrong.append(f"listening or bound on {local_ip}")
+        if not (mapped(remote_ip).is_loopback or remote_ip.is_unspecified):
+            wrong.append(f"connected to {remote_ip}")
+    return wrong
+
+
+def test_a_local_sweep_of_two_configs_by_two_seeds_finishes_on_loopback_and_a_rerun_skips_it(tmp_path):
+    sweep_dir, out = tmp_path / "sweep", tmp_path / "sweep.out"
+    command = sweep_command(sweep_dir, 480, "--grid", "vae.lr=0.001", "--grid", "vae.lr=0.0003", "--seeds", "2")
+    driver = start_sweep(command, out)
+    seen = []
+    while driver.poll() is None:
+        seen += inet_sockets(descendants(driver.pid))
+        time.sleep(0.2)
+    log = out.read_text()
+    assert driver.returncode == 0, log
+    assert seen, "the sweep's Ray processes held no IP sockets: the check looked at nothing"
+    assert loopback_only(seen) == []
+    labels = ["Gridworld-varibad-vae.lr=0.001", "Gridworld-varibad-vae.lr=0.0003"]
+    for label in labels:
+        for seed in (0, 1):
+            run_dir = sweep_dir / label / f"seed{seed}"
+            config = json.loads((run_dir / "config.json").read_text())
+            assert (config["seed"], config["vae"]["lr"], config["num_threads"]) == (seed, float(label.split("=")[-1]), 1)
+            assert saved_counters(run_dir / "training_state.safetensors")["iteration"] == 4
+            assert (run_dir / "agent.safetensors").is_file() and f"{label}/seed{seed}: finished" in log
+    agents = {path: path.stat().st_mtime_ns for path in sweep_dir.rglob("agent.safetensors")}
+
+    rerun = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert rerun.returncode == 0 and "4 run(s) in" in rerun.stdout and ": 4 finished" in rerun.stdout
+    assert "nothing to train" in rerun.stdout
+    assert {path: path.stat().st_mtime_ns for path in sweep_dir.rglob("agent.safetensors")} == agents
+    assert json.loads((sweep_dir / "sweep.json").read_text())["invocations"][0]["failed"] == []
+
+    report = subprocess.run([sys.executable, "-m", "training.sweep_report", str(sweep_dir), "--compare", *labels],
+                            cwd=ROOT, capture_output=True, text=True)
+    assert report.returncode == 0, report.stderr
+    configs, metric = sweep_report.load_sweep(sweep_dir, None)
+    assert metric == "eval/episode_1" and sorted(configs) == sorted(labels)
+    for label in labels:
+        assert f"{label}: eval/episode_1, seeds 0, 1" in report.stdout
+        assert [frames for frames, *_ in sweep_report.curve(configs[label])] == [240, 480]
+    assert (sweep_dir / "sweep_report.png").stat().st_size > 0
+
+
+def test_a_run_whose_worker_is_killed_resumes_from_its_training_state(tmp_path):
+    sweep_dir, out = tmp_path / "sweep", tmp_path / "sweep.out"
+    run_dir = sweep_dir / "Gridworld-varibad" / "seed0"
+    driver = start_sweep(sweep_command(sweep_dir, 120 * 60), out)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            state = run_dir / "training_state.safetensors"
+            if state.is_file() and saved_counters(state)["iteration"] >= 3:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"the run saved no state in 2 min: {out.read_text()}")
+        child = next(pid for pid in descendants(driver.pid)
+                     if b"training.sweep_child" in Path(f"/proc/{pid}/cmdline").read_bytes())
+        worker = int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        os.kill(worker, signal.SIGKILL)
+        assert driver.wait(timeout=180) == 0, out.read_text()
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+    assert "Gridworld-varibad/seed0: its worker died" in out.read_text()
+    run_log = (sweep_dir / "Gridworld-varibad" / "seed0.log").read_text()
+    resumed = re.search(r"resuming \S+ at iteration (\d+)", run_log)
+    assert resumed and int(resumed[1]) >= 3  # from its save, not from scratch
+    iterations = [int(line.split(",")[0]) for line in (run_dir / "progress.csv").read_text().splitlines()[1:]]
+    assert iterations == list(range(1, 61))  # every iteration once: nothing lost, nothing twice
+    assert saved_counters(run_dir / "training_state.safetensors")["iteration"] == 60
+
+
+def test_the_sweep_expands_env_algorithm_grid_and_seeds_into_run_directories():
+    runs = sweep.expand(["Gridworld"], ["varibad", "rl2"], None, ["num_frames=480"],
+                        ["ppo.lr=0.001", "vae.lr=0.01", "ppo.lr=0.0003"], [3, 4], cpus_per_run=2)
+    assert [run.name for run in runs] == [
+        f"Gridworld-{algorithm}-ppo.lr={lr}-vae.lr=0.01/seed{seed}"
+        for algorithm in ("varibad", "rl2") for lr in ("0.001", "0.0003") for seed in (3, 4)]
+    configs = [json.loads(run.config_json) for run in runs]
+    assert {(c["algorithm"], c["ppo"]["lr"], c["vae"]["lr"], c["seed"], c["num_threads"], c["num_frames"])
+            for c in configs} == {(a, lr, 0.01, s, 2, 480) for a in ("varibad", "rl2") for lr in (1e-3, 3e-4)
+                                  for s in (3, 4)}
+    assert len({run.config_json for run in runs}) == 8
+    explicit = sweep.expand(["Gridworld"], ["varibad"], None, ["num_threads=1"], [], [0], cpus_per_run=2)
+    assert json.loads(explicit[0].config_json)["num_threads"] == 1  # the user's choice stands
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--set", "nosuchkey=1"], "Gridworld-varibad: unknown config field 'nosuchkey'"),
+    (["--grid", "ppo.lr"], "--grid 'ppo.lr' is not of the form KEY=VALUE"),
+    (["--grid", "ppo.lr=1", "--grid", "ppo.lr=1"], "--grid 'ppo.lr=1' is given twice"),
+    (["--set", "seed=3"], "the sweep sets each run's seed: give --seeds and --first-seed"),
+    (["--algorithm", "nosuch"], "unknown algorithm 'nosuch'"),
+    (["--seeds", "0"], "argument --seeds: must be at least 1, got 0"),
+])
+def test_a_mistake_on_the_sweep_command_line_is_one_line_and_starts_nothing(extra, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stopped:
+        sweep.main([str(tmp_path / "sweep"), "--env", "Gridworld", *extra])
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("python -m training.sweep: error: ")
+    assert message in err.strip().splitlines()[-1]
+    assert not (tmp_path / "sweep").exists()
+
+
+def test_a_sweep_refuses_a_run_directory_of_another_config_and_a_second_driver(tmp_path, capsys):
+    run = sweep.expand(["Gridworld"], ["varibad"], None, ["num_frames=480"], [], [0], cpus_per_run=1)[0]
+    run_dir = run.run_dir(tmp_path)
+    run_dir.mkdir(parents=True)
+    other = json.loads(run.config_json)
+    other["num_frames"], other["ppo"]["lr"] = 960, 0.5
+    (run_dir / "config.json").write_text(json.dumps(other))
+    with pytest.raises(sweep.SweepError, match=r"holds a run of another config \(num_frames, ppo.lr differ\)"):
+        sweep.run_state(run, tmp_path)
+    assert json.loads((run_dir / "config.json").read_text()) == other  # untouched
+    (run_dir / "config.json").unlink()
+    with RunLock(tmp_path, doing="running this sweep"):
+        with pytest.raises(SystemExit) as stopped:
+            sweep.main([str(tmp_path), "--env", "Gridworld", "--set", "num_frames=480"])
+    assert stopped.value.code == 75
+    assert "another process is running this sweep in" in capsys.readouterr().err
