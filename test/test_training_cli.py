@@ -3,6 +3,7 @@ lost to a re-run, an exact figure where the task set is finite, a progress rate 
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -181,6 +182,34 @@ def test_evaluate_reports_the_exact_mean_and_each_task_where_the_set_is_finite(t
     assert [float(v) for v in rows[0].split(":")[1].split("|")[0].split()] == pytest.approx(exact[0], abs=0.005)
     evaluate.main([str(path), "--tasks", "5"])  # draws, asked for: an estimate with its interval
     assert "5 held-out tasks" in capsys.readouterr().out
+
+
+def test_evaluate_summarises_several_seeds_across_agents_and_over_agents_and_tasks(tmp_path, capsys):
+    from scipy import stats
+
+    paths = [make_untrained_checkpoint("Navigation2D", tmp_path / f"seed{s}.safetensors", seed=s) for s in range(3)]
+    exact = [evaluate.test_rollout(evaluate.load_checkpoint(p)[0], "Navigation2D", 4, 2, seed=0,
+                                   deterministic=True).returns for p in paths]
+    assert len({float(r[:, 0].mean()) for r in exact}) == 3  # the seeds differ: there is a spread to measure
+    evaluate.main([str(p) for p in paths] + ["--tasks", "4", "--episodes", "2"])
+    out = capsys.readouterr().out
+    assert out.count("4 held-out tasks, deterministic actions") == 3
+    means = [r[:, 0].mean() for r in exact]
+    half = stats.t.ppf(0.975, 2) * np.std(means, ddof=1) / np.sqrt(3)
+    pooled = np.concatenate([r[:, 0] for r in exact])
+    pooled_half = 1.96 * pooled.std(ddof=1) / np.sqrt(len(pooled))
+    line = next(line for line in out.splitlines() if line.startswith("  episode 1: ") and "across agents" in line)
+    figures = [float(v) for v in re.findall(r"-?\d+\.\d+", line)]
+    assert figures == pytest.approx([np.mean(means), np.mean(means) - half, np.mean(means) + half,
+                                     pooled.mean() - pooled_half, pooled.mean() + pooled_half], abs=5e-4)
+    assert "first 2 episode(s) together: " in out.split("across the 3 agents")[1]
+
+
+def test_evaluate_refuses_agents_of_different_configs_before_evaluating_any(tmp_path, capsys):
+    grid = make_untrained_checkpoint("Gridworld", tmp_path / "grid.safetensors", seed=0)
+    cheetah = make_untrained_checkpoint("HalfCheetahDir", tmp_path / "cheetah.safetensors", seed=0)
+    code, out, err = run_main(evaluate.main, [str(grid), str(cheetah)], capsys)
+    assert code == 2 and out == "" and "give one config's seeds together" in one_error_line(err)
 
 
 @pytest.mark.parametrize("argv,env_id,expected", [

@@ -1,7 +1,7 @@
 """Evaluate a checkpoint on held-out tasks, for more episodes per task than it was trained for.
 
-    python -m training.evaluate CHECKPOINT [--tasks N | --each-task] [--episodes K] [--seed 0] [--sample]
-        [--train-tasks]
+    python -m training.evaluate CHECKPOINT [CHECKPOINT ...] [--tasks N | --each-task] [--episodes K] [--seed 0]
+        [--sample] [--train-tasks]
 
 Where the task set is finite and its episodes depend only on the task (Gridworld's 21 goals, the
 multi-stage Gridworld's 48 tasks, Meta-World's 50 test goals) and actions are deterministic, it
@@ -14,7 +14,10 @@ an episode succeeds if ``success`` is set at any of its steps. The trainer logs 
 (``eval/episode_k``, ``eval/success_k``) through the same function. Held-out tasks are the
 benchmark's test goals where it has them (Meta-World), else fresh draws. ``--train-tasks`` rolls
 out on the training set instead (Meta-World's train goals), to tell a failure to generalise from
-a failure to learn.
+a failure to learn. Several checkpoints of one config (its seeds: ``SWEEP_DIR/CONFIG/seed*/agent.safetensors``)
+are each evaluated alike, then summarised: each figure's mean over the agents with a 95% Student-t
+interval across them (each agent's figure exact where its evaluation is), and the interval over
+every (agent, task) pair.
 """
 from __future__ import annotations
 
@@ -241,7 +244,9 @@ def report(rollout: TestRollout, trained: int, exact: bool, task_names: tuple[st
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint", help="an agent's .safetensors checkpoint (a run's agent.safetensors)")
+    parser.add_argument("checkpoints", nargs="+", metavar="CHECKPOINT",
+                        help="an agent's .safetensors checkpoint (a run's agent.safetensors); several, e.g. the "
+                             "seeds of one config, are each evaluated alike and then summarised across them")
     add_task_arguments(parser, default_tasks=100)
     parser.add_argument("--episodes", type=positive_int,
                         help="episodes per task (default: 1.5 x trained, at least +1)")
@@ -254,9 +259,29 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        if read_checkpoint_info(args.checkpoint).algorithm in GRADIENT_METHODS:
-            return report_gradient_adaptation(args, parser)
-        agent, info = load_checkpoint(args.checkpoint)
+        infos = [read_checkpoint_info(path) for path in args.checkpoints]
+    except CheckpointError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
+    first = infos[0]
+    for path, info in zip(args.checkpoints, infos):
+        if (info.env_id, info.algorithm) != (first.env_id, first.algorithm):
+            parser.error(f"{path} is a {info.algorithm} agent on {info.env_id}, {args.checkpoints[0]} a "
+                         f"{first.algorithm} one on {first.env_id}: give one config's seeds together")
+    evaluate_one = evaluate_gradient_adaptation if first.algorithm in GRADIENT_METHODS else evaluate_belief_agent
+    results = []
+    for path in args.checkpoints:
+        if len(args.checkpoints) > 1:
+            print(f"{path}:")
+        results.append(evaluate_one(path, args, parser))
+    if len(results) > 1:
+        report_across_agents(results[0][0], [values for _, values in results])
+
+
+def evaluate_belief_agent(path: str, args: argparse.Namespace,
+                          parser: argparse.ArgumentParser) -> tuple[list[str], np.ndarray]:
+    """Report one belief agent's returns; its figures' names and per-task values [tasks, figures]."""
+    try:
+        agent, info = load_checkpoint(path)
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     if args.later_lr_factor is not None:
@@ -272,17 +297,21 @@ def main(argv=None) -> None:
         parser.error(str(error))
     print(f"{info.env_id}, {info.algorithm}, {info.frames} frames; {describe_tasks(tasks, args.train_tasks)}, "
           f"{'deterministic' if deterministic else 'sampled'} actions; trained on {trained} episode(s) per task")
-    report(rollout, trained, exact=tasks is None and deterministic, task_names=make_env(info.env_id).task_names)
+    together = min(trained, episodes)  # --episodes can ask for fewer than it trained on
+    report(rollout, together, exact=tasks is None and deterministic, task_names=make_env(info.env_id).task_names)
+    names = [f"episode {k + 1}" for k in range(episodes)] + [f"first {together} episode(s) together"]
+    return names, np.column_stack([rollout.returns, rollout.returns[:, :together].sum(1)])
 
 
-def report_gradient_adaptation(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+def evaluate_gradient_adaptation(path: str, args: argparse.Namespace,
+                                 parser: argparse.ArgumentParser) -> tuple[list[str], np.ndarray]:
     """A CAVIA or MAML checkpoint: the return after 0 .. --steps inner steps, each on fresh episodes."""
     from training.gradient_meta_rl import evaluate_checkpoint
 
     if args.each_task or args.train_tasks or args.episodes:
         parser.error("--each-task, --train-tasks and --episodes are for belief agents; a CAVIA or MAML "
                      "agent is evaluated by --steps on --tasks new tasks")
-    policy, info = load_context_policy(args.checkpoint)
+    policy, info = load_context_policy(path)
     if args.later_lr_factor is not None:
         policy.arch = replace(policy.arch, later_lr_factor=args.later_lr_factor)
     tasks = args.tasks or info.training_config["eval_tasks"]
@@ -294,6 +323,18 @@ def report_gradient_adaptation(args: argparse.Namespace, parser: argparse.Argume
     for step, per_task in enumerate(returns):
         mean, low, high = confidence_interval(per_task)
         print(f"  after {step} step(s): return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")
+    return [f"after {step} step(s)" for step in range(len(returns))], returns.T
+
+
+def report_across_agents(names: list[str], values: list[np.ndarray], echo=print) -> None:
+    """Several agents of one config (its seeds): each figure's mean over them with a 95% Student-t
+    interval across their means, and the normal interval over every (agent, task) pair."""
+    echo(f"across the {len(values)} agents (each agent's mean over its tasks; then over agents and tasks):")
+    for j, name in enumerate(names):
+        mean, low, high = t_interval([v[:, j].mean() for v in values])
+        _, pooled_low, pooled_high = confidence_interval(np.concatenate([v[:, j] for v in values]))
+        echo(f"  {name}: {mean:9.3f}  95% CI across agents [{low:9.3f}, {high:9.3f}]; "
+             f"over agents and tasks [{pooled_low:9.3f}, {pooled_high:9.3f}]")
 
 
 if __name__ == "__main__":
