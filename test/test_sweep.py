@@ -210,3 +210,16 @@ def test_a_sweep_refuses_a_run_directory_of_another_config_and_a_second_driver(t
             sweep.main([str(tmp_path), "--env", "Gridworld", "--set", "num_frames=480"])
     assert stopped.value.code == 75
     assert "another process is running this sweep in" in capsys.readouterr().err
+
+
+def test_the_documented_cluster_config_is_one_ray_up_accepts():
+    import jsonschema
+    import yaml
+    from ray.autoscaler._private.util import prepare_config, validate_config
+
+    config = yaml.safe_load((ROOT / "docs" / "ray_cluster.yaml").read_text())
+    validate_config(prepare_config(config))
+    assert any("ray start --head" in command and "--disable-usage-stats" in command
+               for command in config["head_start_ray_commands"])
+    with pytest.raises(jsonschema.ValidationError):  # the check reads the file: a misspelt key fails it
+        validate_config(prepare_config({**config, "setup_comands": config["setup_commands"]}))

@@ -163,6 +163,9 @@ class TrainConfig:
     #: steps). Two pay where MuJoCo's step dominates (AntDir's steps 1.2-1.6x) and cost where the
     #: Python around it is as long (HalfCheetah 0.7x, Meta-World 0.8-0.9x; trainer_speed.md).
     env_threads: int = 1
+    #: Ray actors that step the environments, each its share, beside the trainer's process (0:
+    #: none, in-process). The same trajectories and weights either way (``training.rollout_workers``).
+    rollout_workers: int = 0
     #: A checkpoint whose agent (networks and normalisers) the run starts from instead of a new
     #: one, e.g. a snapshot, to go on from one stage of a run under other settings; the
     #: optimisers, buffers, bonuses and frame count start afresh. Empty: a new agent.

@@ -273,7 +273,7 @@ class GradientMetaTrainer:
                 "best_state": self.best_state,
                 "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state(),
                         "tasks": self.task_rng.bit_generator.state},
-                "envs": [env.rng_state() for env in self.sampler.envs.envs]}
+                "envs": self.sampler.envs.rng_states()}
 
     def load_training_state(self, state: dict) -> None:
         if GradientMetaConfig.from_dict(state["config"]).policy != self.config.policy:
@@ -285,8 +285,7 @@ class GradientMetaTrainer:
         torch.set_rng_state(state["rng"]["torch"])
         self.generator.set_state(state["rng"]["generator"])
         self.task_rng.bit_generator.state = state["rng"]["tasks"]
-        for env, env_state in zip(self.sampler.envs.envs, state["envs"]):
-            env.set_rng_state(env_state)
+        self.sampler.envs.set_rng_states(state["envs"])
 
 
 def evaluation_trainer(info: CheckpointInfo, tasks: int, steps: int, seed: int) -> GradientMetaTrainer:

@@ -58,8 +58,14 @@ class Trainer:
         torch.set_num_threads(config.num_threads)
         keep_freed_memory()
         self.generator = torch.Generator().manual_seed(config.seed)
-        self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed,
-                             threads=config.env_threads)
+        if config.rollout_workers:
+            from training.rollout_workers import RemoteVecBAMDP  # imports Ray: only where asked for
+
+            self.envs = RemoteVecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task,
+                                       config.seed, config.rollout_workers, threads=config.env_threads)
+        else:
+            self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed,
+                                 threads=config.env_threads)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
         decoders = [m for m in (self.agent.reward_decoder, self.agent.state_decoder, self.agent.action_decoder)
@@ -280,7 +286,7 @@ class Trainer:
             "return_scaler": self.return_scaler.state(), "buffer": self.buffer.state(),
             "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state(),
                     "numpy": np.random.get_state()},
-            "envs": [env.rng_state() for env in self.envs.envs],
+            "envs": self.envs.rng_states(),
             "episode_returns": [[k, v] for k, v in self._episode_returns.items()],
             "at_task_boundary": self._needs_tasks, "vae_pretrained": self._pretrained,
             "exploration": None if self.exploration is None else self.exploration.state(),
@@ -299,8 +305,7 @@ class Trainer:
         torch.set_rng_state(state["rng"]["torch"])
         self.generator.set_state(state["rng"]["generator"])
         np.random.set_state(state["rng"]["numpy"])
-        for env, env_state in zip(self.envs.envs, state["envs"]):
-            env.set_rng_state(env_state)
+        self.envs.set_rng_states(state["envs"])
         self._episode_returns = defaultdict(list, {k: v for k, v in state["episode_returns"]})
         self._needs_tasks = True
         self._pretrained = state["vae_pretrained"]

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import logging
 import os
 import re
 import signal
@@ -43,6 +42,7 @@ from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides
 from training.gradient_meta_rl import GradientMetaConfig
 from training.meta_train import TRAINING_STATE, holds_a_run, new_run_config, planned_iterations
 from training.run_control import RunBusy, RunLock
+from training.ray_runtime import start_ray
 from training.run_progress import headline_metric, metric_series, read_rows
 from training.sweep_child import PARENT_PID
 from training.training_state import saved_counters
@@ -198,26 +198,6 @@ def train_in_worker(run_dir: str, log_path: str, new_argv: list[str], threads: i
 
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def start_ray(address: str | None, cpus: int | None):
-    """Ray, imported here: its settings are read at import. Without ``address`` a new local
-    instance whose every server listens on 127.0.0.1 only."""
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if address is None:
-        # On Linux Ray advertises, and binds its servers to, the machine's outward address;
-        # with cluster support off it takes the loopback one instead. Nothing leaves the machine.
-        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
-    import ray
-
-    local = {} if address else {
-        "num_cpus": cpus,
-        # Ray lowers its workers' priority (nice 15) to keep its own servers responsive; a run is
-        # this machine's work, and at nice 15 anything else running (another training) starves it.
-        "_system_config": {"worker_niceness": 0}}
-    ray.init(address=address or "local", include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-             **local)
-    return ray
 
 
 class Sweep:

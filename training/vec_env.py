@@ -19,11 +19,13 @@ from sim_bridge.task_env import ArrayTaskEnv
 
 class VecBAMDP:
     def __init__(self, env_id: str, num_envs: int, episodes_per_task: int, seed: int, held_out: bool = False,
-                 fixed_tasks: np.ndarray | None = None, threads: int = 1):
+                 fixed_tasks: np.ndarray | None = None, threads: int = 1, first_index: int = 0):
         """``held_out``: draw tasks from the distribution's held-out test set, where it has one.
         ``fixed_tasks`` [num_envs, task size]: env i runs task i throughout, in the support or not
         (for probes that move a task off the distribution). ``threads``: step the environments in
-        that many threads, each its share of them (the same steps: each env's depend on it alone)."""
+        that many threads, each its share of them (the same steps: each env's depend on it alone).
+        ``first_index``: these are envs ``first_index`` onwards of a larger batch, seeded as there
+        (a rollout worker's share, ``training.rollout_workers``)."""
         if threads < 1:
             raise ValueError(f"env_threads must be at least 1, got {threads}")
         if fixed_tasks is not None and len(fixed_tasks) != num_envs:
@@ -34,8 +36,8 @@ class VecBAMDP:
             if held_out:
                 env.use_held_out_tasks()
             fixed = None if fixed_tasks is None else fixed_tasks[i]
-            self.envs.append(MultiEpisodeEnv(env, episodes_per_task, seed=seed * 10_000 + i, fixed_task=fixed,
-                                             outside_support=fixed is not None))
+            self.envs.append(MultiEpisodeEnv(env, episodes_per_task, seed=seed * 10_000 + first_index + i,
+                                             fixed_task=fixed, outside_support=fixed is not None))
         first = self.envs[0].env
         self.observation_spec, self.action_spec = first.observation_spec, first.action_spec
         self.horizon = first.horizon
@@ -106,6 +108,14 @@ class VecBAMDP:
     def exact_beliefs(self) -> torch.Tensor:
         """Every env's exact posterior over its tasks so far, [N, belief size] (the belief oracle's input)."""
         return torch.as_tensor(np.stack([env.env.exact_belief() for env in self.envs]), dtype=torch.float32)
+
+    def rng_states(self) -> list[dict]:
+        """Every env's random state (task draws, resets), for a training state."""
+        return [env.rng_state() for env in self.envs]
+
+    def set_rng_states(self, states: list[dict]) -> None:
+        for env, state in zip(self.envs, states):
+            env.set_rng_state(state)
 
     @staticmethod
     def _obs(results: list[StepResult]) -> torch.Tensor:

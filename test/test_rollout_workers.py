@@ -1,0 +1,58 @@
+"""Rollout workers (``--set rollout_workers=N``): the environments stepped in Ray actors give the
+same trajectories and weights as in one process, a resumed run included."""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+
+from training import meta_train
+from training.config import apply_overrides, default_config
+from training.meta_train import train
+
+#: Iterations of 4 HalfCheetahDir BAMDPs, 50 steps each: mid-episode at every iteration end.
+TINY = ["ppo.num_processes=4", "ppo.num_steps=50", "log_interval=1", "eval_interval=1000", "num_threads=1",
+        "save_period_s=0"]
+
+
+@pytest.fixture
+def ray_instance():
+    yield
+    import ray
+
+    ray.shutdown()  # the run's own instance goes with the run (here: with the test)
+
+
+def tiny_run(run_dir: Path, workers: int, frames: int, resume: bool = False):
+    config = apply_overrides(default_config("HalfCheetahDir"), TINY + [f"num_frames={frames}",
+                                                                      f"rollout_workers={workers}"])
+    return train(config, run_dir, plots=False, resume=resume, log=lambda *_: None)
+
+
+def logged_returns(run_dir: Path) -> list[str]:
+    with open(run_dir / "progress.csv", newline="") as f:
+        return [row["return/episode_1"] + row["ppo/value_loss"] for row in csv.DictReader(f)]
+
+
+def test_rollout_workers_train_the_same_weights_as_one_process_also_across_a_resume(tmp_path, ray_instance):
+    # A run saved mid-BAMDP resumes with new tasks (not as if uninterrupted): both runs resume.
+    tiny_run(tmp_path / "alone", workers=0, frames=400)
+    alone = tiny_run(tmp_path / "alone", workers=0, frames=600, resume=True)
+    workers = tiny_run(tmp_path / "workers", workers=2, frames=400)
+    assert [len(share) for share in workers.envs._split(list(range(4)))] == [2, 2]
+    workers = tiny_run(tmp_path / "workers", workers=3, frames=600, resume=True)  # other shares after the resume
+    assert alone.frames == workers.frames == 600
+    state, other = alone.agent.state_dict(), workers.agent.state_dict()
+    assert all(torch.equal(state[k], other[k]) for k in state)
+    assert logged_returns(tmp_path / "alone") == logged_returns(tmp_path / "workers")
+    untrained = meta_train.Trainer(alone.config).agent.state_dict()
+    assert not all(torch.equal(state[k], untrained[k]) for k in state)  # training moved them: a real comparison
+
+
+def test_too_many_rollout_workers_is_one_line_and_writes_nothing(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stopped:
+        meta_train.main(["--env", "HalfCheetahDir", "--set", "rollout_workers=17", "--out", str(tmp_path / "run")])
+    assert "rollout_workers must be between 0 and the 16 environments, got 17" in str(stopped.value.code)
+    assert not (tmp_path / "run").exists()
