@@ -1,7 +1,7 @@
 """Where the trainer's time goes, per iteration, for one task distribution (default ML1Reach).
 
     python benchmarks/trainer_speed.py [--env ML1Reach] [--iterations 3] [--algorithm varibad] [--set KEY=VALUE]
-                                       [--pytorch-step]
+                                       [--pytorch-step]      # --set rollout_workers=N: the envs in N actors
 
 Prints the environments' step alone (as many as the trainer steps, stepped as it steps them, with
 random actions: the simulator's limit), then the
@@ -26,9 +26,16 @@ from training.meta_train import Trainer  # noqa: E402
 from training.vec_env import VecBAMDP  # noqa: E402
 
 
-def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int) -> float:
-    """Environment steps per second of ``num_envs`` environments stepped together, ``steps`` times."""
-    envs, rng = VecBAMDP(env_id, num_envs, 1, seed=0, threads=threads), np.random.default_rng(0)
+def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int, workers: int) -> float:
+    """Environment steps per second of ``num_envs`` environments stepped together, ``steps`` times
+    (in ``workers`` rollout workers' actors where that is not 0)."""
+    if workers:
+        from training.rollout_workers import RemoteVecBAMDP
+
+        envs = RemoteVecBAMDP(env_id, num_envs, 1, 0, workers, threads=threads)
+    else:
+        envs = VecBAMDP(env_id, num_envs, 1, seed=0, threads=threads)
+    rng = np.random.default_rng(0)
     envs.start_tasks()
     spec = envs.action_spec
     # Drawn before the clock starts: drawing them costs more than a cheap environment's step.
@@ -63,7 +70,7 @@ def main(argv=None) -> None:
     except ValueError as error:  # an unknown env, algorithm or config field, or a bad value
         parser.error(str(error))
     alone = env_steps_per_second(args.env, config.ppo.num_processes, max(1, 3000 // config.ppo.num_processes),
-                                 config.env_threads)
+                                 config.env_threads, config.rollout_workers)
     print(f"{args.env} step alone ({config.ppo.num_processes} envs as the trainer steps them, random actions): "
           f"{alone:,.0f} env steps/s")
     trainer = Trainer(config)
@@ -85,7 +92,8 @@ def main(argv=None) -> None:
     env_share = frames / alone / np.mean(parts["rollout"])
     step = "NumPy" if trainer.use_numpy_step else "PyTorch"
     print(f"trainer ({args.algorithm}, {config.ppo.num_processes} x {config.ppo.num_steps} steps per iteration, "
-          f"{args.threads} thread(s), {config.env_threads} env thread(s), agent stepped in {step}): "
+          f"{args.threads} thread(s), {config.env_threads} env thread(s), {config.rollout_workers} rollout "
+          f"worker(s), agent stepped in {step}): "
           f"{frames / total:,.0f} frames/s, "
           f"{total:.2f} s per iteration")
     for name, times in parts.items():

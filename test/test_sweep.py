@@ -17,6 +17,7 @@ import pytest
 
 from training import sweep, sweep_report
 from training.run_control import RunLock
+from training.run_progress import read_rows
 from training.training_state import saved_counters
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,10 +30,23 @@ def sweep_command(sweep_dir: Path, frames: int, *extra: str) -> list[str]:
             "--report-every", "1", *[a for item in TINY + [f"num_frames={frames}"] for a in ("--set", item)], *extra]
 
 
+#: Runs a command with SIGINT ignored, as a shell starts a background job (``&``, nohup).
+IN_THE_BACKGROUND = [sys.executable, "-c", "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                     "os.execv(sys.argv[1], sys.argv[1:])"]
+
+
 def start_sweep(command: list[str], out: Path) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen(command, cwd=ROOT, env=env, stdout=open(out, "w"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    return subprocess.Popen(IN_THE_BACKGROUND + command, cwd=ROOT, env=env, stdout=open(out, "w"),
+                            stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def wait_for(predicate, what: str, out: Path, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            pytest.fail(f"no {what} in {timeout:.0f} s: {out.read_text()}")
+        time.sleep(0.2)
 
 
 def descendants(pid: int) -> set[int]:
@@ -135,15 +149,9 @@ def test_a_run_whose_worker_is_killed_resumes_from_its_training_state(tmp_path):
     sweep_dir, out = tmp_path / "sweep", tmp_path / "sweep.out"
     run_dir = sweep_dir / "Gridworld-varibad" / "seed0"
     driver = start_sweep(sweep_command(sweep_dir, 120 * 60), out)
+    state = run_dir / "training_state.safetensors"
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            state = run_dir / "training_state.safetensors"
-            if state.is_file() and saved_counters(state)["iteration"] >= 3:
-                break
-            time.sleep(0.2)
-        else:
-            pytest.fail(f"the run saved no state in 2 min: {out.read_text()}")
+        wait_for(lambda: state.is_file() and saved_counters(state)["iteration"] >= 3, "save", out)
         child = next(pid for pid in descendants(driver.pid)
                      if b"training.sweep_child" in Path(f"/proc/{pid}/cmdline").read_bytes())
         worker = int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1])
@@ -159,6 +167,28 @@ def test_a_run_whose_worker_is_killed_resumes_from_its_training_state(tmp_path):
     iterations = [int(line.split(",")[0]) for line in (run_dir / "progress.csv").read_text().splitlines()[1:]]
     assert iterations == list(range(1, 61))  # every iteration once: nothing lost, nothing twice
     assert saved_counters(run_dir / "training_state.safetensors")["iteration"] == 60
+
+
+def test_sigterm_stops_a_background_sweep_with_its_runs_saved_and_the_same_command_continues_it(tmp_path):
+    sweep_dir, out = tmp_path / "sweep", tmp_path / "sweep.out"
+    run_dir = sweep_dir / "Gridworld-varibad" / "seed0"
+    command = sweep_command(sweep_dir, 120 * 60, "--set", "save_period_s=3600")  # no save but the stop's
+    driver = start_sweep(command, out)
+    try:
+        wait_for(lambda: len(read_rows(run_dir)) >= 3, "third iteration", out)
+        driver.send_signal(signal.SIGTERM)
+        assert driver.wait(timeout=120) == 128 + signal.SIGTERM, out.read_text()
+    finally:
+        if driver.poll() is None:
+            os.killpg(driver.pid, signal.SIGKILL)
+    saved = saved_counters(run_dir / "training_state.safetensors")["iteration"]
+    assert saved >= 3 and "stopped by SIGTERM" in (run_dir.parent / "seed0.log").read_text()
+    assert "1 stopped" in out.read_text()
+    again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True,
+                           env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)})
+    assert again.returncode == 0 and "1 stopped" in again.stdout, again.stdout
+    assert f"resuming {run_dir} at iteration {saved}," in (run_dir.parent / "seed0.log").read_text()
+    assert [int(row["iteration"]) for row in read_rows(run_dir)] == list(range(1, 61))
 
 
 def test_the_sweep_expands_env_algorithm_grid_and_seeds_into_run_directories():

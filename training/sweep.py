@@ -17,8 +17,8 @@ and no usage reporting; ``--address`` joins a running cluster (docs/cluster.md: 
 this package and a shared SWEEP_DIR). A run that crashes, or whose worker dies, is tried again
 from its last save (``--max-retries`` times); the directory lock of ``training.run_control``
 keeps two processes from ever training one run. The same command again continues the sweep:
-finished runs are skipped, stopped ones resumed. Ctrl-C stops every run after its current
-iteration, saved. ``python -m training.sweep_report SWEEP_DIR`` aggregates over seeds.
+finished runs are skipped, stopped ones resumed. Ctrl-C or SIGTERM stops every run after its
+current iteration, saved. ``python -m training.sweep_report SWEEP_DIR`` aggregates over seeds.
 """
 from __future__ import annotations
 
@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -177,6 +178,9 @@ def train_in_worker(run_dir: str, log_path: str, new_argv: list[str], threads: i
     ``meta_train`` runs in a child (``training.sweep_child``) that dies with this worker.
     Cancelling the task (the driver's Ctrl-C) stops the run as SIGTERM does: saved.
     """
+    # Ray cancels a running task as SIGINT would, which does nothing where SIGINT is ignored: so it
+    # is in a worker of a sweep started in the background (nohup, &), which inherits that.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     path = Path(run_dir)
     if (path / TRAINING_STATE).is_file():
         argv = ["--resume", run_dir]
@@ -190,10 +194,28 @@ def train_in_worker(run_dir: str, log_path: str, new_argv: list[str], threads: i
         child = subprocess.Popen([sys.executable, "-m", "training.sweep_child", *argv], cwd=ROOT, env=env,
                                  stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:
-            return child.wait()
+            while True:  # in short waits: Ray's cancel interrupts the task between them, not inside one
+                try:
+                    return child.wait(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    pass
         except KeyboardInterrupt:
             child.send_signal(signal.SIGTERM)
             return child.wait()
+
+
+@contextmanager
+def stop_on_sigterm(stopped_by: list):
+    """SIGTERM stops the sweep as Ctrl-C does, its runs saved (noted in ``stopped_by``)."""
+    def handle(signum, frame):
+        stopped_by.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handle)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _now() -> str:
@@ -277,11 +299,13 @@ class Sweep:
         for ref in self.running:
             self.ray.cancel(ref)
         self.ray.wait(list(self.running), num_returns=len(self.running), timeout=None)
+        for run in self.running.values():
+            self.state[run] = "stopped"
 
     def report(self) -> None:
         counts = Counter(self._shown_state(run) for run in self.runs)
         self.echo(f"sweep {self.sweep_dir}: " + ", ".join(f"{counts[s]} {s}" for s in
-                                                          ("finished", "running", "queued", "failed") if counts[s]))
+                                                          ("finished", "running", "queued", "stopped", "failed") if counts[s]))
         width = max(len(run.name) for run in self.runs)
         for run in self.runs:
             self.echo(f"  {run.name:<{width}}  {self._shown_state(run):<8}  {progress_summary(run, self.sweep_dir)}")
@@ -391,13 +415,15 @@ def main(argv=None) -> None:
         with RunLock(sweep_dir, doing="running this sweep"):
             ray = start_ray(args.address, args.cpus)
             sweep = Sweep(ray, runs, sweep_dir, args.cpus_per_run, args.max_retries, args.report_every)
+            stopped_by = []
             try:
-                failed = sweep.run()
+                with stop_on_sigterm(stopped_by):
+                    failed = sweep.run()
             except KeyboardInterrupt:
                 sweep.stop()
                 sweep.report()
                 record_invocation(sweep_dir, runs, command, started, time.monotonic() - start, [])
-                raise SystemExit(128 + signal.SIGINT) from None
+                raise SystemExit(128 + (stopped_by or [signal.SIGINT])[0]) from None
             finally:
                 ray.shutdown()
             record_invocation(sweep_dir, runs, command, started, time.monotonic() - start, failed)
