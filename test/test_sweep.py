@@ -123,12 +123,14 @@ def test_a_local_sweep_of_two_configs_by_two_seeds_finishes_on_loopback_and_a_re
         for seed in (0, 1):
             run_dir = sweep_dir / label / f"seed{seed}"
             config = json.loads((run_dir / "config.json").read_text())
-            assert (config["seed"], config["vae"]["lr"], config["num_threads"]) == (seed, float(label.split("=")[-1]), 1)
+            lr = float(label.split("=")[-1])
+            assert (config["seed"], config["vae"]["lr"], config["num_threads"]) == (seed, lr, 1)
             assert saved_counters(run_dir / "training_state.safetensors")["iteration"] == 4
             assert (run_dir / "agent.safetensors").is_file() and f"{label}/seed{seed}: finished" in log
     agents = {path: path.stat().st_mtime_ns for path in sweep_dir.rglob("agent.safetensors")}
 
-    rerun = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    rerun = subprocess.run(command, cwd=ROOT, capture_output=True, text=True,
+                           env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert rerun.returncode == 0 and "4 run(s) in" in rerun.stdout and ": 4 finished" in rerun.stdout
     assert "nothing to train" in rerun.stdout
     assert {path: path.stat().st_mtime_ns for path in sweep_dir.rglob("agent.safetensors")} == agents

@@ -228,7 +228,7 @@ class Sweep:
     def __init__(self, ray, runs: list[SweepRun], sweep_dir: Path, cpus_per_run: int, max_retries: int,
                  report_every: float, echo=print):
         self.ray, self.runs, self.sweep_dir = ray, runs, sweep_dir
-        self.cpus_per_run, self.max_retries, self.report_every, self.echo = cpus_per_run, max_retries, report_every, echo
+        self.max_retries, self.report_every, self.echo = max_retries, report_every, echo
         self.task = ray.remote(num_cpus=cpus_per_run, max_retries=0)(train_in_worker)
         self.state = {run: run_state(run, sweep_dir) for run in runs}
         self.failures, self.busy = Counter(), Counter()
@@ -304,8 +304,8 @@ class Sweep:
 
     def report(self) -> None:
         counts = Counter(self._shown_state(run) for run in self.runs)
-        self.echo(f"sweep {self.sweep_dir}: " + ", ".join(f"{counts[s]} {s}" for s in
-                                                          ("finished", "running", "queued", "stopped", "failed") if counts[s]))
+        shown = [f"{counts[s]} {s}" for s in ("finished", "running", "queued", "stopped", "failed") if counts[s]]
+        self.echo(f"sweep {self.sweep_dir}: " + ", ".join(shown))
         width = max(len(run.name) for run in self.runs)
         for run in self.runs:
             self.echo(f"  {run.name:<{width}}  {self._shown_state(run):<8}  {progress_summary(run, self.sweep_dir)}")
