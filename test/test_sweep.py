@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from training import sweep, sweep_report
@@ -139,8 +140,8 @@ def test_a_local_sweep_of_two_configs_by_two_seeds_finishes_on_loopback_and_a_re
     report = subprocess.run([sys.executable, "-m", "training.sweep_report", str(sweep_dir), "--compare", *labels],
                             cwd=ROOT, capture_output=True, text=True)
     assert report.returncode == 0, report.stderr
-    configs, metric = sweep_report.load_sweep(sweep_dir, None)
-    assert metric == "eval/episode_1" and sorted(configs) == sorted(labels)
+    configs, metrics = sweep_report.load_sweep(sweep_dir, None)
+    assert metrics == {label: "eval/episode_1" for label in labels} and sorted(configs) == sorted(labels)
     for label in labels:
         assert f"{label}: eval/episode_1, seeds 0, 1" in report.stdout
         assert [frames for frames, *_ in sweep_report.curve(configs[label])] == [240, 480]
@@ -236,6 +237,10 @@ def test_a_sweep_refuses_a_run_directory_of_another_config_and_a_second_driver(t
     with pytest.raises(sweep.SweepError, match=r"holds a run of another config \(num_frames, ppo.lr differ\)"):
         sweep.run_state(run, tmp_path)
     assert json.loads((run_dir / "config.json").read_text()) == other  # untouched
+    other = {**json.loads(run.config_json), "num_threads": 2}  # how it used a machine, not what it learns
+    (run_dir / "config.json").write_text(json.dumps(other))
+    assert sweep.run_state(run, tmp_path) == "new"
+    assert run.resource_overrides() == ["num_threads=1", "env_threads=1", "rollout_workers=0"]
     (run_dir / "config.json").unlink()
     with RunLock(tmp_path, doing="running this sweep"):
         with pytest.raises(SystemExit) as stopped:
@@ -255,3 +260,30 @@ def test_the_documented_cluster_config_is_one_ray_up_accepts():
                for command in config["head_start_ray_commands"])
     with pytest.raises(jsonschema.ValidationError):  # the check reads the file: a misspelt key fails it
         validate_config(prepare_config({**config, "setup_comands": config["setup_commands"]}))
+
+
+def write_progress(run_dir: Path, columns: list[str], rows: list[list]) -> None:
+    run_dir.mkdir(parents=True)
+    lines = [",".join(["iteration", "frames", "wall_s", *columns])]
+    lines += [",".join(str(v) for v in [i + 1, frames, 60.0 * (i + 1), *values]) for i, (frames, *values) in
+              enumerate(rows)]
+    (run_dir / "progress.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_the_report_aggregates_each_configs_own_metric_across_seeds_and_pairs_only_like_with_like(tmp_path):
+    from scipy import stats
+
+    for seed, values in enumerate([(1.0, 4.0), (2.0, 6.0), (3.0, 11.0)]):
+        write_progress(tmp_path / "Nav-varibad" / f"seed{seed}", ["eval/episode_1"],
+                       [[100, values[0]], [150, ""], [200, values[1]]])
+    write_progress(tmp_path / "Nav-cavia" / "seed0", ["eval/after_0_steps", "eval/after_1_steps"], [[100, -5, -2]])
+    configs, metrics = sweep_report.load_sweep(tmp_path, None)
+    assert metrics == {"Nav-cavia": "eval/after_1_steps", "Nav-varibad": "eval/episode_1"}
+    frames, mean, low, high, seeds = sweep_report.curve(configs["Nav-varibad"]).T
+    half = stats.t.ppf(0.975, 2) * np.std([4.0, 6.0, 11.0], ddof=1) / np.sqrt(3)
+    assert list(frames) == [100, 200] and list(seeds) == [3, 3] and mean[1] == pytest.approx(7.0)
+    assert (low[1], high[1]) == pytest.approx((7.0 - half, 7.0 + half))
+    assert sweep_report.finals(configs["Nav-cavia"]) == {0: (100, -2.0)}
+    with pytest.raises(ValueError, match="give both one --metric"):
+        sweep_report.paired_seeds("Nav-varibad", "Nav-cavia", configs, metrics)
+    assert sweep_report.paired_seeds("Nav-varibad", "Nav-varibad", configs, metrics) == [0, 1, 2]

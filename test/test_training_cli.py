@@ -108,7 +108,18 @@ def test_overwrite_never_empties_a_directory_that_is_not_a_run(tmp_path, capsys)
     assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
-def test_no_second_process_trains_in_a_run_directory_and_overwrite_waits_for_it(tmp_path, capsys):
+def test_overwrite_refuses_a_run_directory_that_also_holds_files_of_the_users(tmp_path, capsys):
+    run = tmp_path / "run"
+    command = ["--env", "Gridworld", "--out", str(run), *[a for item in SMALL for a in ("--set", item)]]
+    meta_train.main(command)
+    (run / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    code, _, err = run_main(meta_train.main, command + ["--overwrite"], capsys)
+    assert code == 2 and "holds a run and files that are not a run's (notes.txt)" in one_error_line(err)
+    assert (run / "notes.txt").read_text() == "mine" and (run / "training_state.safetensors").is_file()
+
+
+def test_no_second_process_trains_in_a_run_directory_nor_overwrites_it(tmp_path, capsys):
     run = tmp_path / "run"
     command = ["--env", "Gridworld", "--out", str(run), *[a for item in SMALL for a in ("--set", item)]]
     meta_train.main(command)
@@ -184,7 +195,7 @@ def test_evaluate_reports_the_exact_mean_and_each_task_where_the_set_is_finite(t
     assert "5 held-out tasks" in capsys.readouterr().out
 
 
-def test_evaluate_summarises_several_seeds_across_agents_and_over_agents_and_tasks(tmp_path, capsys):
+def test_evaluate_summarises_several_seeds_across_agents(tmp_path, capsys):
     from scipy import stats
 
     paths = [make_untrained_checkpoint("Navigation2D", tmp_path / f"seed{s}.safetensors", seed=s) for s in range(3)]
@@ -196,12 +207,9 @@ def test_evaluate_summarises_several_seeds_across_agents_and_over_agents_and_tas
     assert out.count("4 held-out tasks, deterministic actions") == 3
     means = [r[:, 0].mean() for r in exact]
     half = stats.t.ppf(0.975, 2) * np.std(means, ddof=1) / np.sqrt(3)
-    pooled = np.concatenate([r[:, 0] for r in exact])
-    pooled_half = 1.96 * pooled.std(ddof=1) / np.sqrt(len(pooled))
     line = next(line for line in out.splitlines() if line.startswith("  episode 1: ") and "across agents" in line)
     figures = [float(v) for v in re.findall(r"-?\d+\.\d+", line)]
-    assert figures == pytest.approx([np.mean(means), np.mean(means) - half, np.mean(means) + half,
-                                     pooled.mean() - pooled_half, pooled.mean() + pooled_half], abs=5e-4)
+    assert figures == pytest.approx([np.mean(means), np.mean(means) - half, np.mean(means) + half], abs=5e-4)
     assert "first 2 episode(s) together: " in out.split("across the 3 agents")[1]
 
 

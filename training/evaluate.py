@@ -15,9 +15,8 @@ an episode succeeds if ``success`` is set at any of its steps. The trainer logs 
 benchmark's test goals where it has them (Meta-World), else fresh draws. ``--train-tasks`` rolls
 out on the training set instead (Meta-World's train goals), to tell a failure to generalise from
 a failure to learn. Several checkpoints of one config (its seeds: ``SWEEP_DIR/CONFIG/seed*/agent.safetensors``)
-are each evaluated alike, then summarised: each figure's mean over the agents with a 95% Student-t
-interval across them (each agent's figure exact where its evaluation is), and the interval over
-every (agent, task) pair.
+are each evaluated alike, on the same tasks, then summarised: each figure's mean over the agents
+with a 95% Student-t interval across them (each agent's figure exact where its evaluation is).
 """
 from __future__ import annotations
 
@@ -263,10 +262,12 @@ def main(argv=None) -> None:
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     first = infos[0]
+    kind = lambda i: (i.env_id, i.algorithm, i.extra.get("episodes_per_task"))  # noqa: E731
     for path, info in zip(args.checkpoints, infos):
-        if (info.env_id, info.algorithm) != (first.env_id, first.algorithm):
+        if kind(info) != kind(first):
             parser.error(f"{path} is a {info.algorithm} agent on {info.env_id}, {args.checkpoints[0]} a "
-                         f"{first.algorithm} one on {first.env_id}: give one config's seeds together")
+                         f"{first.algorithm} one on {first.env_id} (or trained on other episodes per task): "
+                         "give one config's seeds together")
     evaluate_one = evaluate_gradient_adaptation if first.algorithm in GRADIENT_METHODS else evaluate_belief_agent
     results = []
     for path in args.checkpoints:
@@ -327,14 +328,13 @@ def evaluate_gradient_adaptation(path: str, args: argparse.Namespace,
 
 
 def report_across_agents(names: list[str], values: list[np.ndarray], echo=print) -> None:
-    """Several agents of one config (its seeds): each figure's mean over them with a 95% Student-t
-    interval across their means, and the normal interval over every (agent, task) pair."""
-    echo(f"across the {len(values)} agents (each agent's mean over its tasks; then over agents and tasks):")
+    """Several agents of one config (its seeds), each on the same tasks: each figure's mean over
+    the agents' means with a 95% Student-t interval across them. Where the tasks are draws, each
+    agent's mean carries their spread too; where they are the whole set (exact), only the seeds'."""
+    echo(f"across the {len(values)} agents (the mean of their means over the tasks; 95% Student-t interval):")
     for j, name in enumerate(names):
         mean, low, high = t_interval([v[:, j].mean() for v in values])
-        _, pooled_low, pooled_high = confidence_interval(np.concatenate([v[:, j] for v in values]))
-        echo(f"  {name}: {mean:9.3f}  95% CI across agents [{low:9.3f}, {high:9.3f}]; "
-             f"over agents and tasks [{pooled_low:9.3f}, {pooled_high:9.3f}]")
+        echo(f"  {name}: {mean:9.3f}  95% CI across agents [{low:9.3f}, {high:9.3f}]")
 
 
 if __name__ == "__main__":

@@ -433,6 +433,8 @@ def planned_iterations(config: TrainConfig | GradientMetaConfig) -> int:
 
 #: What a run directory holds; a directory with any of these holds a run.
 RUN_FILES = ("config.json", "progress.csv", "agent.safetensors", TRAINING_STATE, "tensorboard", "snapshots")
+#: What else a run writes there: CAVIA's and MAML's last agent, plots, files half written.
+RUN_OUTPUTS = (*RUN_FILES, "last.safetensors", "*.png", "*.partial")
 
 
 def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, bool, bool]:
@@ -501,6 +503,10 @@ def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, 
         if holds_run and not args.overwrite:
             parser.error(f"{run_dir} holds a run already: continue it with --resume {run_dir}, choose another "
                          "--out, or replace it with --overwrite")
+        others = [entry.name for entry in run_dir.iterdir() if not any(entry.match(p) for p in RUN_OUTPUTS)]
+        if holds_run and others:
+            parser.error(f"{run_dir} holds a run and files that are not a run's ({', '.join(sorted(others)[:3])}): "
+                         "--overwrite would remove them; move them away or choose another --out")
     return config, run_dir, bool(args.resume), holds_run
 
 
@@ -509,8 +515,9 @@ def holds_a_run(run_dir: Path) -> bool:
 
 
 def remove_run_files(run_dir: Path) -> None:
-    """Empty a run directory that holds a run's files only (checked by ``parse_arguments``), keeping
-    the directory itself: its lock is held. No stale rows, events or snapshots stay."""
+    """Empty a run directory that holds nothing but a run's outputs (``RUN_OUTPUTS``, checked by
+    ``parse_arguments``), keeping the directory itself: its lock is held. No stale rows, events or
+    snapshots stay."""
     for entry in run_dir.iterdir():
         shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
 

@@ -5,9 +5,10 @@ one process (``VecBAMDP``'s ``first_index``), so the trajectories, and so the tr
 are the same with workers as without. The agent's batched step stays in the trainer. Every call
 goes to all actors at once and waits for all: a step costs the slowest share's step plus a round
 trip, which pays only where stepping the environments is most of a rollout (Meta-World, Ant;
-``benchmarks/trainer_speed.py --rollout-workers``). The actors run in a Ray instance of the run's
-own on its machine, on loopback (``training.ray_runtime``), also when the run is one of a sweep's:
-a step's round trip to another node would cost more than it saves.
+``benchmarks/trainer_speed.py --set rollout_workers=N``). The actors run in a Ray instance of the
+run's own on its machine, on loopback (``training.ray_runtime``), also when the run is one of a
+sweep's (a step's round trip to another node would cost more than it saves). They ask Ray for no
+CPUs: give such a run a sweep's ``--cpus-per-run`` that counts them.
 """
 from __future__ import annotations
 

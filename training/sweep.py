@@ -45,15 +45,19 @@ from training.meta_train import TRAINING_STATE, holds_a_run, new_run_config, pla
 from training.run_control import RunBusy, RunLock
 from training.ray_runtime import start_ray
 from training.run_progress import headline_metric, metric_series, read_rows
-from training.sweep_child import PARENT_PID
+from training.sweep_child import PARENT_PID_VARIABLE
 from training.training_state import saved_counters
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The file in SWEEP_DIR that records the sweep's runs and each invocation's wall time.
 SWEEP_FILE = "sweep.json"
-#: Seconds to wait before trying a run again whose directory is still locked (its last worker
-#: has been killed but its child not yet reaped), and how many such tries before giving up.
+#: Seconds to wait before trying a run again whose directory is locked (its last worker has been
+#: killed but its child not yet reaped, or someone trains in it by hand), and how many such tries
+#: before the sweep leaves it alone.
 BUSY_RETRY_S, BUSY_RETRIES = 2.0, 30
+#: Config fields that say how a run uses its machine, not what it learns: a sweep carried to
+#: another machine (other --cpus-per-run) goes on with its runs, resumed with the new values.
+RESOURCE_FIELDS = ("num_threads", "env_threads", "rollout_workers")
 
 
 class SweepError(Exception):
@@ -80,6 +84,11 @@ class SweepRun:
 
     def log_path(self, sweep_dir: Path) -> Path:
         return sweep_dir / self.label / f"seed{self.seed}.log"
+
+    def resource_overrides(self) -> list[str]:
+        """``KEY=VALUE`` of its resource fields, for ``meta_train --resume``."""
+        config = json.loads(self.config_json)
+        return [f"{key}={config[key]}" for key in RESOURCE_FIELDS if key in config]
 
 
 def grid_axes(items: list[str]) -> list[tuple[str, list[str]]]:
@@ -144,8 +153,8 @@ def run_state(run: SweepRun, sweep_dir: Path) -> str:
     except ValueError:
         raise SweepError(f"{config_path} is not a run's config; move {run_dir} away") from None
     wanted = json.loads(run.config_json)
-    if held != wanted:
-        differ = sorted(_differences(wanted, held))
+    differ = [key for key in _differences(wanted, held) if key not in RESOURCE_FIELDS]
+    if differ:
         raise SweepError(f"{run_dir} holds a run of another config ({', '.join(differ[:4])} differ): "
                          "give the sweep its own directory, or move that run away")
     if not (run_dir / TRAINING_STATE).is_file():
@@ -172,8 +181,9 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
     return keys
 
 
-def train_in_worker(run_dir: str, log_path: str, new_argv: list[str], threads: int) -> int:
-    """The Ray task: ``meta_train`` on the run, resumed where it has a save; its exit status.
+def train_in_worker(run_dir: str, log_path: str, new_argv: list[str], resources: list[str], threads: int) -> int:
+    """The Ray task: ``meta_train`` on the run, resumed where it has a save (with this sweep's
+    ``resources`` overrides); its exit status.
 
     ``meta_train`` runs in a child (``training.sweep_child``) that dies with this worker.
     Cancelling the task (the driver's Ctrl-C) stops the run as SIGTERM does: saved.
@@ -183,13 +193,13 @@ def train_in_worker(run_dir: str, log_path: str, new_argv: list[str], threads: i
     signal.signal(signal.SIGINT, signal.default_int_handler)
     path = Path(run_dir)
     if (path / TRAINING_STATE).is_file():
-        argv = ["--resume", run_dir]
+        argv = ["--resume", run_dir, *[arg for item in resources for arg in ("--set", item)]]
     else:
         argv = [*new_argv, "--out", run_dir, *(["--overwrite"] if holds_a_run(path) else [])]
-    env = {**os.environ, PARENT_PID: str(os.getpid()), "OMP_NUM_THREADS": str(threads),
+    env = {**os.environ, PARENT_PID_VARIABLE: str(os.getpid()), "OMP_NUM_THREADS": str(threads),
            "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     with open(log_path, "a") as log:
-        log.write(f"--- {_now()} on {os.uname().nodename}: python -m training.meta_train {' '.join(argv)}\n")
+        log.write(f"--- {_now()} on {os.uname().nodename}: meta_train {' '.join(argv)}\n")
         log.flush()
         child = subprocess.Popen([sys.executable, "-m", "training.sweep_child", *argv], cwd=ROOT, env=env,
                                  stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
@@ -222,15 +232,30 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
+def connect(args: argparse.Namespace, parser: argparse.ArgumentParser):
+    """Ray, local or the cluster at ``--address``, with room for a run; one line where not."""
+    try:
+        ray = start_ray(args.address, args.cpus)
+    except (ConnectionError, ValueError, RuntimeError) as error:
+        where = f"connect to Ray at {args.address}" if args.address else "start Ray on this machine"
+        parser.exit(1, f"{parser.prog}: error: cannot {where}: {error}\n")
+    cpus = ray.cluster_resources().get("CPU", 0)
+    if cpus < args.cpus_per_run:
+        ray.shutdown()
+        parser.exit(2, f"{parser.prog}: error: a run asks for {args.cpus_per_run} CPUs (--cpus-per-run) and "
+                       f"Ray has {cpus:g}: no run could start\n")
+    return ray
+
+
 class Sweep:
     """The driver: submits the runs, retries failures from their saves, reports progress."""
 
-    def __init__(self, ray, runs: list[SweepRun], sweep_dir: Path, cpus_per_run: int, max_retries: int,
-                 report_every: float, echo=print):
+    def __init__(self, ray, runs: list[SweepRun], states: dict[SweepRun, str], sweep_dir: Path, cpus_per_run: int,
+                 max_retries: int, report_every: float, echo=print):
         self.ray, self.runs, self.sweep_dir = ray, runs, sweep_dir
         self.max_retries, self.report_every, self.echo = max_retries, report_every, echo
         self.task = ray.remote(num_cpus=cpus_per_run, max_retries=0)(train_in_worker)
-        self.state = {run: run_state(run, sweep_dir) for run in runs}
+        self.state = dict(states)
         self.failures, self.busy = Counter(), Counter()
         self.running: dict = {}  # task ref -> run
         self._log_size: dict[SweepRun, int] = {}
@@ -242,7 +267,8 @@ class Sweep:
         log = run.log_path(self.sweep_dir)
         log.parent.mkdir(parents=True, exist_ok=True)
         self._log_size[run] = log.stat().st_size if log.exists() else 0
-        ref = self.task.remote(str(run.run_dir(self.sweep_dir)), str(log), list(run.argv), self._threads(run))
+        ref = self.task.remote(str(run.run_dir(self.sweep_dir)), str(log), list(run.argv), run.resource_overrides(),
+                               self._threads(run))
         self.running[ref] = run
         self.state[run] = "queued"
 
@@ -259,7 +285,7 @@ class Sweep:
             if time.monotonic() - last_report >= self.report_every or not self.running:
                 self.report()
                 last_report = time.monotonic()
-        return [run for run in self.runs if self.state[run] == "failed"]
+        return self.failed()
 
     def _finished(self, ref, run: SweepRun) -> None:
         log = run.log_path(self.sweep_dir)
@@ -277,7 +303,7 @@ class Sweep:
             self.submit(run)
             return
         self.busy[run] = 0
-        if status == 0 and run_state(run, self.sweep_dir) == "finished":
+        if status == 0 and self._finished_now(run):
             self.state[run] = "finished"
             self.echo(f"{run.name}: finished")
             return
@@ -291,6 +317,16 @@ class Sweep:
         self.echo(f"{run.name}: {why}; retry {self.failures[run]} of {self.max_retries}, from its last save "
                   f"(log: {log})")
         self.submit(run)
+
+    def _finished_now(self, run: SweepRun) -> bool:
+        try:
+            return run_state(run, self.sweep_dir) == "finished"
+        except SweepError as error:  # its directory changed under the sweep
+            self.echo(f"{run.name}: {error}")
+            return False
+
+    def failed(self) -> list[SweepRun]:
+        return [run for run in self.runs if self.state[run] == "failed"]
 
     def stop(self) -> None:
         """Stop the running runs after their current iterations, saved; a second Ctrl-C stops at once."""
@@ -399,30 +435,34 @@ def main(argv=None) -> None:
     try:
         runs = expand(args.envs, args.algorithms, args.table, args.fixed, args.grid,
                       seed_list(args.seeds, args.first_seed), args.cpus_per_run)
-        states = Counter(run_state(run, sweep_dir) for run in runs)
+        states = {run: run_state(run, sweep_dir) for run in runs}
     except SweepError as error:
         parser.error(str(error))
-    print(f"{len(runs)} run(s) in {sweep_dir}: " + ", ".join(f"{n} {s}" for s, n in sorted(states.items())))
+    counts = Counter(states.values())
+    print(f"{len(runs)} run(s) in {sweep_dir}: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
     if args.dry_run:
         for run in runs:
-            print(f"  {run.name}: {run_state(run, sweep_dir)}")
+            print(f"  {run.name}: {states[run]}")
         return
-    if states["finished"] == len(runs):
+    if counts["finished"] == len(runs):
         print(f"nothing to train; aggregate with: python -m training.sweep_report {args.sweep_dir}")
         return
     started, start = _now(), time.monotonic()
     try:
         with RunLock(sweep_dir, doing="running this sweep"):
-            ray = start_ray(args.address, args.cpus)
-            sweep = Sweep(ray, runs, sweep_dir, args.cpus_per_run, args.max_retries, args.report_every)
+            ray = connect(args, parser)
+            sweep = Sweep(ray, runs, states, sweep_dir, args.cpus_per_run, args.max_retries, args.report_every)
             stopped_by = []
             try:
                 with stop_on_sigterm(stopped_by):
                     failed = sweep.run()
             except KeyboardInterrupt:
-                sweep.stop()
+                try:
+                    sweep.stop()
+                except KeyboardInterrupt:
+                    print("stopped at once: the runs go on from their last saves")
                 sweep.report()
-                record_invocation(sweep_dir, runs, command, started, time.monotonic() - start, [])
+                record_invocation(sweep_dir, runs, command, started, time.monotonic() - start, sweep.failed())
                 raise SystemExit(128 + (stopped_by or [signal.SIGINT])[0]) from None
             finally:
                 ray.shutdown()

@@ -16,13 +16,13 @@ import sys
 
 PR_SET_PDEATHSIG = 1
 #: The parent's pid, set by the parent: one that died while this process started is noticed.
-PARENT_PID = "FASTADAPT_SWEEP_PARENT_PID"
+PARENT_PID_VARIABLE = "FASTADAPT_SWEEP_PARENT_PID"
 
 
 def die_with_parent() -> None:
     if ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL) != 0:
         raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
-    if os.getppid() != int(os.environ.get(PARENT_PID, os.getppid())):
+    if os.getppid() != int(os.environ.get(PARENT_PID_VARIABLE, os.getppid())):
         os._exit(128 + signal.SIGKILL)  # as if the kernel had killed it
 
 

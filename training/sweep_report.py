@@ -10,7 +10,7 @@ seeds both have: the per-seed differences of their last values, the mean differe
 interval, and on how many seeds A is above B. The plot (``SWEEP_DIR/sweep_report.png`` unless
 ``--plot``) draws the curves. The values are what the runs logged: deterministic actions on
 held-out tasks, exact where the task set is finite. To evaluate every seed's final agent anew,
-give them all to ``training.evaluate``, which prints the interval over seeds and tasks.
+give them all to ``training.evaluate``, which prints the interval across them.
 """
 from __future__ import annotations
 
@@ -36,24 +36,26 @@ class SeedRun:
     wall_s: float
 
 
-def load_sweep(sweep_dir: Path, metric: str | None) -> tuple[dict[str, list[SeedRun]], str]:
-    """Config label -> its seeds' runs, and the metric followed (the runs' headline one unless given)."""
+def load_sweep(sweep_dir: Path, metric: str | None) -> tuple[dict[str, list[SeedRun]], dict[str, str]]:
+    """Config label -> its seeds' runs, and config label -> the metric followed: ``metric``, or
+    else the config's headline one (``run_progress.HEADLINE_METRICS``: CAVIA's differs from variBAD's)."""
     configs: dict[str, list[SeedRun]] = defaultdict(list)
+    metrics: dict[str, str] = {}
     for run_dir in sorted(sweep_dir.glob("*/seed*")):
         match = re.fullmatch(r"seed(\d+)", run_dir.name)
         rows = read_rows(run_dir) if match and run_dir.is_dir() else []
         if not rows:
             continue
-        metric = metric or headline_metric(rows)
-        if metric is None or metric not in rows[0]:
-            raise ValueError(f"{run_dir}/progress.csv has no column {metric or 'eval/...'}")
-        configs[run_dir.parent.name].append(SeedRun(int(match[1]), metric_series(rows, metric),
-                                                    float(rows[-1]["wall_s"])))
+        label = run_dir.parent.name
+        followed = metrics.setdefault(label, metric or headline_metric(rows))
+        if followed is None or followed not in rows[0]:
+            raise ValueError(f"{run_dir}/progress.csv has no column {followed or 'eval/...'}")
+        configs[label].append(SeedRun(int(match[1]), metric_series(rows, followed), float(rows[-1]["wall_s"])))
     if not configs:
         raise ValueError(f"{sweep_dir} holds no runs with logged rows (CONFIG/seedN/progress.csv)")
     for runs in configs.values():
         runs.sort(key=lambda run: run.seed)
-    return dict(configs), metric
+    return dict(configs), metrics
 
 
 def curve(runs: list[SeedRun]) -> np.ndarray:
@@ -89,12 +91,22 @@ def report_config(label: str, runs: list[SeedRun], metric: str, echo=print) -> N
     echo(f"  wall time per run: {min(walls) / 60:.1f}-{max(walls) / 60:.1f} min (sum {sum(walls) / 3600:.2f} h)")
 
 
-def compare(a: str, b: str, configs: dict[str, list[SeedRun]], echo=print) -> None:
-    """The paired comparison of two configs' last evaluations on their common seeds."""
-    finals_a, finals_b = finals(configs[a]), finals(configs[b])
-    seeds = sorted(set(finals_a) & set(finals_b))
+def paired_seeds(a: str, b: str, configs: dict[str, list[SeedRun]], metrics: dict[str, str]) -> list[int]:
+    """The seeds on which two configs can be compared; ValueError where they cannot be."""
+    for label in (a, b):
+        if label not in configs:
+            raise ValueError(f"no config {label!r} with logged rows; there are {', '.join(configs)}")
+    if metrics[a] != metrics[b]:
+        raise ValueError(f"{a} follows {metrics[a]} and {b} {metrics[b]}: give both one --metric")
+    seeds = sorted(set(finals(configs[a])) & set(finals(configs[b])))
     if not seeds:
-        raise ValueError(f"{a} and {b} have no seed in common")
+        raise ValueError(f"{a} and {b} have no evaluated seed in common")
+    return seeds
+
+
+def compare(a: str, b: str, seeds: list[int], configs: dict[str, list[SeedRun]], echo=print) -> None:
+    """The paired comparison of two configs' last evaluations on ``seeds``."""
+    finals_a, finals_b = finals(configs[a]), finals(configs[b])
     differences = [finals_a[s][1] - finals_b[s][1] for s in seeds]
     echo(f"{a} minus {b}, paired on seeds {', '.join(map(str, seeds))}:")
     echo("  per seed: " + ", ".join(f"{d:+.3f}" for d in differences))
@@ -120,24 +132,24 @@ def main(argv=None) -> None:
     parser.add_argument("--plot", type=Path, help="where to draw the curves (default SWEEP_DIR/sweep_report.png)")
     args = parser.parse_args(argv)
     try:
-        configs, metric = load_sweep(args.sweep_dir, args.metric)
-        for label in args.compare or ():
-            if label not in configs:
-                raise ValueError(f"no config {label!r} in {args.sweep_dir}; it has {', '.join(configs)}")
+        configs, metrics = load_sweep(args.sweep_dir, args.metric)
+        seeds = paired_seeds(*args.compare, configs, metrics) if args.compare else None
     except ValueError as error:
         parser.error(str(error))
     for label, runs in configs.items():
-        report_config(label, runs, metric)
+        report_config(label, runs, metrics[label])
     if args.compare:
-        compare(*args.compare, configs)
+        compare(*args.compare, seeds, configs)
     wall = sweep_wall_time(args.sweep_dir)
     if wall:
         print(wall)
     from training.plots import plot_seed_curves
 
-    curves = {label: curve(runs)[:, :4] for label, runs in configs.items() if any(run.series for run in runs)}
+    curves = {label if len(set(metrics.values())) == 1 else f"{label} ({metrics[label]})": curve(runs)[:, :4]
+              for label, runs in configs.items() if any(run.series for run in runs)}
     if curves:
-        print(f"plot: {plot_seed_curves(curves, args.plot or args.sweep_dir / 'sweep_report.png', metric)}")
+        ylabel = metrics[next(iter(configs))] if len(set(metrics.values())) == 1 else "test return"
+        print(f"plot: {plot_seed_curves(curves, args.plot or args.sweep_dir / 'sweep_report.png', ylabel)}")
 
 
 if __name__ == "__main__":
