@@ -1,5 +1,5 @@
 """Rollout workers (``--set rollout_workers=N``): the environments stepped in Ray actors give the
-same trajectories and weights as in one process, a resumed run included."""
+same trajectories and weights as in one process, a resumed run and CAVIA's trainer included."""
 from __future__ import annotations
 
 import csv
@@ -49,6 +49,23 @@ def test_rollout_workers_train_the_same_weights_as_one_process_also_across_a_res
     assert logged_returns(tmp_path / "alone") == logged_returns(tmp_path / "workers")
     untrained = meta_train.Trainer(alone.config).agent.state_dict()
     assert not all(torch.equal(state[k], untrained[k]) for k in state)  # training moved them: a real comparison
+
+
+def test_rollout_workers_step_cavias_episodes_as_one_process_does(ray_instance):
+    from dataclasses import replace
+
+    from training.gradient_meta_rl import GradientMetaTrainer, default_gradient_config
+
+    base = default_gradient_config("Navigation2D", "cavia")
+    config = replace(base, tasks_per_batch=3, num_threads=1, policy=replace(base.policy, rollouts_per_step=4))
+    trained = []
+    for workers in (0, 2):
+        trainer = GradientMetaTrainer(replace(config, rollout_workers=workers))
+        stats = [trainer.iterate() for _ in range(2)]
+        trained.append((stats, [p.detach().clone() for p in trainer.policy.parameters()]))
+    (stats, weights), (remote_stats, remote_weights) = trained
+    assert stats == remote_stats and all(torch.equal(a, b) for a, b in zip(weights, remote_weights))
+    assert stats[0]["trpo/step_fraction"] > 0  # the policy moved: the weights compared are trained ones
 
 
 def test_too_many_rollout_workers_is_one_line_and_writes_nothing(tmp_path, capsys):

@@ -37,7 +37,7 @@ from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
 from training.run_logger import RunLogger
 from training.training_state import load_training_state, save_training_state
 from training.trpo import TRPOConfig, trpo_step
-from training.vec_env import VecBAMDP
+from training.vec_env import make_vec_bamdp
 
 TRAINING_STATE = "training_state.safetensors"
 #: Seeds the tasks ``training.evaluate`` reports on, with its --seed.
@@ -71,6 +71,8 @@ class GradientMetaConfig:
     num_threads: int = 2
     #: As TrainConfig.env_threads.
     env_threads: int = 1
+    #: As TrainConfig.rollout_workers: the training episodes' environments in Ray actors.
+    rollout_workers: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -119,9 +121,9 @@ def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:
 class EpisodeSampler:
     """Episodes of given tasks, ``rollouts`` per task, stepped together in one process."""
 
-    def __init__(self, env_id: str, tasks: int, rollouts: int, seed: int, threads: int = 1):
+    def __init__(self, env_id: str, tasks: int, rollouts: int, seed: int, threads: int = 1, workers: int = 0):
         self.tasks, self.rollouts = tasks, rollouts
-        self.envs = VecBAMDP(env_id, tasks * rollouts, 1, seed, threads=threads)
+        self.envs = make_vec_bamdp(env_id, tasks * rollouts, 1, seed, threads, workers)
         space = self.envs.action_spec
         self.low, self.high = (torch.as_tensor(b, dtype=torch.float32) for b in (space.low, space.high))
         self.horizon = self.envs.horizon
@@ -157,7 +159,7 @@ class GradientMetaTrainer:
         self.task_rng = np.random.default_rng(config.seed)
         arch = config.policy
         self.sampler = EpisodeSampler(config.env_id, config.tasks_per_batch, arch.rollouts_per_step, config.seed,
-                                      threads=config.env_threads)
+                                      threads=config.env_threads, workers=config.rollout_workers)
         spec = self.sampler.envs
         self.observation_spec, self.action_spec = spec.observation_spec, spec.action_spec
         self.policy = ContextPolicy(arch, self.observation_spec.size, self.action_spec.network_size)
@@ -293,7 +295,7 @@ def evaluation_trainer(info: CheckpointInfo, tasks: int, steps: int, seed: int) 
     from ``seed``, apart from those any run evaluates on, which chose its kept agent) and whose
     evaluations take ``steps`` inner steps."""
     config = replace(GradientMetaConfig.from_dict(info.training_config), eval_tasks=tasks, eval_steps=steps,
-                     seed=seed, tasks_per_batch=1, num_threads=1)
+                     seed=seed, tasks_per_batch=1, num_threads=1, rollout_workers=0)
     env, rng = make_env(config.env_id), np.random.default_rng([REPORT_TASK_STREAM, seed])
     return GradientMetaTrainer(config, np.stack([env.sample_task(rng) for _ in range(tasks)]))
 

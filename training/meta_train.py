@@ -45,7 +45,7 @@ from training.rollout_step import NumpyRolloutStep, has_numpy_rollout_step, limi
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
 from training.vae import TrajectoryBuffer, elbo_loss
-from training.vec_env import VecBAMDP
+from training.vec_env import make_vec_bamdp
 
 TRAINING_STATE = "training_state.safetensors"
 
@@ -58,14 +58,8 @@ class Trainer:
         torch.set_num_threads(config.num_threads)
         keep_freed_memory()
         self.generator = torch.Generator().manual_seed(config.seed)
-        if config.rollout_workers:
-            from training.rollout_workers import RemoteVecBAMDP  # imports Ray: only where asked for
-
-            self.envs = RemoteVecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task,
-                                       config.seed, config.rollout_workers, threads=config.env_threads)
-        else:
-            self.envs = VecBAMDP(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed,
-                                 threads=config.env_threads)
+        self.envs = make_vec_bamdp(config.env_id, config.ppo.num_processes, config.episodes_per_task, config.seed,
+                                   config.env_threads, config.rollout_workers)
         obs_spec, action_spec = self.envs.observation_spec, self.envs.action_spec
         self.agent = Agent(config.architecture, obs_spec, action_spec)
         decoders = [m for m in (self.agent.reward_decoder, self.agent.state_decoder, self.agent.action_decoder)

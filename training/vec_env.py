@@ -128,3 +128,13 @@ class VecBAMDP:
         self._t = 0
         obs = self._dynamics.reset(np.stack([env.task for env in self.envs]))
         return torch.as_tensor(obs, dtype=torch.float32), new_task
+
+
+def make_vec_bamdp(env_id: str, num_envs: int, episodes_per_task: int, seed: int, threads: int = 1,
+                   workers: int = 0):
+    """A trainer's environments: in this process, or in ``workers`` Ray actors (``training.rollout_workers``)."""
+    if workers:
+        from training.rollout_workers import RemoteVecBAMDP  # imports Ray: only where asked for
+
+        return RemoteVecBAMDP(env_id, num_envs, episodes_per_task, seed, workers, threads=threads)
+    return VecBAMDP(env_id, num_envs, episodes_per_task, seed, threads=threads)
