@@ -42,12 +42,21 @@ def start_sweep(command: list[str], out: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def wait_for(predicate, what: str, out: Path, timeout: float = 120) -> None:
+def driver_running(driver: subprocess.Popen, seconds: float) -> bool:
+    """Wait on the driver for up to ``seconds``; whether it is still running."""
+    try:
+        driver.wait(timeout=seconds)
+        return False
+    except subprocess.TimeoutExpired:
+        return True
+
+
+def wait_for(predicate, what: str, driver: subprocess.Popen, out: Path, timeout: float = 120) -> None:
+    """Until ``predicate`` holds, waiting on the driver between looks: it fails at once if the driver ends."""
     deadline = time.monotonic() + timeout
     while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"no {what} in {timeout:.0f} s: {out.read_text()}")
-        time.sleep(0.2)
+        if time.monotonic() > deadline or not driver_running(driver, 0.2):
+            pytest.fail(f"no {what} while the sweep ran ({timeout:.0f} s at most): {out.read_text()}")
 
 
 def descendants(pid: int) -> set[int]:
@@ -114,7 +123,7 @@ def test_a_local_sweep_of_two_configs_by_two_seeds_finishes_on_loopback_and_a_re
     seen = []
     while driver.poll() is None:
         seen += inet_sockets(descendants(driver.pid))
-        time.sleep(0.2)
+        driver_running(driver, 0.2)
     log = out.read_text()
     assert driver.returncode == 0, log
     assert seen, "the sweep's Ray processes held no IP sockets: the check looked at nothing"
@@ -154,7 +163,7 @@ def test_a_run_whose_worker_is_killed_resumes_from_its_training_state(tmp_path):
     driver = start_sweep(sweep_command(sweep_dir, 120 * 60), out)
     state = run_dir / "training_state.safetensors"
     try:
-        wait_for(lambda: state.is_file() and saved_counters(state)["iteration"] >= 3, "save", out)
+        wait_for(lambda: state.is_file() and saved_counters(state)["iteration"] >= 3, "save", driver, out)
         child = next(pid for pid in descendants(driver.pid)
                      if b"training.sweep_child" in Path(f"/proc/{pid}/cmdline").read_bytes())
         worker = int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1])
@@ -178,7 +187,7 @@ def test_sigterm_stops_a_background_sweep_with_its_runs_saved_and_the_same_comma
     command = sweep_command(sweep_dir, 120 * 60, "--set", "save_period_s=3600")  # no save but the stop's
     driver = start_sweep(command, out)
     try:
-        wait_for(lambda: len(read_rows(run_dir)) >= 3, "third iteration", out)
+        wait_for(lambda: len(read_rows(run_dir)) >= 3, "third iteration", driver, out)
         driver.send_signal(signal.SIGTERM)
         assert driver.wait(timeout=120) == 128 + signal.SIGTERM, out.read_text()
     finally:

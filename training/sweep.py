@@ -40,6 +40,7 @@ from pathlib import Path
 from fastadapt_ros.checkpoint import CheckpointError
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides
+from training.evaluate import positive_int
 from training.gradient_meta_rl import GradientMetaConfig
 from training.meta_train import TRAINING_STATE, holds_a_run, new_run_config, planned_iterations
 from training.run_control import RunBusy, RunLock
@@ -384,17 +385,6 @@ def record_invocation(sweep_dir: Path, runs: list[SweepRun], argv: list[str], st
     os.replace(partial, path)
 
 
-def seed_list(count: int, first: int) -> list[int]:
-    return list(range(first, first + count))
-
-
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
 def parse_arguments(argv=None):
     parser = argparse.ArgumentParser(prog="python -m training.sweep", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -434,7 +424,7 @@ def main(argv=None) -> None:
     sweep_dir = args.sweep_dir.resolve()
     try:
         runs = expand(args.envs, args.algorithms, args.table, args.fixed, args.grid,
-                      seed_list(args.seeds, args.first_seed), args.cpus_per_run)
+                      list(range(args.first_seed, args.first_seed + args.seeds)), args.cpus_per_run)
         states = {run: run_state(run, sweep_dir) for run in runs}
     except SweepError as error:
         parser.error(str(error))
