@@ -4,7 +4,8 @@
                                        [--pytorch-step]      # --set rollout_workers=N: the envs in N actors
 
 Prints the environments' step alone (as many as the trainer steps, stepped as it steps them, with
-random actions: the simulator's limit), then the
+random actions: the simulator's limit) and, for a MuJoCo distribution, MuJoCo's own ``mj_step`` on
+the same models (what the Python around the physics adds), then the
 trainer at the env's thesis settings: frames/s, and each iteration split into the rollout
 (environment steps plus the batched agent step), the VAE update and the PPO update.
 ``--pytorch-step`` steps the agent in PyTorch during rollouts instead of in NumPy.
@@ -23,18 +24,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from training.config import apply_overrides, default_config  # noqa: E402
 from training.meta_train import Trainer  # noqa: E402
-from training.vec_env import VecBAMDP  # noqa: E402
+from training.vec_env import VecBAMDP, make_vec_bamdp  # noqa: E402
 
 
 def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int, workers: int) -> float:
     """Environment steps per second of ``num_envs`` environments stepped together, ``steps`` times
     (in ``workers`` rollout workers' actors where that is not 0)."""
-    if workers:
-        from training.rollout_workers import RemoteVecBAMDP
-
-        envs = RemoteVecBAMDP(env_id, num_envs, 1, 0, workers, threads=threads)
-    else:
-        envs = VecBAMDP(env_id, num_envs, 1, seed=0, threads=threads)
+    envs = make_vec_bamdp(env_id, num_envs, 1, 0, threads, workers)
     rng = np.random.default_rng(0)
     envs.start_tasks()
     spec = envs.action_spec
@@ -46,6 +42,24 @@ def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int, w
     for action in actions:
         if envs.step(action)[2]:
             envs.next_episodes()
+    return steps * num_envs / (time.perf_counter() - start)
+
+
+def mujoco_steps_per_second(env_id: str, num_envs: int, steps: int) -> float | None:
+    """Environment steps per second of MuJoCo's own ``mj_step`` on ``num_envs`` of the models, as
+    many substeps as one environment step takes: what a step costs without any Python around it.
+    None for a distribution that is not a MuJoCo model."""
+    import mujoco
+
+    envs = VecBAMDP(env_id, num_envs, 1, seed=0).envs
+    if not all(hasattr(env.env, "model") for env in envs):
+        return None
+    models = [(env.env.model, env.env.data) for env in envs]
+    substeps = round(envs[0].env.dt / models[0][0].opt.timestep)
+    start = time.perf_counter()
+    for _ in range(steps):
+        for model, data in models:
+            mujoco.mj_step(model, data, nstep=substeps)
     return steps * num_envs / (time.perf_counter() - start)
 
 
@@ -69,10 +83,15 @@ def main(argv=None) -> None:
                                   *args.set])
     except ValueError as error:  # an unknown env, algorithm or config field, or a bad value
         parser.error(str(error))
-    alone = env_steps_per_second(args.env, config.ppo.num_processes, max(1, 3000 // config.ppo.num_processes),
-                                 config.env_threads, config.rollout_workers)
+    steps = max(1, 3000 // config.ppo.num_processes)
+    alone = env_steps_per_second(args.env, config.ppo.num_processes, steps, config.env_threads,
+                                 config.rollout_workers)
     print(f"{args.env} step alone ({config.ppo.num_processes} envs as the trainer steps them, random actions): "
           f"{alone:,.0f} env steps/s")
+    physics = mujoco_steps_per_second(args.env, config.ppo.num_processes, steps)
+    if physics is not None:
+        print(f"  MuJoCo's mj_step alone on the same models, the same substeps: {physics:,.0f} env steps/s "
+              f"(the Python around it is {1 - alone / physics:.0%} of a step)")
     trainer = Trainer(config)
     trainer.use_numpy_step &= not args.pytorch_step
     frames = config.ppo.num_processes * config.ppo.num_steps

@@ -37,6 +37,7 @@ import numpy as np
 from gymnasium.spaces import Box
 
 from fastadapt_ros.spaces import SpaceSpec
+from sim_bridge.meta_world_reach_step import ReachStep
 from sim_bridge.mujoco_robot import MujocoRobotMixin
 from sim_bridge.task_env import TaskEnv
 
@@ -124,6 +125,9 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         self.observation_space = Box(-np.inf, np.inf, shape=(len(OBSERVATION_NAMES),), dtype=np.float64)
         self.action_space = self._env.action_space
         self._env._get_curr_obs_combined_no_goal = self._one_object_frame()
+        # Reach's step without the benchmark's overhead (its reward reads positions only).
+        self._step = (ReachStep(self._env, self._env._get_curr_obs_combined_no_goal)
+                      if self.benchmark_name == "reach-v3" else self._env.step)
         self._pads = tuple(mujoco.mj_name2id(self._env.model, mujoco.mjtObj.mjOBJ_GEOM, name)
                            for name in ("leftpad_geom", "rightpad_geom"))
         self._env.touching_object = self._pads_touch
@@ -252,7 +256,7 @@ class _MetaWorldML1(MujocoRobotMixin, TaskEnv):
         return self._env.reset()
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float32))
+        obs, reward, terminated, truncated, info = self._step(np.asarray(action, dtype=np.float32))
         info = {**info, "success": bool(info["success"])}
         if self.sparse:
             reward = float(info["success"])

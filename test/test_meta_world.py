@@ -108,13 +108,19 @@ def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
     np.testing.assert_array_equal(obs, expected)
     assert np.all(obs[-3:] == 0)  # the goal is hidden, as ML1 defines
     rng = np.random.default_rng(1)
+    goal = pickle.loads(task.data)["rand_vec"][3:]
+    successes = 0
     for t in range(ours.horizon):
         action = rng.uniform(-1, 1, 4).astype(np.float32)
+        if t >= ours.horizon // 2:
+            action[:3] = np.clip(20 * (goal - obs[:3]), -1, 1)
         expected, expected_reward, _, expected_truncated, expected_info = reference.step(action)
         obs, reward, terminated, truncated, info = ours.step(action)
         np.testing.assert_array_equal(obs, expected)
         assert reward == expected_reward and info["success"] == bool(expected_info["success"])
         assert not terminated and truncated == (t == ours.horizon - 1) and expected_truncated == (t == 499)
+        successes += info["success"]
+    assert successes > 0 or "Push" in env_id or "PickPlace" in env_id  # reach's goal was reached
 
 
 @pytest.mark.parametrize("env_id", list(HORIZON_150))
