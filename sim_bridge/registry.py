@@ -10,7 +10,8 @@ from sim_bridge.task_env import TaskEnv
 _MODULES = {
     "Gridworld": "gridworld", "SparsePointRobot": "point_robot", "Navigation2D": "point_robot",
     "HalfCheetahDir": "half_cheetah",
-    "HalfCheetahVel": "half_cheetah", "AntDir": "ant", "AntGoal": "ant", "TreasureMountain": "treasure_mountain",
+    "HalfCheetahVel": "half_cheetah", "AntDir": "ant", "AntGoal": "ant", "HumanoidDir": "humanoid",
+    "WalkerRandParams": "walker", "TreasureMountain": "treasure_mountain",
     "MultiStageGridworld": "multi_stage_gridworld", "SparseHalfCheetahDir": "half_cheetah", "SparseAntGoal": "ant",
     "GameOfChicken": "game_of_chicken", "TreasureHunt": "treasure_hunt",
     "ML1Reach": "meta_world", "ML1Push": "meta_world", "ML1PickPlace": "meta_world",

@@ -31,6 +31,10 @@ class TaskEnv(gym.Env, abc.ABC):
     #: chapter 7); 0: there is none. Such an env's ``step(action, other_action)`` takes the other
     #: agent's move from outside (a partner node) instead of its own hard-coded partner's.
     other_agent_actions: int = 0
+    #: Episodes can end before H (``terminated``: a walker that fell). The sim node then starts
+    #: the next episode at once; the trainer's lockstep rollout cannot train on such a
+    #: distribution yet.
+    terminates_early: bool = False
 
     @abc.abstractmethod
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:

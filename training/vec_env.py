@@ -39,6 +39,9 @@ class VecBAMDP:
             self.envs.append(MultiEpisodeEnv(env, episodes_per_task, seed=seed * 10_000 + first_index + i,
                                              fixed_task=fixed, outside_support=fixed is not None))
         first = self.envs[0].env
+        if first.terminates_early:
+            raise ValueError(f"{env_id} ends episodes early (when the robot falls), and the trainer's rollout "
+                             "steps every environment's episodes in lockstep: it cannot train on it yet")
         self.observation_spec, self.action_spec = first.observation_spec, first.action_spec
         self.horizon = first.horizon
         self.episodes_per_task = episodes_per_task
