@@ -46,12 +46,14 @@ def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int, w
 
 
 def mujoco_steps_per_second(env_id: str, num_envs: int, steps: int) -> float | None:
-    """Environment steps per second of MuJoCo's own ``mj_step`` on ``num_envs`` of the models, as
-    many substeps as one environment step takes: what a step costs without any Python around it.
-    None for a distribution that is not a MuJoCo model."""
+    """Environment steps per second of MuJoCo's own ``mj_step`` on ``num_envs`` of the models from
+    their tasks' start states, as many substeps as one environment step takes: a step without the
+    Python, or any other MuJoCo pass, around it. None for a distribution that is not a MuJoCo model."""
     import mujoco
 
-    envs = VecBAMDP(env_id, num_envs, 1, seed=0).envs
+    vec = VecBAMDP(env_id, num_envs, 1, seed=0)
+    vec.start_tasks()
+    envs = vec.envs
     if not all(hasattr(env.env, "model") for env in envs):
         return None
     models = [(env.env.model, env.env.data) for env in envs]
@@ -91,7 +93,7 @@ def main(argv=None) -> None:
     physics = mujoco_steps_per_second(args.env, config.ppo.num_processes, steps)
     if physics is not None:
         print(f"  MuJoCo's mj_step alone on the same models, the same substeps: {physics:,.0f} env steps/s "
-              f"(the Python around it is {1 - alone / physics:.0%} of a step)")
+              f"(the rest of a step, Python and any other MuJoCo pass, is {1 - alone / physics:.0%} of it)")
     trainer = Trainer(config)
     trainer.use_numpy_step &= not args.pytorch_step
     frames = config.ppo.num_processes * config.ppo.num_steps

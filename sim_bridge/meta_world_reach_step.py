@@ -1,13 +1,13 @@
 """Meta-World v3 reach's step, the benchmark's numbers at a lower cost.
 
 The benchmark's ``SawyerXYZEnv.step`` with ``SawyerReachEnvV3``'s reward (v2, or v1's on request)
-spends longer around MuJoCo's physics than in it (``benchmarks/trainer_speed.py --env ML1Reach``):
-named-site lookups, a constraint-force pass that nothing reads, moving a goal marker that the
-next ``mj_forward`` moves back, array splits and stacks, and a general tolerance function for one
-float. This keeps the physics calls that the state depends on (``mj_step``, then ``mj_forward``,
-which also sets the next step's solver warm start) and computes the rest directly. The episode
-test in ``test/test_meta_world.py`` checks every observation, reward and success flag against the
-benchmark's own environment, bit for bit.
+spends a good part of a step around MuJoCo's physics: named-site lookups, moving a goal marker
+that the next ``mj_forward`` moves back, array splits and stacks, and a general tolerance function
+for one float. This makes the same MuJoCo calls (``mj_step``, ``mj_rnePostConstraint``, then
+``mj_forward``, which also sets the next step's solver warm start), so the simulator's state is
+the benchmark's, and computes the rest directly. The episode test in ``test/test_meta_world.py``
+checks every observation, reward and info value against the benchmark's own environment, bit for
+bit, over two episodes.
 """
 from __future__ import annotations
 
@@ -47,6 +47,7 @@ class ReachStep:
             raise ValueError("You must reset the env manually once truncate==True")
         data.ctrl[:] = (action[-1], -action[-1])
         mujoco.mj_step(model, data, nstep=env.frame_skip)
+        mujoco.mj_rnePostConstraint(model, data)
         env.curr_path_length += 1
         mujoco.mj_forward(model, data)
 
@@ -56,11 +57,12 @@ class ReachStep:
         env._prev_obs = frame
         space = env.sawyer_observation_space
         obs = np.clip(obs, space.low, space.high)
+        env._last_stable_obs = obs
         reward, reach_dist, in_place = self._reward()
         info = {"success": float(reach_dist <= _TARGET_RADIUS), "near_object": reach_dist, "grasp_success": 1.0,
                 "grasp_reward": reach_dist, "in_place_reward": in_place, "obj_to_target": reach_dist,
                 "unscaled_reward": reward}
-        return obs, reward, False, env.curr_path_length == env.max_path_length, info
+        return obs.copy(), reward, False, env.curr_path_length == env.max_path_length, info
 
     def _reward(self) -> tuple[float, float, float]:
         """(reward, fingertips' distance to the goal, in-place term): the benchmark's
@@ -78,7 +80,7 @@ class ReachStep:
                 in_place = 0.0
             else:
                 scaled = (distance - _TARGET_RADIUS) / margin * _LONG_TAIL_SCALE
-                in_place = 1 / (scaled * scaled + 1)
+                in_place = 1 / (scaled**2 + 1)  # a power, as NumPy scalars take it: not always scaled * scaled
             return 10 * in_place, distance, in_place
         reward = _V1_SCALE * (env.maxReachDist - distance) + _V1_SCALE * (
             np.exp(-(distance**2) / _V1_WIDE) + np.exp(-(distance**2) / _V1_NARROW))

@@ -24,7 +24,11 @@ _MODULES = {
 ENV_IDS = tuple(_MODULES)
 
 
-def make_env(env_id: str) -> TaskEnv:
+def env_class(env_id: str) -> type[TaskEnv]:
     if env_id not in _MODULES:
         raise ValueError(f"unknown env {env_id!r}; choose one of {', '.join(ENV_IDS)}")
-    return getattr(importlib.import_module(f"sim_bridge.{_MODULES[env_id]}"), env_id)()
+    return getattr(importlib.import_module(f"sim_bridge.{_MODULES[env_id]}"), env_id)
+
+
+def make_env(env_id: str) -> TaskEnv:
+    return env_class(env_id)()

@@ -9,7 +9,9 @@ for damping), each u uniform in [-3, 3] on its own. Elements that are 0 in the m
 body's mass and inertia, the root joints' damping) are left out: scaling them changes nothing.
 The task vector is those scales, one named element each. After a task's parameters are set,
 MuJoCo recomputes the model's derived constants (``mj_setConst``), which the benchmark, on
-mujoco-py, left at the default model's.
+mujoco-py, left at the default model's. A step is 8 of v5's 2 ms physics steps: the benchmark's
+16 ms (its older model's 4 ms steps, 4 to an action). v5's model gives both feet friction 1.9,
+where the benchmark's gave the right foot 0.9; the scales multiply v5's values.
 
 Reward: forward velocity + 1 alive - 1e-3 |a|². Observation (17): joint positions without the
 root x, joint velocities clipped to [-10, 10]. The episode terminates when the walker falls
@@ -33,6 +35,7 @@ CTRL_COST_WEIGHT = 1e-3
 HEALTHY_HEIGHT = (0.8, 2.0)
 HEALTHY_ANGLE = (-1.0, 1.0)
 MAX_VELOCITY = 10.0
+FRAME_SKIP = 8
 
 
 def _element_names(model: mujoco.MjModel, field: str) -> list[str]:
@@ -54,7 +57,7 @@ class WalkerRandParams(MujocoRobotMixin, TaskEnv, Walker2dEnv):
     terminates_early = True
 
     def __init__(self):
-        Walker2dEnv.__init__(self)
+        Walker2dEnv.__init__(self, frame_skip=FRAME_SKIP)
         self.observation_space = Box(-np.inf, np.inf, shape=(len(self._observation_names()),), dtype=np.float64)
         # (field, flat indices into it, its default values there, scale base) of every scaled element.
         self._scaled, names = [], []
@@ -89,8 +92,8 @@ class WalkerRandParams(MujocoRobotMixin, TaskEnv, Walker2dEnv):
         for field, kept, default, _ in self._scaled:
             getattr(self.model, field).reshape(-1)[kept] = default * task[start:start + len(kept)]
             start += len(kept)
-        mujoco.mj_setConst(self.model, self.data)
-        self._scales = task
+        mujoco.mj_setConst(self.model, mujoco.MjData(self.model))  # its own data: the walker stays where it is
+        self._scales = task.copy()
 
     def get_task(self) -> np.ndarray:
         return self._scales.copy()

@@ -28,6 +28,8 @@ def test_humanoid_reward_is_the_benchmarks_from_the_state(direction):
     env = HumanoidDir()
     env.set_task([direction])
     env.reset(seed=0)
+    for _ in range(10):  # until the feet are on the floor: contact forces, and so an impact cost
+        env.step(np.zeros(17))
     action = np.random.default_rng(0).uniform(-1, 1, env.action_spec.size)
     before = centre_of_mass_x(env)
     obs, reward, terminated, truncated, info = env.step(action)
@@ -38,8 +40,14 @@ def test_humanoid_reward_is_the_benchmarks_from_the_state(direction):
     expected = velocity - 0.1 * float(np.square(0.4 * action).sum()) - impact + 5.0
     assert reward == pytest.approx(expected, rel=1e-12, abs=1e-12) and abs(velocity) > 1e-3
     assert info["reward_velocity"] == pytest.approx(velocity)
-    assert obs.shape == (376,) and env.observation_spec.size == 376
-    np.testing.assert_array_equal(obs[:22], env.data.qpos[2:])
+    assert obs.shape == (376,) and env.observation_spec.size == 376 and env.dt == pytest.approx(0.015)
+    data = env.data
+    parts = (data.qpos[2:], data.qvel, data.cinert.ravel(), data.cvel.ravel(), data.qfrc_actuator,
+             data.cfrc_ext.ravel())
+    np.testing.assert_array_equal(obs, np.concatenate(parts))
+    assert [len(p) for p in parts] == [22, 23, 140, 84, 23, 84] and impact > 0
+    names = env.observation_spec.names
+    assert names[21].startswith("qpos/") and names[22].startswith("qvel/") and names[45].startswith("cinert/")
     assert not terminated and not truncated
 
 
@@ -106,22 +114,39 @@ def test_walker_physics_follow_the_task():
 
     light, heavy = np.ones(58), np.ones(58)
     heavy[0] = 1.5 ** 3  # the torso
-    assert np.array_equal(rollout(light)[-1], rollout(light.copy())[-1])
+    assert np.array_equal(rollout(light)[-1], rollout(light)[-1])  # deterministic: the difference below is the task's
     assert not np.allclose(rollout(light)[-1], rollout(heavy)[-1])
+
+
+def test_walker_set_task_leaves_the_robot_where_it_is():
+    env = WalkerRandParams()
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(np.full(6, 0.5))
+    qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+    task = env.sample_task(np.random.default_rng(1))
+    env.set_task(task)
+    np.testing.assert_array_equal(env.data.qpos, qpos)
+    np.testing.assert_array_equal(env.data.qvel, qvel)
+    task[0] = 1.0  # the caller's array is the caller's
+    assert env.get_task()[0] != 1.0
 
 
 def test_walker_reward_and_fall():
     env = WalkerRandParams()
+    assert env.dt == pytest.approx(0.016)  # the benchmark's control period
     env.reset(seed=0)
     action = np.full(6, 0.3)
     x = float(env.data.qpos[0])
     _, reward, terminated, _, info = env.step(action)
     velocity = (float(env.data.qpos[0]) - x) / env.dt
     assert reward == pytest.approx(velocity + 1.0 - 1e-3 * float(action @ action)) and not terminated
-    qpos = env.init_qpos.copy()
-    qpos[1] = 0.5  # the torso below 0.8 m
-    env.set_state(qpos, np.zeros(env.model.nv))
-    assert env.step(np.zeros(6))[2]
+    for height, angle, falls in ((0.5, 0.0, True), (2.5, 0.0, True), (1.25, 1.2, True), (1.25, -1.2, True),
+                                 (1.25, 0.3, False)):
+        qpos = env.init_qpos.copy()
+        qpos[1:3] = height, angle  # the torso's height and angle
+        env.set_state(qpos, np.zeros(env.model.nv))
+        assert env.step(np.zeros(6))[2] == falls, (height, angle)
 
 
 @pytest.mark.parametrize("env_id", ["HumanoidDir", "WalkerRandParams"])
@@ -139,10 +164,10 @@ def test_a_terminated_episode_ends_the_episode_but_not_the_task(env_id):
     np.testing.assert_array_equal(bamdp.task, task)
 
 
-@pytest.mark.parametrize("env_id", ["HumanoidDir", "WalkerRandParams"])
-def test_the_trainer_refuses_a_distribution_whose_episodes_end_early_in_one_line(tmp_path, env_id):
+@pytest.mark.parametrize("env_id, workers", [("HumanoidDir", 0), ("WalkerRandParams", 0), ("WalkerRandParams", 2)])
+def test_the_trainer_refuses_a_distribution_whose_episodes_end_early_in_one_line(tmp_path, env_id, workers):
     with pytest.raises(SystemExit) as stopped:
-        meta_train.main(["--env", env_id, "--out", str(tmp_path / "run")])
+        meta_train.main(["--env", env_id, "--set", f"rollout_workers={workers}", "--out", str(tmp_path / "run")])
     message = str(stopped.value.code)
     assert f"{env_id} ends episodes early" in message and "\n" not in message.strip()
     assert not (tmp_path / "run").exists()

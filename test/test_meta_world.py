@@ -103,23 +103,24 @@ def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
     ours = make_env(env_id)
     ours.set_task(pickle.loads(task.data)["rand_vec"])
     assert reference.max_path_length == 500 and ours.horizon == (150 if env_id in HORIZON_150 else 500)
-    expected, _ = reference.reset()
-    obs, _ = ours.reset()
-    np.testing.assert_array_equal(obs, expected)
-    assert np.all(obs[-3:] == 0)  # the goal is hidden, as ML1 defines
     rng = np.random.default_rng(1)
     goal = pickle.loads(task.data)["rand_vec"][3:]
     successes = 0
-    for t in range(ours.horizon):
-        action = rng.uniform(-1, 1, 4).astype(np.float32)
-        if t >= ours.horizon // 2:
-            action[:3] = np.clip(20 * (goal - obs[:3]), -1, 1)
-        expected, expected_reward, _, expected_truncated, expected_info = reference.step(action)
-        obs, reward, terminated, truncated, info = ours.step(action)
+    for episode in range(2):  # and again after a reset
+        expected, _ = reference.reset()
+        obs, _ = ours.reset()
         np.testing.assert_array_equal(obs, expected)
-        assert reward == expected_reward and info["success"] == bool(expected_info["success"])
-        assert not terminated and truncated == (t == ours.horizon - 1) and expected_truncated == (t == 499)
-        successes += info["success"]
+        assert np.all(obs[-3:] == 0)  # the goal is hidden, as ML1 defines
+        for t in range(ours.horizon):
+            action = rng.uniform(-1, 1, 4).astype(np.float32)
+            if t >= ours.horizon // 2:
+                action[:3] = np.clip(20 * (goal - obs[:3]), -1, 1)
+            expected, expected_reward, _, expected_truncated, expected_info = reference.step(action)
+            obs, reward, terminated, truncated, info = ours.step(action)
+            np.testing.assert_array_equal(obs, expected)
+            assert reward == expected_reward and info == {**expected_info, "success": bool(expected_info["success"])}
+            assert not terminated and truncated == (t == ours.horizon - 1) and expected_truncated == (t == 499)
+            successes += info["success"]
     assert successes > 0 or "Push" in env_id or "PickPlace" in env_id  # reach's goal was reached
 
 

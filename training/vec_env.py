@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from sim_bridge.bamdp import MultiEpisodeEnv, StepResult
-from sim_bridge.registry import make_env
+from sim_bridge.registry import env_class, make_env
 from sim_bridge.task_env import ArrayTaskEnv
 
 
@@ -28,6 +28,7 @@ class VecBAMDP:
         (a rollout worker's share, ``training.rollout_workers``)."""
         if threads < 1:
             raise ValueError(f"env_threads must be at least 1, got {threads}")
+        refuse_early_ends(env_id)
         if fixed_tasks is not None and len(fixed_tasks) != num_envs:
             raise ValueError(f"{len(fixed_tasks)} fixed tasks for {num_envs} environments")
         self.envs = []
@@ -39,9 +40,6 @@ class VecBAMDP:
             self.envs.append(MultiEpisodeEnv(env, episodes_per_task, seed=seed * 10_000 + first_index + i,
                                              fixed_task=fixed, outside_support=fixed is not None))
         first = self.envs[0].env
-        if first.terminates_early:
-            raise ValueError(f"{env_id} ends episodes early (when the robot falls), and the trainer's rollout "
-                             "steps every environment's episodes in lockstep: it cannot train on it yet")
         self.observation_spec, self.action_spec = first.observation_spec, first.action_spec
         self.horizon = first.horizon
         self.episodes_per_task = episodes_per_task
@@ -133,10 +131,17 @@ class VecBAMDP:
         return torch.as_tensor(obs, dtype=torch.float32), new_task
 
 
+def refuse_early_ends(env_id: str) -> None:
+    if env_class(env_id).terminates_early:
+        raise ValueError(f"{env_id} ends episodes early (when the robot falls), and the trainer's rollout "
+                         "steps every environment's episodes in lockstep: it cannot train on it yet")
+
+
 def make_vec_bamdp(env_id: str, num_envs: int, episodes_per_task: int, seed: int, threads: int = 1,
                    workers: int = 0):
     """A trainer's environments: in this process, or in ``workers`` Ray actors (``training.rollout_workers``)."""
     if workers:
+        refuse_early_ends(env_id)  # here, not inside an actor
         from training.rollout_workers import RemoteVecBAMDP  # imports Ray: only where asked for
 
         return RemoteVecBAMDP(env_id, num_envs, episodes_per_task, seed, workers, threads=threads)
