@@ -121,6 +121,12 @@ def main(argv=None) -> None:
         return
     if args.copies < 2:
         parser.error("--copies must be at least 2")
+    sys.path.insert(0, str(ROOT))
+    from sim_bridge.registry import ENV_IDS
+
+    unknown = [env_id for env_id in args.env or [] if env_id not in ENV_IDS]
+    if unknown:  # before minutes of probes
+        parser.error(f"unknown env {unknown[0]!r}; choose one of {', '.join(ENV_IDS)}")
     print(f"{os.cpu_count()} CPUs, {args.copies} copies at once", flush=True)
     for name, (_, unit) in PROBES.items():
         report(f"{name} probe", unit, [sys.executable, __file__, "--probe", name], float, args.copies)

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from training.config import apply_overrides, default_config  # noqa: E402
 from training.meta_train import Trainer  # noqa: E402
-from training.vec_env import VecBAMDP, make_vec_bamdp  # noqa: E402
+from training.vec_env import VecBAMDP, make_vec_bamdp, refuse_early_ends  # noqa: E402
 
 
 def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int, workers: int) -> float:
@@ -80,6 +80,7 @@ def main(argv=None) -> None:
     # The VAE trains from the first iteration on, as it does after the thesis's precollection,
     # and skips MeLIBA's one-off pretraining.
     try:
+        refuse_early_ends(args.env)
         config = apply_overrides(default_config(args.env, args.algorithm),
                                  ["vae.precollect_len=0", "vae.pretrain_len=0", f"num_threads={args.threads}",
                                   *args.set])

@@ -35,6 +35,16 @@ AGENT, PARTNER = "agent", "partner"
 #: How often the sim checks on a pending step: re-sends, warnings, subscribers to start for.
 WAIT_CHECK_PERIOD_S = 0.1
 
+#: Episode log lines name a task of at most this many elements (WalkerRandParams' 58 would fill a screen).
+MAX_LOGGED_TASK = 8
+
+
+def describe_task(names, values) -> str:
+    """A task for a log line: its named values, or for a long one where to read them."""
+    if len(names) > MAX_LOGGED_TASK:
+        return f"{len(names)} elements, on {ri.TASK_TOPIC}"
+    return ", ".join(f"{n}={v:+.3g}" for n, v in zip(names, values))
+
 
 def _describe(text: str, within=None):
     return ri.described(text, read_only=True, within=within)
@@ -302,8 +312,8 @@ class SimNode(Node):
             outcome += ", goals reached: " + (", ".join(f"G{k + 1}" for k in range(result.info["goals_reached"]))
                                               or "none")
         # With a partner node the other agent is whoever that node plays, not the task drawn.
-        task = "the other agent a partner node" if self._partner else ", ".join(
-            f"{n}={v:+.3g}" for n, v in zip(self.env.task_names, self.bamdp.task))
+        task = ("the other agent a partner node" if self._partner
+                else describe_task(self.env.task_names, self.bamdp.task))
         self.get_logger().info(
             f"task {result.task_index} ({task}) episode {result.episode + 1}/{self.bamdp.episodes_per_task}: "
             f"return {self._episode_return:.2f} over {result.t} steps{outcome}{note}"

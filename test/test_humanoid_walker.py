@@ -14,9 +14,9 @@ from ros_harness import wait_for
 from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.humanoid import HumanoidDir
 from sim_bridge.registry import make_env
-from sim_bridge.sim_node import SimNode
+from sim_bridge.sim_node import SimNode, describe_task
 from sim_bridge.walker import WalkerRandParams
-from training import meta_train
+from training import evaluate, meta_train, sweep
 
 
 def centre_of_mass_x(env) -> float:
@@ -171,6 +171,23 @@ def test_the_trainer_refuses_a_distribution_whose_episodes_end_early_in_one_line
     message = str(stopped.value.code)
     assert f"{env_id} ends episodes early" in message and "\n" not in message.strip()
     assert not (tmp_path / "run").exists()
+
+
+def test_evaluation_and_sweeps_refuse_them_in_one_line_too(tmp_path, capsys):
+    checkpoint = make_untrained_checkpoint("HumanoidDir", tmp_path / "humanoid.safetensors")
+    for main, argv in ((evaluate.main, [str(checkpoint)]),
+                       (sweep.main, [str(tmp_path / "sweep"), "--env", "WalkerRandParams", "--dry-run"])):
+        with pytest.raises(SystemExit):
+            main(argv)
+        error = capsys.readouterr().err.strip().splitlines()[-1]
+        assert "ends episodes early" in error and "Traceback" not in error
+    assert not (tmp_path / "sweep").exists()
+
+
+def test_a_long_task_is_logged_by_its_size_not_its_58_values():
+    env = WalkerRandParams()
+    assert describe_task(env.task_names, env.get_task()) == "58 elements, on task"
+    assert describe_task(("goal_x", "goal_y"), [0.5, -1.0]) == "goal_x=+0.5, goal_y=-1"
 
 
 def test_walker_episodes_that_end_early_run_over_dds_with_the_belief_kept_within_a_task(ros, tmp_path):

@@ -41,6 +41,7 @@ def one_error_line(err: str) -> str:
     (["--env", "Gridworld", "--set", "ppo.nosuchkey=1"], "unknown config field 'ppo.nosuchkey'"),
     (["--env", "Gridworld", "--set", "num_frames=abc"], "num_frames must be of type int, got 'abc'"),
     (["--env", "Gridworld", "--set", "num_frames"], "override 'num_frames' is not of the form key=value"),
+    (["--env", "Gridworld", "--set", "num_frames=0"], "num_frames must be positive, got 0"),
     (["--resume", "no/such/run"], "no run to resume in no/such/run (no config.json there)"),
     (["--env", "Gridworld", "--algorithm", "nosuch"], "invalid choice: 'nosuch'"),
     (["--env", "Gridworld", "--algorithm", "meliba"], "meliba models another agent, and Gridworld has none"),

@@ -466,4 +466,6 @@ def apply_overrides(config, overrides: list[str]):
                                                                  and isinstance(value, list)):
             raise ValueError(f"{key} must be of type {type(old).__name__}, got {value!r}")
         node[last] = value
+    if data.get("num_frames", 1) < 1:  # a run of no iterations would have no agent to save
+        raise ValueError(f"num_frames must be positive, got {data['num_frames']}")
     return type(config).from_dict(data)

@@ -32,7 +32,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, load_context_policy, read_checkpoint_info
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import make_env
-from training.vec_env import VecBAMDP
+from training.vec_env import VecBAMDP, refuse_early_ends
 
 #: Offsets the task seed so evaluation tasks are fresh draws, not the training tasks' stream.
 HELD_OUT_SEED_OFFSET = 1_000_003
@@ -262,6 +262,10 @@ def main(argv=None) -> None:
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     first = infos[0]
+    try:
+        refuse_early_ends(first.env_id)
+    except ValueError as error:
+        parser.error(str(error))
     kind = lambda i: (i.env_id, i.algorithm, i.extra.get("episodes_per_task"))  # noqa: E731
     for path, info in zip(args.checkpoints, infos):
         if kind(info) != kind(first):

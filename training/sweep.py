@@ -48,6 +48,7 @@ from training.ray_runtime import start_ray
 from training.run_progress import headline_metric, metric_series, read_rows
 from training.sweep_child import PARENT_PID_VARIABLE
 from training.training_state import saved_counters
+from training.vec_env import refuse_early_ends
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The file in SWEEP_DIR that records the sweep's runs and each invocation's wall time.
@@ -128,6 +129,7 @@ def expand(envs: list[str], algorithms: list[str], table: str | None, fixed: lis
             for seed in seeds:
                 overrides = [*threads, *fixed, *point, f"seed={seed}"]
                 try:
+                    refuse_early_ends(env_id)
                     config = apply_overrides(new_run_config(env_id, algorithm, table), overrides)
                 except (ValueError, TypeError) as error:
                     raise SweepError(f"{label}: {error}") from None

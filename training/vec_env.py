@@ -133,8 +133,8 @@ class VecBAMDP:
 
 def refuse_early_ends(env_id: str) -> None:
     if env_class(env_id).terminates_early:
-        raise ValueError(f"{env_id} ends episodes early (when the robot falls), and the trainer's rollout "
-                         "steps every environment's episodes in lockstep: it cannot train on it yet")
+        raise ValueError(f"{env_id} ends episodes early (when the robot falls), and the trainer and evaluation "
+                         "step every environment's episodes in lockstep: they cannot run it yet (the sim node can)")
 
 
 def make_vec_bamdp(env_id: str, num_envs: int, episodes_per_task: int, seed: int, threads: int = 1,
