@@ -65,7 +65,8 @@ class WalkerRandParams(MujocoRobotMixin, TaskEnv, Walker2dEnv):
             default = getattr(self.model, field).ravel().copy()
             kept = np.flatnonzero(default != 0)
             self._scaled.append((field, kept, default[kept], base))
-            names += [_element_names(self.model, field)[i] for i in kept]
+            element_names = _element_names(self.model, field)
+            names += [element_names[i] for i in kept]
         self.task_names = tuple(names)
         self._bases = np.concatenate([np.full(len(kept), base) for _, kept, _, base in self._scaled])
         self._scales = np.ones(len(names))

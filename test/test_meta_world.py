@@ -101,10 +101,11 @@ def test_an_episode_is_the_benchmarks_own(benchmarks, env_id):
         task = with_object_at(task, reference.init_config["obj_init_pos"])
     reference.set_task(task)
     ours = make_env(env_id)
-    ours.set_task(pickle.loads(task.data)["rand_vec"])
+    rand_vec = pickle.loads(task.data)["rand_vec"]
+    ours.set_task(rand_vec)
     assert reference.max_path_length == 500 and ours.horizon == (150 if env_id in HORIZON_150 else 500)
     rng = np.random.default_rng(1)
-    goal = pickle.loads(task.data)["rand_vec"][3:]
+    goal = rand_vec[3:]
     successes = 0
     for episode in range(2):  # and again after a reset
         expected, _ = reference.reset()

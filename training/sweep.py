@@ -122,6 +122,11 @@ def expand(envs: list[str], algorithms: list[str], table: str | None, fixed: lis
     # One torch thread per CPU the run is given, unless the user chose otherwise.
     threads = [] if "num_threads" in overridden else [f"num_threads={cpus_per_run}"]
     runs = []
+    for env_id in envs:
+        try:
+            refuse_early_ends(env_id)
+        except ValueError as error:
+            raise SweepError(str(error)) from None
     for env_id, algorithm in itertools.product(envs, algorithms):
         for values in itertools.product(*(values for _, values in axes)):
             point = [f"{key}={value}" for (key, _), value in zip(axes, values)]
@@ -129,7 +134,6 @@ def expand(envs: list[str], algorithms: list[str], table: str | None, fixed: lis
             for seed in seeds:
                 overrides = [*threads, *fixed, *point, f"seed={seed}"]
                 try:
-                    refuse_early_ends(env_id)
                     config = apply_overrides(new_run_config(env_id, algorithm, table), overrides)
                 except (ValueError, TypeError) as error:
                     raise SweepError(f"{label}: {error}") from None
