@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from training.config import apply_overrides, default_config  # noqa: E402
 from training.meta_train import Trainer  # noqa: E402
-from training.vec_env import VecBAMDP, make_vec_bamdp, refuse_early_ends  # noqa: E402
+from training.vec_env import VecBAMDP, make_vec_bamdp  # noqa: E402
 
 
 def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int, workers: int) -> float:
@@ -38,11 +38,13 @@ def env_steps_per_second(env_id: str, num_envs: int, steps: int, threads: int, w
     shape = (steps, num_envs) if spec.is_discrete else (steps, num_envs, len(spec.low))
     actions = torch.as_tensor(rng.integers(spec.n, size=shape) if spec.is_discrete
                               else rng.uniform(spec.low, spec.high, size=shape).astype(np.float32))
-    start = time.perf_counter()
+    start, taken = time.perf_counter(), 0
     for action in actions:
-        if envs.step(action)[2]:
+        done = envs.step(action)[2]
+        taken += int(envs.stepped.sum())  # not those waiting out an episode that ended early
+        if done:
             envs.next_episodes()
-    return steps * num_envs / (time.perf_counter() - start)
+    return taken / (time.perf_counter() - start)
 
 
 def mujoco_steps_per_second(env_id: str, num_envs: int, steps: int) -> float | None:
@@ -80,7 +82,6 @@ def main(argv=None) -> None:
     # The VAE trains from the first iteration on, as it does after the thesis's precollection,
     # and skips MeLIBA's one-off pretraining.
     try:
-        refuse_early_ends(args.env)
         config = apply_overrides(default_config(args.env, args.algorithm),
                                  ["vae.precollect_len=0", "vae.pretrain_len=0", f"num_threads={args.threads}",
                                   *args.set])
@@ -95,11 +96,15 @@ def main(argv=None) -> None:
     if physics is not None:
         print(f"  MuJoCo's mj_step alone on the same models, the same substeps: {physics:,.0f} env steps/s "
               f"(the rest of a step, Python and any other MuJoCo pass, is {1 - alone / physics:.0%} of it)")
-    trainer = Trainer(config)
+    try:
+        trainer = Trainer(config)
+    except ValueError as error:  # a method that cannot run on the env
+        parser.error(str(error))
     trainer.use_numpy_step &= not args.pytorch_step
     frames = config.ppo.num_processes * config.ppo.num_steps
     trainer.iterate()  # warm-up: buffers, first trajectories
     parts = {"rollout": [], "VAE update": [], "PPO update": []}
+    env_frames = trainer.env_frames
     for _ in range(args.iterations):
         start = time.perf_counter()
         rollout = trainer.collect()
@@ -118,6 +123,10 @@ def main(argv=None) -> None:
           f"worker(s), agent stepped in {step}): "
           f"{frames / total:,.0f} frames/s, "
           f"{total:.2f} s per iteration")
+    if trainer.early_ends:
+        taken = (trainer.env_frames - env_frames) / args.iterations
+        print(f"  of those frames the environments stepped {taken / frames:.0%} ({taken / total:,.0f} env frames/s); "
+              "the rest waited out episodes that ended early")
     for name, times in parts.items():
         print(f"  {name}: {np.mean(times):.2f} s ({np.mean(times) / total:.0%})")
     print(f"  of the rollout, environment steps take about {env_share:.0%} (at the rate of the step alone); "

@@ -1,6 +1,7 @@
 """HumanoidDir and WalkerRandParams (thesis figure 6.5's other two MuJoCo distributions): their
 rewards from the simulator's state, the physics randomisation element by element, and episodes
-that end early: in the BAMDP, in the sim and policy nodes over DDS, and refused by the trainer."""
+that end early: in the BAMDP, in the sim and policy nodes over DDS, and refused by the methods
+that cannot train on them (``test_early_ends.py`` trains on them)."""
 from __future__ import annotations
 
 import numpy as np
@@ -164,24 +165,25 @@ def test_a_terminated_episode_ends_the_episode_but_not_the_task(env_id):
     np.testing.assert_array_equal(bamdp.task, task)
 
 
-@pytest.mark.parametrize("env_id, workers", [("HumanoidDir", 0), ("WalkerRandParams", 0), ("WalkerRandParams", 2)])
-def test_the_trainer_refuses_a_distribution_whose_episodes_end_early_in_one_line(tmp_path, env_id, workers):
+@pytest.mark.parametrize("algorithm", ["hyperx", "cavia", "maml"])
+def test_methods_that_cannot_train_on_early_ends_refuse_them_in_one_line(tmp_path, algorithm):
     with pytest.raises(SystemExit) as stopped:
-        meta_train.main(["--env", env_id, "--set", f"rollout_workers={workers}", "--out", str(tmp_path / "run")])
+        meta_train.main(["--env", "WalkerRandParams", "--algorithm", algorithm, "--out", str(tmp_path / "run")])
     message = str(stopped.value.code)
-    assert f"{env_id} ends episodes early" in message and "\n" not in message.strip()
+    assert "WalkerRandParams ends episodes early" in message and "\n" not in message.strip()
     assert not (tmp_path / "run").exists()
 
 
-def test_evaluation_and_sweeps_refuse_them_in_one_line_too(tmp_path, capsys):
-    checkpoint = make_untrained_checkpoint("HumanoidDir", tmp_path / "humanoid.safetensors")
-    for main, argv in ((evaluate.main, [str(checkpoint)]),
-                       (sweep.main, [str(tmp_path / "sweep"), "--env", "WalkerRandParams", "--dry-run"])):
-        with pytest.raises(SystemExit):
-            main(argv)
-        error = capsys.readouterr().err.strip().splitlines()[-1]
-        assert "ends episodes early" in error and "Traceback" not in error
+def test_a_sweep_refuses_them_before_ray_starts_and_evaluation_takes_the_rest(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        sweep.main([str(tmp_path / "sweep"), "--env", "WalkerRandParams", "--algorithm", "varibad", "hyperx",
+                    "--dry-run"])
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "ends episodes early" in error and "hyperx" in error and "Traceback" not in error
     assert not (tmp_path / "sweep").exists()
+    checkpoint = make_untrained_checkpoint("HumanoidDir", tmp_path / "humanoid.safetensors")
+    assert evaluate.main([str(checkpoint), "--tasks", "2"]) in (None, 0)
+    assert "episode 1" in capsys.readouterr().out
 
 
 def test_a_long_task_is_logged_by_its_size_not_its_58_values():

@@ -29,9 +29,10 @@ def without_buffers(state: dict) -> dict:
     if "buffer" not in state:
         return {**state, "carried_at_frames": state["frames"]}
     buffer = state["buffer"]
-    carried = {**state, "buffer": {"data": {k: v[:, :0] for k, v in buffer["data"].items()}, "size": 0, "next": 0,
-                                                  "frames_added": 0},
-               "carried_at_frames": state["frames"]}
+    empty = {"data": {k: v[:, :0] for k, v in buffer["data"].items()}, "size": 0, "next": 0, "frames_added": 0}
+    if "lengths" in buffer:
+        empty["lengths"] = buffer["lengths"][:0]
+    carried = {**state, "buffer": empty, "carried_at_frames": state["frames"]}
     exploration = state.get("exploration")
     if exploration and "buffer" in exploration:
         carried["exploration"] = {**exploration, "buffer": {"data": exploration["buffer"]["data"][:0], "next": 0}}

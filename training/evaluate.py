@@ -111,7 +111,7 @@ def _rollout(agent, env_id, num_tasks, episodes, seed, deterministic, train_task
     envs = VecBAMDP(env_id, num_tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks,
                     fixed_tasks=fixed_tasks)
     n = len(envs)
-    yes, no = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
+    no = torch.zeros(n, dtype=torch.bool)
     obs, new_task = envs.start_tasks()
     tasks = envs.tasks()
     task = oracle_input(agent, envs)
@@ -129,7 +129,8 @@ def _rollout(agent, env_id, num_tasks, episodes, seed, deterministic, train_task
             if envs.reports_success:
                 successes[:, episode] |= [info["success"] for info in envs.last_infos]
             task = oracle_input(agent, envs)
-            belief, out = agent.step(belief, obs, applied, reward, yes, no, deterministic, task)
+            # An env whose episode ended early waits it out: no transition, the belief is kept.
+            belief, out = agent.step(belief, obs, applied, reward, envs.stepped, no, deterministic, task)
             trace.append((obs, belief))
             rewards.append(reward.numpy())
             actions.append(applied)
@@ -262,10 +263,11 @@ def main(argv=None) -> None:
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     first = infos[0]
-    try:
-        refuse_early_ends(first.env_id)
-    except ValueError as error:
-        parser.error(str(error))
+    if first.algorithm in GRADIENT_METHODS:
+        try:
+            refuse_early_ends(first.env_id, f"{first.algorithm}'s evaluation")
+        except ValueError as error:
+            parser.error(str(error))
     kind = lambda i: (i.env_id, i.algorithm, i.extra.get("episodes_per_task"))  # noqa: E731
     for path, info in zip(args.checkpoints, infos):
         if kind(info) != kind(first):

@@ -37,7 +37,7 @@ from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
 from training.run_logger import RunLogger
 from training.training_state import load_training_state, save_training_state
 from training.trpo import TRPOConfig, trpo_step
-from training.vec_env import make_vec_bamdp
+from training.vec_env import make_vec_bamdp, refuse_early_ends
 
 TRAINING_STATE = "training_state.safetensors"
 #: Seeds the tasks ``training.evaluate`` reports on, with its --seed.
@@ -122,6 +122,7 @@ class EpisodeSampler:
     """Episodes of given tasks, ``rollouts`` per task, stepped together in one process."""
 
     def __init__(self, env_id: str, tasks: int, rollouts: int, seed: int, threads: int = 1, workers: int = 0):
+        refuse_early_ends(env_id, "CAVIA and MAML's policy gradient")  # it counts every step of an episode
         self.tasks, self.rollouts = tasks, rollouts
         self.envs = make_vec_bamdp(env_id, tasks * rollouts, 1, seed, threads, workers)
         space = self.envs.action_spec

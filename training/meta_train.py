@@ -6,10 +6,12 @@ Each iteration rolls out ``ppo.num_processes`` BAMDPs in lockstep through ``Agen
 function the policy node runs), adds the finished trajectories to the VAE buffer, trains the
 VAE (encoder + reward decoder; MeLIBA's: + the other agent's action decoder instead) on its own
 optimiser, then the policy with PPO on detached beliefs; HyperX adds its exploration bonuses to
-the rewards (``training.exploration``). The run directory gets ``config.json``, ``progress.csv``
-and checkpoints that ``policy_node`` loads. Ctrl-C or SIGTERM stops a run after its current
-iteration, saved (``--resume`` goes on from there); a second one stops it at once, from its last
-periodic save.
+the rewards (``training.exploration``). Where episodes end early (a walker that fell) the
+environment waits out the episode (``training.vec_env``) and those steps count in no loss; the
+BAMDP's clock, ``frames``, includes them and ``env_frames`` does not. The run directory gets
+``config.json``, ``progress.csv`` and checkpoints that ``policy_node`` loads. Ctrl-C or SIGTERM
+stops a run after its current iteration, saved (``--resume`` goes on from there); a second one
+stops it at once, from its last periodic save.
 """
 from __future__ import annotations
 
@@ -44,8 +46,8 @@ from training.run_control import RunBusy, RunLock, RunSetupError, StopOnSignal, 
 from training.rollout_step import NumpyRolloutStep, has_numpy_rollout_step, limit_blas_threads
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
-from training.vae import TrajectoryBuffer, elbo_loss
-from training.vec_env import make_vec_bamdp
+from training.vae import TrajectoryBuffer, elbo_loss, valid_first
+from training.vec_env import make_vec_bamdp, refuse_early_ends
 
 TRAINING_STATE = "training_state.safetensors"
 
@@ -84,14 +86,25 @@ class Trainer:
         bonuses = ExplorationBonuses(config.exploration, self.agent, len(self.envs), config.ppo.gamma,
                                      config.num_frames)
         self.exploration = bonuses if bonuses.enabled else None
+        #: Whether episodes can end early, and so rollouts have steps that are not transitions.
+        self.early_ends = self.envs.terminates_early
+        if self.early_ends:
+            if self.exploration is not None:
+                refuse_early_ends(config.env_id, "HyperX's exploration bonuses")
+            if config.ppo.num_steps % self.envs.horizon:  # a rollout must not end while an env waits
+                raise ValueError(f"{config.env_id} ends episodes early: ppo.num_steps must be a multiple of its "
+                                 f"horizon, {self.envs.horizon}, got {config.ppo.num_steps}")
         self.buffer = TrajectoryBuffer(config.vae.buffer_size, self.envs.bamdp_steps, obs_spec.size,
-                                       action_spec.network_size, other_actions=models_other_agent)
+                                       action_spec.network_size, other_actions=models_other_agent,
+                                       variable_lengths=self.early_ends)
         #: Step the agent in NumPy during rollouts (``training.rollout_step``) where it can be.
         self.use_numpy_step = has_numpy_rollout_step(self.agent)
         if self.use_numpy_step:
             limit_blas_threads()
         self._numpy_step: NumpyRolloutStep | None = None
         self.frames = 0
+        #: The environment steps taken: ``frames`` less those waited out after early ends.
+        self.env_frames = 0
         self.iteration = 0
         self._episode_returns: dict[int, list[float]] = defaultdict(list)
         # New tasks start lazily, at the first step after a BAMDP ended, so that a run saved
@@ -111,6 +124,7 @@ class Trainer:
             self.agent.prior(n), obs, self.agent.null_action(n), torch.zeros(n), torch.zeros(n, dtype=torch.bool),
             new_task)
         self._trajectory: list[dict[str, torch.Tensor]] = []
+        self._trajectory_valid: list[torch.Tensor] = []
         self._episode = 0
         self._running_return = torch.zeros(n)
 
@@ -141,6 +155,7 @@ class Trainer:
             record["values"].append(self.out.value)
             applied = self.agent.applied_action(action)
             next_obs, reward, episode_over = self.envs.step(applied)
+            stepped = self.envs.stepped
             self.task = self._oracle_task()  # the exact belief changes within a task
             transition = {"prev_obs": self.obs, "actions": self.agent.encoder_action(applied),
                           "rewards": reward, "next_obs": next_obs}
@@ -148,12 +163,18 @@ class Trainer:
                 transition["other_actions"] = self.envs.other_actions()
             self._trajectory.append(transition)
             record["transitions"].append(transition)
+            if self.early_ends:
+                self._trajectory_valid.append(stepped)
+                record["valid"].append(stepped)
             self._running_return += reward
-            # The transition updates the belief; the policy then acts from next_obs, as the node does.
-            self.belief, self.out = self._agent_step(self.belief, next_obs, applied, reward,
-                                                     torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool))
+            # The transition updates the belief (where there was one); the policy then acts from
+            # next_obs, as the node does.
+            self.belief, self.out = self._agent_step(self.belief, next_obs, applied, reward, stepped,
+                                                     torch.zeros(n, dtype=torch.bool))
             bamdp_over = episode_over and self._episode + 1 == self.envs.episodes_per_task
-            ppo_reward = self.return_scaler(reward, bamdp_over) if self.config.ppo.normalise_rewards else reward
+            ppo_reward = reward
+            if self.config.ppo.normalise_rewards:
+                ppo_reward = self.return_scaler(reward, bamdp_over, stepped if self.early_ends else None)
             record["rewards"].append(ppo_reward)
             if self.exploration is not None:  # the hyper-state the transition reached, for the bonuses
                 record["next_conditions"].append(self.agent.policy_condition(self.belief, self.task))
@@ -185,7 +206,9 @@ class Trainer:
                 stacked.pop("next_belief_means"), stacked.pop("next_belief_logvars"), stacked["transitions"],
                 (stacked["masks"][:, 0] == 0).tolist())  # the BAMDPs (in lockstep) ended at these steps
         self.frames += steps * n
-        # Every BAMDP end is a time limit: no env terminates early. After one nothing bootstraps.
+        self.env_frames += int(stacked["valid"].sum()) if self.early_ends else steps * n
+        # Every BAMDP end is a time limit (an early end is an episode's, and an env waits it out).
+        # After one nothing bootstraps.
         last_value = torch.zeros(n) if self._needs_tasks else self.out.value
         return Rollout(**stacked, bad_masks=stacked["masks"].clone(), last_value=last_value)
 
@@ -204,15 +227,25 @@ class Trainer:
             return x.reshape(chunks, length, n, *x.shape[2:]).transpose(0, 1).reshape(length, chunks * n, *x.shape[2:])
 
         prior = self.agent.prior(chunks * n)
-        posteriors = self.agent.encoder.sequence(prior, by_bamdp(tr["actions"]), by_bamdp(tr["rewards"])[..., None],
-                                                 self.agent.vae_states(by_bamdp(tr["next_obs"])))
-        features = torch.stack([prior.features] + [p.features for p in posteriors[:-1]])
+        actions, rewards, next_obs = by_bamdp(tr["actions"]), by_bamdp(tr["rewards"]), by_bamdp(tr["next_obs"])
+        if rollout.valid is not None:  # the transitions first; the steps waited out changed no belief
+            valid = by_bamdp(rollout.valid)
+            order = valid_first(valid)
+            actions, next_obs = (x.gather(0, order[..., None].expand_as(x)) for x in (actions, next_obs))
+            rewards = rewards.gather(0, order)
+        posteriors = self.agent.encoder.sequence(prior, actions, rewards[..., None], self.agent.vae_states(next_obs))
+        if rollout.valid is None:
+            features = torch.stack([prior.features] + [p.features for p in posteriors[:-1]])
+        else:  # at step t, the belief after the transitions before it
+            seen = valid.long().cumsum(0) - valid.long()
+            every = torch.stack([prior.features] + [p.features for p in posteriors])
+            features = every.gather(0, seen[..., None].expand(-1, -1, every.shape[-1]))
         return features.reshape(length, chunks, n, -1).transpose(0, 1).reshape(steps, n, -1)
 
     def _finish_trajectories(self) -> None:
         trajectory = {k: torch.stack([step[k] for step in self._trajectory]) for k in self._trajectory[0]}
-        self.buffer.add(trajectory)
-        self._trajectory = []
+        self.buffer.add(trajectory, torch.stack(self._trajectory_valid) if self.early_ends else None)
+        self._trajectory, self._trajectory_valid = [], []
 
     # -- updates -------------------------------------------------------------------------------
 
@@ -249,10 +282,11 @@ class Trainer:
         # inputs as the rollout did.
         stats = self.ppo.update(rollout, self.agent.obs_normaliser, self.agent.belief_normaliser, self.generator,
                                 recompute)
+        counted = (lambda x: x) if rollout.valid is None else (lambda x: x[rollout.valid])  # noqa: E731
         if c.normalise_state:
-            self.agent.obs_normaliser.update(rollout.obs)
+            self.agent.obs_normaliser.update(counted(rollout.obs))
         if c.normalise_belief:
-            self.agent.belief_normaliser.update(rollout.beliefs)
+            self.agent.belief_normaliser.update(counted(rollout.beliefs))
         return stats
 
     def iterate(self) -> dict[str, float]:
@@ -274,7 +308,8 @@ class Trainer:
 
     def training_state(self) -> dict:
         return {
-            "config": self.config.to_dict(), "frames": self.frames, "iteration": self.iteration,
+            "config": self.config.to_dict(), "frames": self.frames, "env_frames": self.env_frames,
+            "iteration": self.iteration,
             "agent": self.agent.state_dict(), "ppo_optimiser": self.ppo.optimiser.state_dict(),
             "vae_optimiser": self.vae_optimiser.state_dict() if self.vae_optimiser else None,
             "return_scaler": self.return_scaler.state(), "buffer": self.buffer.state(),
@@ -290,6 +325,7 @@ class Trainer:
         if TrainConfig.from_dict(state["config"]).architecture != self.config.architecture:
             raise ValueError("the run's saved architecture differs from the config's")
         self.frames, self.iteration = state["frames"], state["iteration"]
+        self.env_frames = state.get("env_frames", self.frames)  # a save from before the count: no early ends
         self.agent.load_state_dict(state["agent"])
         load_optimiser_state(self.ppo.optimiser, state["ppo_optimiser"])
         if self.vae_optimiser is not None:
@@ -354,7 +390,8 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     # A finite task set no larger than eval_tasks is rolled out once per task: the exact figure.
     finite = task_set_size(config.env_id)
     eval_tasks = None if finite is not None and finite <= config.eval_tasks else config.eval_tasks
-    columns = (["iteration", "frames", "fps", "wall_s"] + [f"return/episode_{i + 1}" for i in range(k)]
+    columns = (["iteration", "frames"] + (["env_frames"] if trainer.early_ends else []) + ["fps", "wall_s"]
+               + [f"return/episode_{i + 1}" for i in range(k)]
                + ["return/bamdp"] + [f"eval/episode_{i + 1}" for i in range(eval_episodes)]
                + ([f"eval/success_{i + 1}" for i in range(eval_episodes)] if trainer.envs.reports_success else [])
                + list(trainer.vae_stats) + list(ppo.STATS) + (list(exploration.STATS) if trainer.exploration else []))
@@ -377,6 +414,7 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                 if trainer.iteration % config.log_interval == 0 or last:
                     elapsed = time.monotonic() - start
                     row = {"iteration": trainer.iteration, "frames": trainer.frames,
+                           **({"env_frames": trainer.env_frames} if trainer.early_ends else {}),
                            "fps": round((trainer.frames - start_frames) / elapsed, 1),
                            "wall_s": round(previous_wall + elapsed, 1),
                            **trainer.pop_episode_returns(), **stats}

@@ -19,14 +19,22 @@ class ReturnScaler:
         self.returns = torch.zeros(num_envs, dtype=torch.float64)
         self.mean, self.var, self.count = 0.0, 1.0, epsilon
 
-    def __call__(self, rewards: torch.Tensor, episode_over: bool) -> torch.Tensor:
-        self.returns = self.returns * self.gamma + rewards.to(torch.float64)
-        n = len(self.returns)
-        batch_mean, batch_var = float(self.returns.mean()), float(self.returns.var(unbiased=False))
-        delta, total = batch_mean - self.mean, self.count + n
-        self.mean += delta * n / total
-        self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
-        self.count = total
+    def __call__(self, rewards: torch.Tensor, episode_over: bool, stepped: torch.Tensor | None = None) -> torch.Tensor:
+        """``stepped`` [N], where given: the envs that took this step; the others' returns and the
+        statistics pass it by (an env waiting out an episode that ended early)."""
+        returns = self.returns * self.gamma + rewards.to(torch.float64)
+        if stepped is None:
+            self.returns = counted = returns
+        else:
+            self.returns = torch.where(stepped, returns, self.returns)
+            counted = self.returns[stepped]
+        n = len(counted)
+        if n:
+            batch_mean, batch_var = float(counted.mean()), float(counted.var(unbiased=False))
+            delta, total = batch_mean - self.mean, self.count + n
+            self.mean += delta * n / total
+            self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
+            self.count = total
         if episode_over:
             self.returns = torch.zeros_like(self.returns)
         return torch.clamp(rewards / math.sqrt(self.var + self.epsilon), -self.clip, self.clip)

@@ -29,7 +29,12 @@ class EnvShard:
         e = self.envs
         return {"observation_spec": e.observation_spec, "action_spec": e.action_spec, "horizon": e.horizon,
                 "episodes_per_task": e.episodes_per_task, "bamdp_steps": e.bamdp_steps,
-                "reports_success": e.reports_success, "other_agent_actions": e.other_agent_actions}
+                "reports_success": e.reports_success, "other_agent_actions": e.other_agent_actions,
+                "terminates_early": e.terminates_early}
+
+    def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool, torch.Tensor]:
+        """``VecBAMDP.step`` and which envs took it, in one round trip."""
+        return (*self.envs.step(actions), self.envs.stepped)
 
     def call(self, method: str, *args):
         result = getattr(self.envs, method)
@@ -54,6 +59,7 @@ class RemoteVecBAMDP:
         for key, value in self._ray.get(self._shards[0].spec.remote()).items():
             setattr(self, key, value)
         self._num_envs = num_envs
+        self.stepped = torch.ones(num_envs, dtype=torch.bool)
 
     def __len__(self) -> int:
         return self._num_envs
@@ -68,17 +74,20 @@ class RemoteVecBAMDP:
 
     def start_tasks(self, tasks: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         args = None if tasks is None else [(share,) for share in self._split(tasks)]
+        self.stepped = torch.ones(self._num_envs, dtype=torch.bool)
         return self._cat(self._each("start_tasks", args))
 
     def next_episodes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        self.stepped = torch.ones(self._num_envs, dtype=torch.bool)
         return self._cat(self._each("next_episodes"))
 
     def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool]:
-        results = self._each("step", [(share,) for share in self._split(actions)])
+        results = self._ray.get([s.step.remote(share) for s, share in zip(self._shards, self._split(actions))])
         done = {r[2] for r in results}
         if len(done) != 1:
             raise RuntimeError("episodes ended on different steps: all envs must share one fixed horizon")
         obs, rewards = self._cat([r[:2] for r in results])
+        self.stepped = torch.cat([r[3] for r in results])
         return obs, rewards, done.pop()
 
     @property

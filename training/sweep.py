@@ -122,11 +122,12 @@ def expand(envs: list[str], algorithms: list[str], table: str | None, fixed: lis
     # One torch thread per CPU the run is given, unless the user chose otherwise.
     threads = [] if "num_threads" in overridden else [f"num_threads={cpus_per_run}"]
     runs = []
-    for env_id in envs:
-        try:
-            refuse_early_ends(env_id)
-        except ValueError as error:
-            raise SweepError(str(error)) from None
+    for env_id, algorithm in itertools.product(envs, algorithms):
+        if algorithm in (*GRADIENT_METHODS, "hyperx"):  # before Ray starts, as a run would refuse
+            try:
+                refuse_early_ends(env_id, algorithm)
+            except ValueError as error:
+                raise SweepError(str(error)) from None
     for env_id, algorithm in itertools.product(envs, algorithms):
         for values in itertools.product(*(values for _, values in axes)):
             point = [f"{key}={value}" for (key, _), value in zip(axes, values)]
