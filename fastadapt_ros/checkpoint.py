@@ -29,6 +29,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.architecture import AgentArchitecture
 from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
+from fastadapt_ros.pearl import PearlAgent, PearlArchitecture
 from fastadapt_ros.spaces import SpaceSpec
 
 FORMAT = "fastadapt_ros.agent"
@@ -44,8 +45,8 @@ class CheckpointError(Exception):
 class CheckpointInfo:
     env_id: str
     algorithm: str
-    #: A belief agent's (variBAD and the others) or, for CAVIA and MAML, a context policy's.
-    architecture: AgentArchitecture | ContextPolicyArchitecture
+    #: A belief agent's (variBAD and the others), for CAVIA and MAML a context policy's, or PEARL's.
+    architecture: AgentArchitecture | ContextPolicyArchitecture | PearlArchitecture
     observation_space: SpaceSpec
     action_space: SpaceSpec
     frames: int = 0
@@ -75,7 +76,8 @@ class CheckpointInfo:
                 f"checkpoint format version {data.get('format_version')} is not supported "
                 f"(this build reads version {FORMAT_VERSION})"
             )
-        architecture = (ContextPolicyArchitecture if data["algorithm"] in GRADIENT_METHODS else AgentArchitecture)
+        architecture = (ContextPolicyArchitecture if data["algorithm"] in GRADIENT_METHODS
+                        else PearlArchitecture if data["algorithm"] == "pearl" else AgentArchitecture)
         return cls(data["env_id"], data["algorithm"], architecture.from_dict(data["architecture"]),
                    SpaceSpec.from_dict(data["observation_space"]), SpaceSpec.from_dict(data["action_space"]),
                    int(data["frames"]), data["training_config"], data.get("extra", {}))
@@ -125,6 +127,9 @@ def load_checkpoint(path) -> tuple[Agent, CheckpointInfo]:
     if info.algorithm in GRADIENT_METHODS:
         raise CheckpointError(f"{path}: a {info.algorithm} checkpoint, which adapts by gradient steps rather "
                               "than a belief (load_context_policy reads it)")
+    if info.algorithm == "pearl":
+        raise CheckpointError(f"{path}: a PEARL checkpoint, which samples its task variable from a posterior "
+                              "rather than keeping a belief (load_pearl_agent reads it)")
     return _build(path, lambda: Agent(info.architecture, info.observation_space, info.action_space), tensors), info
 
 
@@ -138,6 +143,15 @@ def load_context_policy(path) -> tuple[ContextPolicy, CheckpointInfo]:
                               "policy cannot take")
     return _build(path, lambda: ContextPolicy(info.architecture, info.observation_space.size,
                                               info.action_space.network_size), tensors), info
+
+
+def load_pearl_agent(path) -> tuple[PearlAgent, CheckpointInfo]:
+    """Rebuild a PEARL agent (encoder and policy) from a checkpoint; raise CheckpointError if unusable."""
+    tensors, info = _open(path, with_tensors=True)
+    if info.algorithm != "pearl":
+        raise CheckpointError(f"{path}: a {info.algorithm} checkpoint, not PEARL's")
+    return _build(path, lambda: PearlAgent(info.architecture, info.observation_space, info.action_space),
+                  tensors), info
 
 
 def _build(path, make: Callable[[], nn.Module], tensors: dict[str, torch.Tensor]):
@@ -156,8 +170,12 @@ def _build(path, make: Callable[[], nn.Module], tensors: dict[str, torch.Tensor]
 def load_deployable(path) -> tuple[Agent | ContextPolicy, CheckpointInfo]:
     """The agent of a checkpoint that acts on its own observations: a belief agent but not an
     oracle, or a CAVIA or MAML policy."""
-    if read_checkpoint_info(path).algorithm in GRADIENT_METHODS:
+    algorithm = read_checkpoint_info(path).algorithm
+    if algorithm in GRADIENT_METHODS:
         return load_context_policy(path)
+    if algorithm == "pearl":
+        raise CheckpointError(f"{path}: a PEARL checkpoint, which the policy node does not deploy yet "
+                              "(training.evaluate evaluates it)")
     agent, info = load_checkpoint(path)
     if agent.is_oracle:
         raise CheckpointError(f"{path}: a multi-task oracle acts on the true task, which a deployed "

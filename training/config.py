@@ -379,6 +379,10 @@ def _thesis_settings(base: TrainConfig, table: str) -> TrainConfig:
         )
     if _is_meta_world(env_id):
         return _table_b4_meta_world_settings(base) if table == "b4" else _meta_world_settings(base)
+    if env_id == "HumanoidDir":
+        # Table B.4 has no Humanoid column: CheetahDir's, with a fifth of its VAE buffer, because
+        # 10,000 trajectories of 376-element observations would hold 12 GB (and every save them).
+        return replace(base, vae=replace(base.vae, buffer_size=2000))
     return base  # MuJoCo locomotion: the CheetahDir column of table B.4
 
 

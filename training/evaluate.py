@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from fastadapt_ros.agent import Agent
-from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, load_context_policy, read_checkpoint_info
+from fastadapt_ros.checkpoint import (CheckpointError, load_checkpoint, load_context_policy, load_pearl_agent,
+                                      read_checkpoint_info)
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import make_env
 from training.vec_env import VecBAMDP, refuse_early_ends
@@ -274,7 +275,8 @@ def main(argv=None) -> None:
             parser.error(f"{path} is a {info.algorithm} agent on {info.env_id}, {args.checkpoints[0]} a "
                          f"{first.algorithm} one on {first.env_id} (or trained on other episodes per task): "
                          "give one config's seeds together")
-    evaluate_one = evaluate_gradient_adaptation if first.algorithm in GRADIENT_METHODS else evaluate_belief_agent
+    evaluate_one = (evaluate_gradient_adaptation if first.algorithm in GRADIENT_METHODS
+                    else evaluate_pearl_agent if first.algorithm == "pearl" else evaluate_belief_agent)
     results = []
     for path in args.checkpoints:
         if len(args.checkpoints) > 1:
@@ -331,6 +333,29 @@ def evaluate_gradient_adaptation(path: str, args: argparse.Namespace,
         mean, low, high = confidence_interval(per_task)
         print(f"  after {step} step(s): return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")
     return [f"after {step} step(s)" for step in range(len(returns))], returns.T
+
+
+def evaluate_pearl_agent(path: str, args: argparse.Namespace,
+                         parser: argparse.ArgumentParser) -> tuple[list[str], np.ndarray]:
+    """A PEARL checkpoint: each episode's return under posterior sampling (``training.pearl``)."""
+    from training.pearl import posterior_sampling_returns
+
+    if args.each_task or args.train_tasks or args.later_lr_factor is not None:
+        parser.error("--each-task, --train-tasks and --later-lr-factor are not for PEARL agents: they are "
+                     "evaluated on --tasks new tasks of --episodes each")
+    try:
+        agent, info = load_pearl_agent(path)
+    except CheckpointError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
+    tasks = args.tasks or info.training_config["eval_tasks"]
+    episodes = args.episodes or int(info.extra.get("episodes_per_task", 3))
+    returns = posterior_sampling_returns(agent, info.env_id, tasks, episodes, args.seed, deterministic=not args.sample)
+    print(f"{info.env_id}, pearl, {info.frames} frames; {tasks} new tasks, {'sampled' if args.sample else 'mean'} "
+          "actions, z drawn from the prior in episode 1 and from the posterior of the episodes before in each later")
+    for k in range(episodes):
+        mean, low, high = confidence_interval(returns[:, k])
+        print(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")
+    return [f"episode {k + 1}" for k in range(episodes)], returns
 
 
 def report_across_agents(names: list[str], values: list[np.ndarray], echo=print) -> None:

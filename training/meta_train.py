@@ -34,10 +34,11 @@ from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_check
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import ENV_IDS
 from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides, default_config
-from training import exploration, gradient_meta_rl, meliba, ppo, vae
+from training import exploration, gradient_meta_rl, meliba, pearl, ppo, vae
 from training.allocator import keep_freed_memory
 from training.exploration import ExplorationBonuses
 from training.gradient_meta_rl import GradientMetaConfig, default_gradient_config
+from training.pearl import PearlConfig, default_pearl_config
 from training.evaluate import default_eval_episodes, oracle_input, task_set_size, test_rollout
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
@@ -444,21 +445,33 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
     return trainer
 
 
-def new_run_config(env_id: str, algorithm: str, table: str | None = None) -> TrainConfig | GradientMetaConfig:
+#: Every algorithm ``--algorithm`` takes: the PPO-trained ones, CAVIA and MAML, and PEARL.
+ALL_ALGORITHMS = (*ALGORITHMS, *GRADIENT_METHODS, "pearl")
+RunConfig = TrainConfig | GradientMetaConfig | PearlConfig
+
+
+def config_class(algorithm: str) -> type:
+    """The config type of an algorithm's runs."""
+    return GradientMetaConfig if algorithm in GRADIENT_METHODS else PearlConfig if algorithm == "pearl" else TrainConfig
+
+
+def new_run_config(env_id: str, algorithm: str, table: str | None = None) -> RunConfig:
     """A new run's defaults for ``env_id`` and ``algorithm`` (and a Meta-World ``table``); ValueError
     says what is wrong with them."""
+    if algorithm not in ALL_ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALL_ALGORITHMS)}")
+    if table and algorithm not in ALGORITHMS:
+        raise ValueError(f"--table is for the PPO-trained algorithms, not {algorithm}")
     if algorithm in GRADIENT_METHODS:
-        if table:
-            raise ValueError(f"--table is for the PPO-trained algorithms, not {algorithm}")
         return default_gradient_config(env_id, algorithm)
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS + GRADIENT_METHODS)}")
+    if algorithm == "pearl":
+        return default_pearl_config(env_id)
     return default_config(env_id, algorithm, table or TABLES[0])
 
 
-def planned_iterations(config: TrainConfig | GradientMetaConfig) -> int:
+def planned_iterations(config: RunConfig) -> int:
     """The iterations a run of ``config`` trains for: it is finished when its saved state has them."""
-    if isinstance(config, GradientMetaConfig):
+    if not isinstance(config, TrainConfig):
         return config.iterations
     return math.ceil(config.num_frames / (config.ppo.num_steps * config.ppo.num_processes))
 
@@ -469,18 +482,19 @@ RUN_FILES = ("config.json", "progress.csv", "agent.safetensors", TRAINING_STATE,
 RUN_OUTPUTS = (*RUN_FILES, "last.safetensors", "*.png", "*.partial")
 
 
-def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, bool, bool]:
+def parse_arguments(argv=None) -> tuple[RunConfig, Path, bool, bool]:
     """The run's config and directory, whether it resumes and whether it replaces the run there
     (``--overwrite``); a user's mistake exits with one line. It changes nothing on disk."""
     parser = argparse.ArgumentParser(
         prog="python -m training.meta_train", description=__doc__.splitlines()[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=f"environments: {', '.join(ENV_IDS)}\nalgorithms: {', '.join(ALGORITHMS + GRADIENT_METHODS)}\n"
+        epilog=f"environments: {', '.join(ENV_IDS)}\nalgorithms: {', '.join(ALL_ALGORITHMS)}\n"
                "config keys: --show-config prints the resolved config; each of its fields can be --set, "
                "e.g. --set ppo.lr=3e-4")
     parser.add_argument("--env", metavar="ENV", help="task distribution to start a run on (listed below)")
-    parser.add_argument("--algorithm", default="varibad", choices=ALGORITHMS + GRADIENT_METHODS,
-                        help="(default: varibad; cavia and maml adapt by gradient steps, training.gradient_meta_rl)")
+    parser.add_argument("--algorithm", default="varibad", choices=ALL_ALGORITHMS,
+                        help="(default: varibad; cavia and maml adapt by gradient steps, training.gradient_meta_rl; "
+                             "pearl samples from a posterior, training.pearl)")
     parser.add_argument("--table", choices=TABLES,
                         help="for Meta-World ML1, which thesis table a new run's defaults come from: the HyperX "
                              f"table's ML1 columns or variBAD's table B.4 (default: {TABLES[0]})")
@@ -505,11 +519,11 @@ def parse_arguments(argv=None) -> tuple[TrainConfig | GradientMetaConfig, Path, 
             parser.error(f"no run to resume in {args.resume} (no config.json there)")
         try:
             data = json.loads((args.resume / "config.json").read_text())
-            config = (GradientMetaConfig if data.get("algorithm") in GRADIENT_METHODS else TrainConfig).from_dict(data)
+            config = config_class(data.get("algorithm")).from_dict(data)
         except (ValueError, TypeError, KeyError) as error:
             parser.error(f"{args.resume / 'config.json'} is not a run's config: {error}")
     elif args.env:
-        if args.init_from and args.algorithm in GRADIENT_METHODS:
+        if args.init_from and args.algorithm not in ALGORITHMS:
             parser.error(f"--init-from is for the PPO-trained algorithms, not {args.algorithm}")
         try:
             config = new_run_config(args.env, args.algorithm, args.table)
@@ -562,6 +576,8 @@ def main(argv=None) -> None:
                 remove_run_files(run_dir)
             if isinstance(config, GradientMetaConfig):
                 gradient_meta_rl.train(config, run_dir, resume=resume)
+            elif isinstance(config, PearlConfig):
+                pearl.train(config, run_dir, resume=resume)
             else:
                 train(config, run_dir, resume=resume)
     except RunBusy as error:

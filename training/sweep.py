@@ -39,10 +39,10 @@ from pathlib import Path
 
 from fastadapt_ros.checkpoint import CheckpointError
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
-from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides
+from training.config import TABLES, apply_overrides
 from training.evaluate import positive_int
-from training.gradient_meta_rl import GradientMetaConfig
-from training.meta_train import TRAINING_STATE, holds_a_run, new_run_config, planned_iterations
+from training.meta_train import (ALL_ALGORITHMS, TRAINING_STATE, RunConfig, config_class, holds_a_run, new_run_config,
+                                 planned_iterations)
 from training.run_control import RunBusy, RunLock
 from training.ray_runtime import start_ray
 from training.run_progress import headline_metric, metric_series, read_rows
@@ -174,9 +174,9 @@ def run_state(run: SweepRun, sweep_dir: Path) -> str:
     return "finished" if iteration >= planned_iterations(_config(run)) else "stopped"
 
 
-def _config(run: SweepRun) -> TrainConfig | GradientMetaConfig:
+def _config(run: SweepRun) -> RunConfig:
     data = json.loads(run.config_json)
-    return (GradientMetaConfig if data["algorithm"] in GRADIENT_METHODS else TrainConfig).from_dict(data)
+    return config_class(data["algorithm"]).from_dict(data)
 
 
 def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -400,7 +400,7 @@ def parse_arguments(argv=None):
     parser.add_argument("--env", dest="envs", action="append", required=True, metavar="ENV",
                         help="task distribution (repeatable)")
     parser.add_argument("--algorithm", dest="algorithms", nargs="+", default=["varibad"], metavar="ALGORITHM",
-                        help=f"one or more of {', '.join(ALGORITHMS + GRADIENT_METHODS)} (default: varibad)")
+                        help=f"one or more of {', '.join(ALL_ALGORITHMS)} (default: varibad)")
     parser.add_argument("--table", choices=TABLES, help="Meta-World ML1's thesis table (meta_train --table)")
     parser.add_argument("--set", dest="fixed", action="append", default=[], metavar="KEY=VALUE",
                         help="a config field for every run (repeatable)")

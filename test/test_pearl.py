@@ -1,0 +1,114 @@
+"""PEARL (``fastadapt_ros.pearl``, ``training.pearl``): its posterior is the closed-form product
+of Gaussians, its squashed policy's density the change of variables, its encoder learns from the
+critics alone, and a short run trains, saves, resumes and is evaluated through the CLIs."""
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint, load_deployable, load_pearl_agent
+from fastadapt_ros.pearl import PearlAgent, PearlArchitecture, product_of_gaussians
+from sim_bridge.registry import make_env
+from training import evaluate, meta_train
+from training.config import apply_overrides
+from training.pearl import PearlTrainer, actor_losses, critic_losses, default_pearl_config
+
+#: A run small enough for a test: 4 tasks, 20 gradient steps an iteration on small batches.
+TINY = ["num_train_tasks=4", "meta_batch=2", "num_initial_steps=200", "num_tasks_sample=2", "num_steps_prior=100",
+        "num_extra_rl_steps_posterior=100", "num_train_steps_per_itr=20", "batch_size=32", "embedding_batch_size=16",
+        "eval_interval=1", "eval_tasks=3", "num_threads=1", "buffer_size=5000"]
+
+
+def test_the_posterior_is_the_normalised_product_of_the_factors_in_any_order():
+    means, variances = torch.tensor([[[1.0], [3.0], [-2.0]]]), torch.tensor([[[2.0], [0.5], [4.0]]])
+    mean, variance = product_of_gaussians(means, variances)
+    # Two at a time, as a textbook writes the product of two Gaussian densities.
+    m, v = 1.0, 2.0
+    for mi, vi in ((3.0, 0.5), (-2.0, 4.0)):
+        m, v = (m * vi + mi * v) / (v + vi), v * vi / (v + vi)
+    assert mean.item() == pytest.approx(m) and variance.item() == pytest.approx(v)
+    order = torch.tensor([2, 0, 1])
+    shuffled = product_of_gaussians(means[:, order], variances[:, order])
+    torch.testing.assert_close(shuffled, (mean, variance))
+    # A masked factor does not count; no factor at all is the prior N(0, 1).
+    masked = product_of_gaussians(means, variances, torch.tensor([[1.0, 1.0, 0.0]]))
+    torch.testing.assert_close(masked, product_of_gaussians(means[:, :2], variances[:, :2]))
+    empty = product_of_gaussians(means, variances, torch.zeros(1, 3))
+    torch.testing.assert_close(empty, (torch.zeros(1, 1), torch.ones(1, 1)))
+
+
+def tiny_agent(env_id="HalfCheetahVel") -> PearlAgent:
+    env = make_env(env_id)
+    return PearlAgent(PearlArchitecture(layers=(16, 16), encoder_layers=(16,)), env.observation_spec, env.action_spec)
+
+
+def test_the_squashed_policys_log_probability_is_the_change_of_variables():
+    agent, generator = tiny_agent(), torch.Generator().manual_seed(0)
+    obs, z = torch.randn(64, agent.observation_spec.size, generator=generator), torch.randn(64, 5, generator=generator)
+    action, log_prob = agent.sample_action(obs, z, generator)
+    mean, std = agent.policy_distribution(obs, z)
+    expected = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, std), torch.distributions.TanhTransform()).log_prob(
+        action.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1)
+    torch.testing.assert_close(log_prob, expected, rtol=1e-3, atol=1e-3)
+    assert (agent.applied_action(torch.ones(1, 6)) == agent.action_high).all()
+
+
+def test_the_encoder_learns_from_the_critics_and_the_bottleneck_but_not_the_actor():
+    config = apply_overrides(default_pearl_config("HalfCheetahVel"), TINY)
+    trainer = PearlTrainer(config)
+    trainer.collect_iteration()
+    tasks = np.array([0, 1])
+    batch = trainer.rl_buffers.sample(tasks, 8, trainer.rng)
+    losses, z, obs = critic_losses(trainer.agent, trainer.critics, config, trainer.context_sample(tasks), batch)
+    actor = actor_losses(trainer.agent, trainer.critics, config, obs, z)
+    encoder = list(trainer.agent.encoder.parameters())
+    assert all(g is None for g in torch.autograd.grad(actor["value"] + actor["policy"], encoder, allow_unused=True))
+    assert all(g is not None and g.abs().sum() > 0 for g in torch.autograd.grad(losses["q"], encoder,
+                                                                               retain_graph=True))
+    assert all(g is not None for g in torch.autograd.grad(losses["kl"], encoder))
+
+
+def test_a_fallen_walker_is_a_terminal_transition_in_the_buffers():
+    config = apply_overrides(default_pearl_config("WalkerRandParams"), TINY)
+    assert config.architecture.context_next_obs  # its dynamics vary: the context sees s'
+    trainer = PearlTrainer(config)
+    trainer.collect(0, 200, "prior", context_too=True)
+    size = trainer.rl_buffers.size[0]
+    terminals = trainer.rl_buffers.data["terminals"][0, :size]
+    assert size == 200 and 0 < terminals.sum() < 200  # a random walker falls, and starts again
+
+
+def test_a_short_pearl_run_trains_saves_resumes_and_is_evaluated(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["--env", "HalfCheetahVel", "--algorithm", "pearl", "--out", str(run)]
+    for item in TINY + ["iterations=2"]:
+        argv += ["--set", item]
+    meta_train.main(argv)
+    first = load_pearl_agent(run / "agent.safetensors")[0].state_dict()
+    meta_train.main(["--resume", str(run), "--set", "iterations=3"])
+    with open(run / "progress.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert int(rows[-1]["frames"]) == 4 * 200 + 3 * 2 * 200  # the initial steps, then each iteration's
+    assert all(np.isfinite(float(r["pearl/q_loss"])) for r in rows)
+    agent, info = load_pearl_agent(run / "agent.safetensors")
+    assert info.algorithm == "pearl" and info.frames == int(rows[-1]["frames"])
+    assert any(not torch.equal(first[k], v) for k, v in agent.state_dict().items())  # the resumed run trained
+    capsys.readouterr()
+    evaluate.main([str(run / "agent.safetensors"), "--tasks", "2", "--episodes", "2"])
+    out = capsys.readouterr().out
+    assert "episode 2: return" in out and "posterior" in out
+    for load in (load_checkpoint, load_deployable):  # not a belief agent, and not for the node yet
+        with pytest.raises(CheckpointError, match="PEARL"):
+            load(run / "agent.safetensors")
+
+
+def test_pearl_refuses_discrete_actions_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        meta_train.main(["--env", "Gridworld", "--algorithm", "pearl", "--out", str(tmp_path / "run")])
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "Gridworld has discrete actions" in error and not (tmp_path / "run").exists()
