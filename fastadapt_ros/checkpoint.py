@@ -167,15 +167,14 @@ def _build(path, make: Callable[[], nn.Module], tensors: dict[str, torch.Tensor]
     return module.eval()
 
 
-def load_deployable(path) -> tuple[Agent | ContextPolicy, CheckpointInfo]:
+def load_deployable(path) -> tuple[Agent | ContextPolicy | PearlAgent, CheckpointInfo]:
     """The agent of a checkpoint that acts on its own observations: a belief agent but not an
-    oracle, or a CAVIA or MAML policy."""
+    oracle, a CAVIA or MAML policy, or a PEARL agent."""
     algorithm = read_checkpoint_info(path).algorithm
     if algorithm in GRADIENT_METHODS:
         return load_context_policy(path)
     if algorithm == "pearl":
-        raise CheckpointError(f"{path}: a PEARL checkpoint, which the policy node does not deploy yet "
-                              "(training.evaluate evaluates it)")
+        return load_pearl_agent(path)
     agent, info = load_checkpoint(path)
     if agent.is_oracle:
         raise CheckpointError(f"{path}: a multi-task oracle acts on the true task, which a deployed "

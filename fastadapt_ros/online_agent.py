@@ -6,7 +6,8 @@ the stream so far, and returns the action (and a belief agent's new belief), or 
 ``finish_step`` (a CAVIA or MAML agent's inner step) and ``last_surprise`` (how surprised a
 belief was). ``policy_node`` runs these on live messages and ``fastadapt_ros.replay`` on recorded
 ones, so a replay computes exactly what the node did. ``OnlineAgent`` follows a belief agent
-(variBAD and the others), ``ContextOnlineAgent`` one that adapts by gradient steps (CAVIA, MAML).
+(variBAD and the others), ``ContextOnlineAgent`` one that adapts by gradient steps (CAVIA, MAML),
+``PearlOnlineAgent`` PEARL's posterior sampling.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from fastadapt_ros.belief_encoder import Belief
 from fastadapt_ros.context_adaptation import ContextAdaptation, Update
 from fastadapt_ros.context_policy import ContextPolicy
 from fastadapt_ros.numpy_step import NumpyRewardPrediction, NumpyStep
+from fastadapt_ros.pearl import MIN_VARIANCE, PearlAgent
 from fastadapt_ros.wire_format import Transition, WireFormatError, decode_transition, transition_label
 
 #: Why a transition can be rejected; each is counted on /diagnostics.
@@ -313,10 +315,74 @@ class ContextOnlineAgent(StreamFollower):
         return self.adaptation.end_episode()
 
 
-def follower_for(model: Agent | ContextPolicy, info, deterministic: bool = True, seed: int = 0,
+class PearlOnlineAgent(StreamFollower):
+    """A PEARL agent on a stream: posterior sampling (``fastadapt_ros.pearl``).
+
+    Each episode acts with one z, drawn from the prior in a task's first episode and from the
+    posterior of the task's transitions so far at each later episode's start. The posterior, a
+    product of one Gaussian factor per transition, is kept as running sums (one encoder pass a
+    step), and published after every step. A task's draws are seeded from ``seed`` and the task,
+    so that a replay draws them alike.
+    """
+
+    def __init__(self, agent: PearlAgent, deterministic: bool = True, seed: int = 0):
+        self.agent, self.seed = agent, seed
+        self.generator = torch.Generator()
+        self._low, self._high = agent.action_low.numpy(), agent.action_high.numpy()
+        super().__init__(agent, agent.observation_spec, agent.action_spec, deterministic)
+
+    def fresh(self) -> "PearlOnlineAgent":
+        return PearlOnlineAgent(self.agent, self.deterministic, self.seed)
+
+    def _restart(self) -> None:
+        self._task: int | None = None
+        self._forget_task()
+
+    def _forget_task(self) -> None:
+        latent = self.agent.arch.latent_dim
+        self._precision, self._weighted_means = torch.zeros(latent), torch.zeros(latent)
+        self._z: torch.Tensor | None = None
+
+    def posterior(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The posterior over z from the task's transitions so far: mean and variance [L]."""
+        if not self._precision.any():
+            return torch.zeros_like(self._precision), torch.ones_like(self._precision)
+        variance = 1.0 / self._precision
+        return variance * self._weighted_means, variance
+
+    @torch.no_grad()
+    def _respond(self, tr: Transition, obs: np.ndarray) -> StepOutput:
+        agent = self.agent
+        if tr.new_task or tr.task != self._task:
+            self._task = tr.task
+            self.generator.manual_seed(task_seed(self.seed, tr.task))
+            self._forget_task()
+        elif not tr.episode_start and self._prev_action is not None and self._prev_obs is not None:
+            # The encoder takes actions in [-1, 1], as the policy gave them before scaling.
+            span = self._high - self._low
+            squashed = np.clip(2 * (self._prev_action - self._low) / span - 1, -1, 1).astype(np.float32)
+            prev_obs, action = torch.from_numpy(self._prev_obs)[None], torch.from_numpy(squashed)[None]
+            context = agent.context(prev_obs, action, torch.tensor([tr.reward], dtype=torch.float32),
+                                    torch.from_numpy(obs)[None])
+            mean, variance = agent.factors(context)
+            precision = 1.0 / variance[0].clamp(min=MIN_VARIANCE)
+            self._precision += precision
+            self._weighted_means += precision * mean[0]
+        if self._z is None or tr.episode_start:
+            mean, variance = self.posterior()
+            self._z = agent.sample_z(mean[None], variance[None], self.generator)
+        squashed = agent.act(torch.from_numpy(obs)[None], self._z, self.deterministic, self.generator)
+        applied = agent.applied_action(squashed)[0].numpy().astype(np.float64)
+        mean, variance = self.posterior()
+        return StepOutput(tr, applied, mean.numpy(), variance.log().numpy())
+
+
+def follower_for(model: Agent | ContextPolicy | PearlAgent, info, deterministic: bool = True, seed: int = 0,
                  inner_steps: int | None = None) -> StreamFollower:
     """The stream follower for a deployable checkpoint's model (``checkpoint.load_deployable``);
-    ``seed`` and ``inner_steps`` are a CAVIA or MAML agent's."""
+    ``seed`` is a CAVIA, MAML or PEARL agent's, ``inner_steps`` a CAVIA or MAML agent's."""
     if isinstance(model, ContextPolicy):
         return ContextOnlineAgent(model, info.observation_space, info.action_space, deterministic, seed, inner_steps)
+    if isinstance(model, PearlAgent):
+        return PearlOnlineAgent(model, deterministic, seed)
     return OnlineAgent(model, deterministic)

@@ -42,6 +42,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_deployable
 from fastadapt_ros.context_adaptation import Update
 from fastadapt_ros.context_policy import ContextPolicy
+from fastadapt_ros.pearl import PearlAgent
 from fastadapt_ros.online_agent import (
     REJECTION_REASONS, ContextOnlineAgent, StreamFollower, TransitionRejected, follower_for,
 )
@@ -74,7 +75,7 @@ class LoadedModel:
 
     path: str
     sha256: str
-    agent: Agent | ContextPolicy
+    agent: Agent | ContextPolicy | PearlAgent
     info: CheckpointInfo
 
     @classmethod
@@ -89,14 +90,23 @@ class LoadedModel:
     def follower(self, deterministic: bool, seed: int, inner_steps: int = 0) -> StreamFollower:
         return follower_for(self.agent, self.info, deterministic, seed, inner_steps or None)
 
+    @property
+    def samples_posterior(self) -> bool:
+        """PEARL's posterior sampling: its belief is the posterior it draws z from."""
+        return isinstance(self.agent, PearlAgent)
+
     @functools.cached_property  # read at every transition
     def acts_on_belief(self) -> bool:
         """Whether it has a belief to publish: not the average policy (state alone), nor CAVIA or MAML."""
+        if self.samples_posterior:
+            return True
         return not self.adapts_by_gradient and self.info.architecture.belief_input != "none"
 
     @functools.cached_property  # read at every transition
     def latent_label(self) -> str:
-        """The ``belief`` message's label of its latent dimension (a belief agent's)."""
+        """The ``belief`` message's label of its latent dimension (a belief agent's, or PEARL's z)."""
+        if self.samples_posterior:
+            return latent_names(self.info.architecture.latent_dim, 0)
         encoder = self.info.architecture.encoder
         return latent_names(encoder.latent_dim, encoder.temporal_latent_dim)
 
@@ -132,6 +142,8 @@ class LoadedModel:
                      "algorithm": info.algorithm, "frames": info.frames, "deterministic": deterministic}
         if self.adapts_by_gradient:  # its adaptation episodes sample: the seed replays them
             described.update(seed=seed, inner_steps=self.inner_steps(inner_steps))
+        elif self.samples_posterior:  # and so do PEARL's draws of z
+            described.update(seed=seed)
         return described
 
 
@@ -147,8 +159,8 @@ class PolicyNode(Node):
                                                 "adapted; their adaptation episodes sample)")
         ).value
         self._seed = self.declare_parameter(
-            "seed", 0, ri.described("seed of a CAVIA or MAML agent's action noise, with each task's index",
-                                    True, within=(0, 2**31 - 1)),
+            "seed", 0, ri.described("seed of a CAVIA or MAML agent's action noise and of a PEARL agent's "
+                                            "draws of z, with each task's index", True, within=(0, 2**31 - 1)),
         ).value
         self._inner_steps = self.declare_parameter(
             "inner_steps", 0, ri.described("inner steps a CAVIA or MAML agent takes per task, each on its "

@@ -102,9 +102,9 @@ def test_a_short_pearl_run_trains_saves_resumes_and_is_evaluated(tmp_path, capsy
     evaluate.main([str(run / "agent.safetensors"), "--tasks", "2", "--episodes", "2"])
     out = capsys.readouterr().out
     assert "episode 2: return" in out and "posterior" in out
-    for load in (load_checkpoint, load_deployable):  # not a belief agent, and not for the node yet
-        with pytest.raises(CheckpointError, match="PEARL"):
-            load(run / "agent.safetensors")
+    with pytest.raises(CheckpointError, match="PEARL"):  # not a belief agent
+        load_checkpoint(run / "agent.safetensors")
+    assert isinstance(load_deployable(run / "agent.safetensors")[0], PearlAgent)  # the node's
 
 
 def test_pearl_refuses_discrete_actions_in_one_line(tmp_path, capsys):
@@ -112,3 +112,68 @@ def test_pearl_refuses_discrete_actions_in_one_line(tmp_path, capsys):
         meta_train.main(["--env", "Gridworld", "--algorithm", "pearl", "--out", str(tmp_path / "run")])
     error = capsys.readouterr().err.strip().splitlines()[-1]
     assert "Gridworld has discrete actions" in error and not (tmp_path / "run").exists()
+
+
+def test_the_node_side_agent_draws_z_per_episode_from_the_posterior_of_the_task_so_far():
+    from fastadapt_ros.online_agent import PearlOnlineAgent
+    from fastadapt_ros.wire_format import Transition, encode_transition
+    from sim_bridge.bamdp import MultiEpisodeEnv
+
+    agent = tiny_agent().eval()
+    online = PearlOnlineAgent(agent, deterministic=True, seed=5)
+    env = MultiEpisodeEnv(make_env("HalfCheetahVel"), 2, seed=1)
+    result, step, seen, zs = env.start_task(), 0, [], []
+    previous_obs = previous_action = None  # set at the first step, an episode start
+    for _ in range(2 * 200):
+        tr = Transition(step, result.task_index, result.episode, result.t, result.reward, result.terminated,
+                        result.truncated, result.episode_start, result.new_task, result.obs)
+        out = online.step(online.label, encode_transition(tr))
+        if result.episode_start:
+            zs.append(online._z.clone())
+        else:
+            seen.append(agent.context(torch.as_tensor(previous_obs, dtype=torch.float32)[None],
+                                      torch.as_tensor(previous_action, dtype=torch.float32)[None],
+                                      torch.tensor([result.reward], dtype=torch.float32),
+                                      torch.as_tensor(result.obs, dtype=torch.float32)[None]))
+        # Its published posterior is the batch product over the task's transitions so far.
+        expected = agent.posterior(torch.cat(seen)[None]) if seen else agent.prior(1)
+        np.testing.assert_allclose(out.belief_mean, expected[0][0].detach().numpy(), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(out.belief_logvar, expected[1][0].log().detach().numpy(), rtol=1e-4, atol=1e-5)
+        # One z all episode: the action is the policy's mean at it.
+        with torch.no_grad():
+            mean_action = agent.act(torch.as_tensor(result.obs, dtype=torch.float32)[None], online._z, True)[0]
+        np.testing.assert_allclose(out.action, mean_action.numpy(), rtol=1e-5, atol=1e-6)
+        previous_obs, previous_action = result.obs, out.action
+        result = env.next_episode() if result.done else env.step(out.action)
+        step += 1
+    assert len(zs) == 2 and not torch.equal(zs[0], zs[1])
+    first_episode = agent.posterior(torch.cat(seen[:199])[None])  # what the second z was drawn from
+    assert first_episode[1].mean() < 1.0  # the posterior is narrower than the prior after an episode
+
+
+def test_sim_and_pearl_policy_nodes_run_over_dds_with_its_posterior_on_belief(ros, tmp_path):
+    from rclpy.parameter import Parameter
+
+    from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
+    from fastadapt_ros.policy_node import PolicyNode
+    from probe import Probe
+    from ros_harness import wait_for
+    from sim_bridge.sim_node import SimNode
+
+    agent = tiny_agent()
+    checkpoint = save_checkpoint(tmp_path / "pearl.safetensors", agent, CheckpointInfo(
+        "HalfCheetahVel", "pearl", agent.arch, agent.observation_spec, agent.action_spec, 0,
+        default_pearl_config("HalfCheetahVel").to_dict(), {"episodes_per_task": 2}))
+    probe = ros.start(Probe)
+    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(checkpoint))])
+    wait_for(lambda: probe.belief_sub.get_publisher_count() == 1 and policy.belief_pub.get_subscription_count() == 1,
+             20, "probe matched to policy_node")
+    sim = ros.start(SimNode, parameter_overrides=[
+        Parameter("env", value="HalfCheetahVel"), Parameter("seed", value=2),
+        Parameter("episodes_per_task", value=2), Parameter("max_episodes", value=2)])
+    wait_for(sim.finished.is_set, 120, "2 episodes of HalfCheetahVel")
+    assert sim.actions_rejected == 0 and policy.transitions_rejected == 0
+    wait_for(lambda: len(probe.belief_by_step) >= sim.steps_published - 5, 10, "the posteriors at the probe")
+    steps = sorted(probe.belief_by_step)
+    first, last = probe.belief_by_step[steps[0]], probe.belief_by_step[steps[-1]]
+    assert np.all(np.exp(last[1]) < np.exp(first[1]))  # narrower after 400 transitions
