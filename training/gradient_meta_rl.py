@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,8 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture, Episodes
 from fastadapt_ros.gradient_adaptation import METHODS
 from sim_bridge.registry import make_env
-from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
+from training.run_control import RunSetupError
+from training.run_loop import LoopSchedule, run_iterations
 from training.run_logger import RunLogger
 from training.training_state import load_training_state, save_training_state
 from training.trpo import TRPOConfig, trpo_step
@@ -327,39 +327,22 @@ def train(config: GradientMetaConfig, run_dir: Path, log=print, resume: bool = F
     columns += [f"eval/after_{k}_steps" for k in range(config.eval_steps + 1)]
     logger = RunLogger(run_dir, columns, config.iterations * trainer.frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
-    start, start_frames, last_save = time.monotonic(), trainer.frames, time.monotonic()
     previous_wall = trainer.wall_s
 
-    def save():
-        trainer.wall_s = previous_wall + time.monotonic() - start
+    def save(wall_s: float) -> None:
+        trainer.wall_s = wall_s
         save_training_state(run_dir / TRAINING_STATE, trainer.training_state())
         save_checkpoint(run_dir / "agent.safetensors", trainer.best_policy(), trainer.checkpoint_info(best=True))
         save_checkpoint(run_dir / "last.safetensors", trainer.policy, trainer.checkpoint_info(best=False))
 
-    with StopOnSignal(log) as stop:
-        try:
-            while trainer.iteration < config.iterations:
-                stats = trainer.iterate()
-                last = trainer.iteration == config.iterations
-                elapsed = time.monotonic() - start
-                row = {"iteration": trainer.iteration, "frames": trainer.frames,
-                       "fps": round((trainer.frames - start_frames) / elapsed, 1),
-                       "wall_s": round(previous_wall + elapsed, 1), **stats}
-                if trainer.iteration % config.eval_interval == 0 or last:
-                    row.update({f"eval/after_{k}_steps": float(r.mean())
-                                for k, r in enumerate(trainer.evaluate_and_keep())})
-                logger.log(row)
-                if last or stop.signum is not None or time.monotonic() - last_save >= config.save_period_s:
-                    save()
-                    last_save = time.monotonic()
-                if config.snapshot_interval and trainer.iteration % config.snapshot_interval == 0:
-                    (run_dir / "snapshots").mkdir(exist_ok=True)
-                    save_checkpoint(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors", trainer.policy,
-                                    trainer.checkpoint_info(best=False))
-                if stop.signum is not None:
-                    break
-        finally:
-            logger.close()
-    if stop.signum is not None:
-        raise TrainingStopped(stop.signum, trainer.frames)
+    def evaluate() -> dict:
+        return {f"eval/after_{k}_steps": float(r.mean()) for k, r in enumerate(trainer.evaluate_and_keep())}
+
+    def snapshot() -> None:
+        (run_dir / "snapshots").mkdir(exist_ok=True)
+        save_checkpoint(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors", trainer.policy,
+                        trainer.checkpoint_info(best=False))
+
+    schedule = LoopSchedule(config.iterations, 1, config.eval_interval, config.save_period_s, config.snapshot_interval)
+    run_iterations(trainer, schedule, logger, save, evaluate, snapshot=snapshot, previous_wall=previous_wall, log=log)
     return trainer

@@ -20,7 +20,6 @@ import json
 import math
 import shutil
 import sys
-import time
 from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
@@ -43,7 +42,8 @@ from training.evaluate import default_eval_episodes, oracle_input, task_set_size
 from training.plots import write_run_plots
 from training.ppo import PPO, Rollout
 from training.return_scaler import ReturnScaler
-from training.run_control import RunBusy, RunLock, RunSetupError, StopOnSignal, TrainingStopped
+from training.run_control import RunBusy, RunLock, RunSetupError, TrainingStopped
+from training.run_loop import LoopSchedule, run_iterations
 from training.rollout_step import NumpyRolloutStep, has_numpy_rollout_step, limit_blas_threads
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
@@ -398,48 +398,29 @@ def train(config: TrainConfig, run_dir: Path, log=print, plots: bool = True, res
                + list(trainer.vae_stats) + list(ppo.STATS) + (list(exploration.STATS) if trainer.exploration else []))
     logger = RunLogger(run_dir, columns, iterations * frames_per_iteration,
                        resume_after=trainer.iteration if resume else None, echo=log)
-    start, start_frames = time.monotonic(), trainer.frames
-    last_save = start
 
-    def save() -> None:
+    def save(wall_s: float) -> None:
         # The training state first: the deployable checkpoint never runs ahead of it.
-        save_training_state(run_dir / TRAINING_STATE,
-                            {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
+        save_training_state(run_dir / TRAINING_STATE, {**trainer.training_state(), "wall_s": wall_s})
         trainer.save(run_dir / "agent.safetensors")
 
-    with StopOnSignal(log) as stop:
-        try:
-            while trainer.iteration < iterations:
-                stats = trainer.iterate()
-                last = trainer.iteration == iterations
-                if trainer.iteration % config.log_interval == 0 or last:
-                    elapsed = time.monotonic() - start
-                    row = {"iteration": trainer.iteration, "frames": trainer.frames,
-                           **({"env_frames": trainer.env_frames} if trainer.early_ends else {}),
-                           "fps": round((trainer.frames - start_frames) / elapsed, 1),
-                           "wall_s": round(previous_wall + elapsed, 1),
-                           **trainer.pop_episode_returns(), **stats}
-                    if trainer.iteration % config.eval_interval == 0 or last:
-                        rollout = test_rollout(trainer.agent, config.env_id, eval_tasks, eval_episodes,
-                                               config.seed, deterministic=True)
-                        row.update({f"eval/episode_{i + 1}": float(v)
-                                    for i, v in enumerate(rollout.returns.mean(0))})
-                        if rollout.successes is not None:
-                            row.update({f"eval/success_{i + 1}": float(v)
-                                        for i, v in enumerate(rollout.successes.mean(0))})
-                    logger.log(row)
-                if last or stop.signum is not None or time.monotonic() - last_save >= config.save_period_s:
-                    save()
-                    last_save = time.monotonic()
-                if config.snapshot_interval and trainer.iteration % config.snapshot_interval == 0:
-                    (run_dir / "snapshots").mkdir(exist_ok=True)
-                    trainer.save(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors")
-                if stop.signum is not None:
-                    break
-        finally:
-            logger.close()
-    if stop.signum is not None:
-        raise TrainingStopped(stop.signum, trainer.frames)
+    def evaluate() -> dict:
+        rollout = test_rollout(trainer.agent, config.env_id, eval_tasks, eval_episodes, config.seed, deterministic=True)
+        row = {f"eval/episode_{i + 1}": float(v) for i, v in enumerate(rollout.returns.mean(0))}
+        if rollout.successes is not None:
+            row.update({f"eval/success_{i + 1}": float(v) for i, v in enumerate(rollout.successes.mean(0))})
+        return row
+
+    def snapshot() -> None:
+        (run_dir / "snapshots").mkdir(exist_ok=True)
+        trainer.save(run_dir / "snapshots" / f"agent-{trainer.frames}.safetensors")
+
+    def row_extras() -> dict:
+        return {**({"env_frames": trainer.env_frames} if trainer.early_ends else {}), **trainer.pop_episode_returns()}
+
+    schedule = LoopSchedule(iterations, config.log_interval, config.eval_interval, config.save_period_s,
+                            config.snapshot_interval)
+    run_iterations(trainer, schedule, logger, save, evaluate, row_extras, snapshot, previous_wall, log)
     if plots:
         write_run_plots(run_dir, tasks=config.eval_tasks, seed=config.seed)
     return trainer

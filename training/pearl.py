@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,8 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from fastadapt_ros.pearl import PearlAgent, PearlArchitecture, mlp
 from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.registry import make_env
-from training.run_control import RunSetupError, StopOnSignal, TrainingStopped
+from training.run_control import RunSetupError
+from training.run_loop import LoopSchedule, run_iterations
 from training.run_logger import RunLogger
 from training.training_state import load_optimiser_state, load_training_state, save_training_state
 from training.vae import gaussian_kl
@@ -425,35 +425,16 @@ def train(config: PearlConfig, run_dir: Path, log=print, resume: bool = False) -
                                                + config.num_extra_rl_steps_posterior)
     total = config.num_train_tasks * config.num_initial_steps + config.iterations * per_iteration
     logger = RunLogger(run_dir, columns, total, resume_after=trainer.iteration if resume else None, echo=log)
-    start, start_frames, last_save = time.monotonic(), trainer.frames, time.monotonic()
 
-    def save() -> None:
-        save_training_state(run_dir / TRAINING_STATE,
-                            {**trainer.training_state(), "wall_s": previous_wall + time.monotonic() - start})
+    def save(wall_s: float) -> None:
+        save_training_state(run_dir / TRAINING_STATE, {**trainer.training_state(), "wall_s": wall_s})
         trainer.save(run_dir / "agent.safetensors")
 
-    with StopOnSignal(log) as stop:
-        try:
-            while trainer.iteration < config.iterations:
-                stats = trainer.iterate()
-                last = trainer.iteration == config.iterations
-                if trainer.iteration % config.log_interval == 0 or last:
-                    elapsed = time.monotonic() - start
-                    row = {"iteration": trainer.iteration, "frames": trainer.frames,
-                           "fps": round((trainer.frames - start_frames) / elapsed, 1),
-                           "wall_s": round(previous_wall + elapsed, 1), **stats}
-                    if trainer.iteration % config.eval_interval == 0 or last:
-                        returns = posterior_sampling_returns(trainer.agent, config.env_id, config.eval_tasks,
-                                                             config.eval_episodes, config.seed)
-                        row.update({f"eval/episode_{i + 1}": float(v) for i, v in enumerate(returns.mean(0))})
-                    logger.log(row)
-                if last or stop.signum is not None or time.monotonic() - last_save >= config.save_period_s:
-                    save()
-                    last_save = time.monotonic()
-                if stop.signum is not None:
-                    break
-        finally:
-            logger.close()
-    if stop.signum is not None:
-        raise TrainingStopped(stop.signum, trainer.frames)
+    def evaluate() -> dict:
+        returns = posterior_sampling_returns(trainer.agent, config.env_id, config.eval_tasks, config.eval_episodes,
+                                             config.seed)
+        return {f"eval/episode_{i + 1}": float(v) for i, v in enumerate(returns.mean(0))}
+
+    schedule = LoopSchedule(config.iterations, config.log_interval, config.eval_interval, config.save_period_s)
+    run_iterations(trainer, schedule, logger, save, evaluate, previous_wall=previous_wall, log=log)
     return trainer
