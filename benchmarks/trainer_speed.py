@@ -22,6 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sim_bridge.registry import env_class  # noqa: E402
 from training.config import apply_overrides, default_config  # noqa: E402
 from training.meta_train import Trainer  # noqa: E402
 from training.vec_env import VecBAMDP, make_vec_bamdp  # noqa: E402
@@ -92,7 +93,11 @@ def main(argv=None) -> None:
                                  config.rollout_workers)
     print(f"{args.env} step alone ({config.ppo.num_processes} envs as the trainer steps them, random actions): "
           f"{alone:,.0f} env steps/s")
-    physics = mujoco_steps_per_second(args.env, config.ppo.num_processes, steps)
+    # A fallen robot's model would run on under mj_step alone, while the trainer waits it out.
+    early_ends = env_class(args.env).terminates_early
+    physics = None if early_ends else mujoco_steps_per_second(args.env, config.ppo.num_processes, steps)
+    if early_ends:
+        print("  (no comparison with MuJoCo's mj_step alone: episodes end early, and the step counts those taken)")
     if physics is not None:
         print(f"  MuJoCo's mj_step alone on the same models, the same substeps: {physics:,.0f} env steps/s "
               f"(the rest of a step, Python and any other MuJoCo pass, is {1 - alone / physics:.0%} of it)")
@@ -116,7 +121,8 @@ def main(argv=None) -> None:
         parts["VAE update"].append(trained_vae - collected)
         parts["PPO update"].append(time.perf_counter() - trained_vae)
     total = sum(np.mean(v) for v in parts.values())
-    env_share = frames / alone / np.mean(parts["rollout"])
+    taken = (trainer.env_frames - env_frames) / args.iterations
+    env_share = taken / alone / np.mean(parts["rollout"])
     step = "NumPy" if trainer.use_numpy_step else "PyTorch"
     print(f"trainer ({args.algorithm}, {config.ppo.num_processes} x {config.ppo.num_steps} steps per iteration, "
           f"{args.threads} thread(s), {config.env_threads} env thread(s), {config.rollout_workers} rollout "
@@ -124,7 +130,6 @@ def main(argv=None) -> None:
           f"{frames / total:,.0f} frames/s, "
           f"{total:.2f} s per iteration")
     if trainer.early_ends:
-        taken = (trainer.env_frames - env_frames) / args.iterations
         print(f"  of those frames the environments stepped {taken / frames:.0%} ({taken / total:,.0f} env frames/s); "
               "the rest waited out episodes that ended early")
     for name, times in parts.items():

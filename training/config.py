@@ -129,8 +129,18 @@ class ExplorationConfig:
     rnd_weight_scale: float = 10.0
 
 
+class RunConfigRecord:
+    """What every run's config (a dataclass) writes to ``config.json`` and checkpoints."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(RunConfigRecord):
     env_id: str = "HalfCheetahDir"
     algorithm: str = "varibad"
     seed: int = 0
@@ -170,12 +180,6 @@ class TrainConfig:
     #: one, e.g. a snapshot, to go on from one stage of a run under other settings; the
     #: optimisers, buffers, bonuses and frame count start afresh. Empty: a new agent.
     init_from: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":

@@ -17,9 +17,8 @@ tasks), ``last.safetensors`` the latest.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture, Episodes
 from fastadapt_ros.gradient_adaptation import METHODS
 from sim_bridge.registry import make_env
+from training.config import RunConfigRecord
 from training.run_control import RunSetupError
 from training.run_loop import LoopSchedule, run_iterations
 from training.run_logger import RunLogger
@@ -45,7 +45,7 @@ REPORT_TASK_STREAM = 2_000_003
 
 
 @dataclass(frozen=True)
-class GradientMetaConfig:
+class GradientMetaConfig(RunConfigRecord):
     env_id: str = "Navigation2D"
     algorithm: str = "cavia"
     seed: int = 0
@@ -73,12 +73,6 @@ class GradientMetaConfig:
     env_threads: int = 1
     #: As TrainConfig.rollout_workers: the training episodes' environments in Ray actors.
     rollout_workers: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "GradientMetaConfig":

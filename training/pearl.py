@@ -20,8 +20,7 @@ transitions through five 300-unit networks.
 from __future__ import annotations
 
 import dataclasses
-import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +33,7 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from fastadapt_ros.pearl import PearlAgent, PearlArchitecture, mlp
 from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.registry import make_env
+from training.config import RunConfigRecord
 from training.run_control import RunSetupError
 from training.run_loop import LoopSchedule, run_iterations
 from training.run_logger import RunLogger
@@ -47,7 +47,7 @@ EVAL_SEED_OFFSET = 1_000_003
 
 
 @dataclass(frozen=True)
-class PearlConfig:
+class PearlConfig(RunConfigRecord):
     env_id: str = "HalfCheetahVel"
     algorithm: str = "pearl"
     seed: int = 0
@@ -91,12 +91,6 @@ class PearlConfig:
     log_interval: int = 1
     save_period_s: float = 300.0
     num_threads: int = 2
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PearlConfig":
