@@ -151,11 +151,16 @@ def test_the_node_side_agent_draws_z_per_episode_from_the_posterior_of_the_task_
     assert first_episode[1].mean() < 1.0  # the posterior is narrower than the prior after an episode
 
 
-def test_sim_and_pearl_policy_nodes_run_over_dds_with_its_posterior_on_belief(ros, tmp_path):
+def test_sim_and_pearl_policy_nodes_run_over_dds_with_its_posterior_on_belief_and_the_run_replays(
+        ros, tmp_path, capsys):
     from rclpy.parameter import Parameter
 
+    from fastadapt_ros import replay
     from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
+    from fastadapt_ros.online_agent import follower_for
     from fastadapt_ros.policy_node import PolicyNode
+    from fastadapt_ros.recorder_node import KNOWN_TOPICS, RecorderNode
+    from fastadapt_ros.recording import Recording
     from probe import Probe
     from ros_harness import wait_for
     from sim_bridge.sim_node import SimNode
@@ -164,16 +169,33 @@ def test_sim_and_pearl_policy_nodes_run_over_dds_with_its_posterior_on_belief(ro
     checkpoint = save_checkpoint(tmp_path / "pearl.safetensors", agent, CheckpointInfo(
         "HalfCheetahVel", "pearl", agent.arch, agent.observation_spec, agent.action_spec, 0,
         default_pearl_config("HalfCheetahVel").to_dict(), {"episodes_per_task": 2}))
+    recording = tmp_path / "run.mcap"
+    recorder = ros.start(RecorderNode, parameter_overrides=[Parameter("output", value=str(recording)),
+                                                           Parameter("topics", value=list(KNOWN_TOPICS))])
     probe = ros.start(Probe)
-    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(checkpoint))])
-    wait_for(lambda: probe.belief_sub.get_publisher_count() == 1 and policy.belief_pub.get_subscription_count() == 1,
-             20, "probe matched to policy_node")
+    policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(checkpoint)),
+                                                       Parameter("seed", value=5)])
+    wait_for(lambda: all(p.get_subscription_count() == 2 for p in (policy.action_pub, policy.belief_pub)), 20,
+             "the recorder and the probe on the policy's topics")
     sim = ros.start(SimNode, parameter_overrides=[
-        Parameter("env", value="HalfCheetahVel"), Parameter("seed", value=2),
-        Parameter("episodes_per_task", value=2), Parameter("max_episodes", value=2)])
+        Parameter("env", value="HalfCheetahVel"), Parameter("seed", value=2), Parameter("episodes_per_task", value=2),
+        Parameter("max_episodes", value=2), Parameter("min_subscribers", value=3)])
     wait_for(sim.finished.is_set, 120, "2 episodes of HalfCheetahVel")
     assert sim.actions_rejected == 0 and policy.transitions_rejected == 0
-    wait_for(lambda: len(probe.belief_by_step) >= sim.steps_published - 5, 10, "the posteriors at the probe")
-    steps = sorted(probe.belief_by_step)
-    first, last = probe.belief_by_step[steps[0]], probe.belief_by_step[steps[-1]]
-    assert np.all(np.exp(last[1]) < np.exp(first[1]))  # narrower after 400 transitions
+    wait_for(lambda: len(probe.belief_by_step) == sim.steps_published, 10, "the posteriors at the probe")
+    first, last = probe.belief_by_step[0], probe.belief_by_step[sim.steps_published - 1]
+    assert np.all(first[0] == 0) and np.all(first[1] == 0)  # the prior, N(0, 1)
+    assert np.all(last[1] < 0)  # narrower after 400 transitions
+    wait_for(lambda: recorder.writer.message_counts.get("/action", 0) >= sim.steps_published, 20,
+             "the recorder to catch up")
+    ros.stop(recorder)
+    # The recording replays to the same posteriors and actions from the recorded seed, and not from another.
+    rec = Recording.load(recording)
+    assert rec.models[-1]["seed"] == 5
+    model, info = load_deployable(checkpoint)
+    result = replay.replay(rec, follower_for(model, info, seed=5))
+    assert result.compared_actions == sim.steps_published and result.action_error <= 1e-6
+    assert result.belief_error <= 1e-6
+    assert replay.replay(Recording.load(recording), follower_for(model, info, seed=6)).action_error > 1e-3
+    replay.main([str(recording)])
+    assert "reproduced: the recorded beliefs and actions" in capsys.readouterr().out
