@@ -192,17 +192,18 @@ def test_a_long_task_is_logged_by_its_size_not_its_58_values():
     assert describe_task(("goal_x", "goal_y"), [0.5, -1.0]) == "goal_x=+0.5, goal_y=-1"
 
 
-def test_walker_episodes_that_end_early_run_over_dds_with_the_belief_kept_within_a_task(ros, tmp_path):
-    checkpoint = make_untrained_checkpoint("WalkerRandParams", tmp_path / "walker.safetensors", seed=3)
+@pytest.mark.parametrize("env_id", ["WalkerRandParams", "HumanoidDir"])
+def test_episodes_that_end_early_run_over_dds_with_the_belief_kept_within_a_task(ros, tmp_path, env_id):
+    checkpoint = make_untrained_checkpoint(env_id, tmp_path / "agent.safetensors", seed=3)
     probe = ros.start(Probe)
     policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(checkpoint))])
     wait_for(lambda: probe.action_sub.get_publisher_count() == 1 and probe.belief_sub.get_publisher_count() == 1
              and policy.action_pub.get_subscription_count() == 1
              and policy.belief_pub.get_subscription_count() == 1, 20, "probe matched to policy_node")
     sim = ros.start(SimNode, parameter_overrides=[
-        Parameter("env", value="WalkerRandParams"), Parameter("seed", value=7),
+        Parameter("env", value=env_id), Parameter("seed", value=7),
         Parameter("episodes_per_task", value=2), Parameter("max_episodes", value=4)])
-    wait_for(sim.finished.is_set, 120, "4 episodes of WalkerRandParams")
+    wait_for(sim.finished.is_set, 120, f"4 episodes of {env_id}")
     assert sim.actions_rejected == 0 and policy.transitions_rejected == 0
     wait_for(lambda: len(probe.belief_by_step) >= sim.steps_published - 5, 10, "the beliefs at the probe")
     # The probe may have matched the sim a few steps late: it checks the steps it saw.
