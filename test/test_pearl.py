@@ -107,6 +107,44 @@ def test_a_short_pearl_run_trains_saves_resumes_and_is_evaluated(tmp_path, capsy
     assert isinstance(load_deployable(run / "agent.safetensors")[0], PearlAgent)  # the node's
 
 
+def test_a_pearl_run_carried_without_its_replay_buffers_refills_them_and_goes_on(tmp_path, capsys):
+    from training.carry_run import carry_run
+    from training.pearl import TRAINING_STATE
+    from training.training_state import load_training_state
+
+    run, carried = tmp_path / "run", tmp_path / "carried"
+    argv = ["--env", "HalfCheetahVel", "--algorithm", "pearl", "--out", str(run)]
+    for item in TINY + ["iterations=2", "save_period_s=0"]:
+        argv += ["--set", item]
+    meta_train.main(argv)
+    carry_run(run, carried)
+    original, state = (load_training_state(d / TRAINING_STATE) for d in (run, carried))
+    for buffers in ("rl_buffers", "context_buffers"):
+        assert original[buffers]["size"].min() > 0
+        assert state[buffers]["size"].max() == 0 and state[buffers]["data"]["obs"].shape[1] == 0
+    for name, value in original["critics"].items():
+        assert torch.equal(state["critics"][name], value), name
+    buffer_bytes = sum(v.nbytes for b in ("rl_buffers", "context_buffers") for v in original[b]["data"].values())
+    assert (carried / TRAINING_STATE).stat().st_size < (run / TRAINING_STATE).stat().st_size - buffer_bytes + 1000
+    capsys.readouterr()
+    meta_train.main(["--resume", str(carried), "--set", "iterations=3"])
+    assert "carried without its replay buffers at 1,600 frames" in capsys.readouterr().out
+    with open(carried / "progress.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    # Every task's 200 initial steps again, then the iteration's own.
+    assert [int(r["frames"]) for r in rows] == [1200, 1600, 1600 + 4 * 200 + 2 * 200]
+    assert all(np.isfinite(float(r["pearl/q_loss"])) for r in rows)
+    resumed = load_training_state(carried / TRAINING_STATE)
+    assert resumed["rl_buffers"]["size"].min() >= 200 and "carried_at_frames" not in resumed  # refilled once
+
+
+def test_pearl_refuses_no_initial_steps_in_one_line(tmp_path):
+    with pytest.raises(SystemExit, match="error: num_initial_steps must be positive, got 0$"):
+        meta_train.main(["--env", "HalfCheetahVel", "--algorithm", "pearl", "--out", str(tmp_path / "run"),
+                         "--set", "num_initial_steps=0"])
+    assert not (tmp_path / "run").exists()
+
+
 def test_pearl_refuses_discrete_actions_in_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         meta_train.main(["--env", "Gridworld", "--algorithm", "pearl", "--out", str(tmp_path / "run")])

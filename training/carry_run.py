@@ -9,7 +9,10 @@ with the run's config, log and latest agent, and a training state that keeps eve
 (models, optimisers, normalisers, bonus scalers, RNG states, frame count) and empties both
 buffers. ``--resume OUT_DIR`` then continues the run as it would have, except that the VAE and
 the novelty predictor train on buffers refilling from new rollouts (Treasure Mountain's VAE
-buffer, 10,000 trajectories, is full again after 1e6 frames).
+buffer, 10,000 trajectories, is full again after 1e6 frames). A PEARL run's replay buffers are
+most of its state (HalfCheetahVel's two hold 2e5 transitions each, 77 MB, before training starts);
+carried without them, it collects every task's initial steps again with the current policy and goes on
+from there: SAC is off-policy, but its replay then holds only data of the later policies.
 """
 from __future__ import annotations
 
@@ -23,9 +26,17 @@ from training.training_state import load_training_state, save_training_state
 COPIED = ("config.json", "progress.csv", "agent.safetensors")
 
 
+def _empty_task_buffers(buffers: dict) -> dict:
+    return {"data": {k: v[:, :0] for k, v in buffers["data"].items()}, "size": buffers["size"] * 0,
+            "next": buffers["next"] * 0}
+
+
 def without_buffers(state: dict) -> dict:
-    """The training state with empty trajectory and hyper-state buffers, marked as carried (a
-    CAVIA or MAML run has none: it is carried whole)."""
+    """The training state with empty trajectory and hyper-state buffers (PEARL's: every task's replay
+    and context buffers), marked as carried (a CAVIA or MAML run has none: it is carried whole)."""
+    if "rl_buffers" in state:
+        return {**state, "rl_buffers": _empty_task_buffers(state["rl_buffers"]),
+                "context_buffers": _empty_task_buffers(state["context_buffers"]), "carried_at_frames": state["frames"]}
     if "buffer" not in state:
         return {**state, "carried_at_frames": state["frames"]}
     buffer = state["buffer"]

@@ -228,6 +228,8 @@ def actor_losses(agent: PearlAgent, critics: Critics, config: PearlConfig, obs: 
 
 class PearlTrainer:
     def __init__(self, config: PearlConfig):
+        if config.num_initial_steps < 1:  # an empty buffer would be sampled as rows of zeros
+            raise ValueError(f"num_initial_steps must be positive, got {config.num_initial_steps}")
         self.config = config
         torch.manual_seed(config.seed)
         torch.set_num_threads(config.num_threads)
@@ -292,9 +294,10 @@ class PearlTrainer:
     def collect_iteration(self) -> dict[str, float]:
         c = self.config
         stats = {}
-        if self.iteration == 0:
-            for task in range(c.num_train_tasks):
-                self.collect(task, c.num_initial_steps, "prior", context_too=True)
+        # The initial steps fill every task's buffers at the start, and again after the run was
+        # carried without them (``training.carry_run``), with z from the prior as at the start.
+        for task in np.flatnonzero(self.rl_buffers.size == 0):
+            self.collect(task, c.num_initial_steps, "prior", context_too=True)
         for task in self.rng.choice(c.num_train_tasks, size=c.num_tasks_sample):
             self.context_buffers.clear(task)
             if c.num_steps_prior:
@@ -346,7 +349,7 @@ class PearlTrainer:
                         "numpy": self.rng.bit_generator.state},
                 "envs": [env.rng_state() for env in self.envs]}
 
-    def load_training_state(self, state: dict) -> None:
+    def load_training_state(self, state: dict, log=print) -> None:
         self.frames, self.iteration = state["frames"], state["iteration"]
         self.agent.load_state_dict(state["agent"])
         self.critics.load_state_dict(state["critics"])
@@ -359,6 +362,9 @@ class PearlTrainer:
         self.rng.bit_generator.state = state["rng"]["numpy"]
         for env, env_state in zip(self.envs, state["envs"]):
             env.set_rng_state(env_state)
+        if "carried_at_frames" in state:
+            log(f"note: carried without its replay buffers at {state['carried_at_frames']:,} frames; every task "
+                f"collects its {self.config.num_initial_steps} initial steps again")
 
     def save(self, path: Path) -> Path:
         info = CheckpointInfo(self.config.env_id, "pearl", self.config.architecture, self.observation_spec,
@@ -404,7 +410,7 @@ def train(config: PearlConfig, run_dir: Path, log=print, resume: bool = False) -
         trainer = PearlTrainer(config)
         if resume:
             state = load_training_state(run_dir / TRAINING_STATE)
-            trainer.load_training_state(state)
+            trainer.load_training_state(state, log)
             previous_wall = state.get("wall_s", 0.0)
     except (ValueError, KeyError) as error:
         raise RunSetupError(str(error)) from error
