@@ -9,9 +9,10 @@ from matplotlib import image
 import pytest
 
 from training.behaviour_report import (
-    MULTI_STAGE, SPARSE_CHEETAH, TREASURE_MOUNTAIN, main, multi_stage_stage, plot_label,
-    sparse_cheetah_exit, treasure_mountain_strategy,
+    MULTI_STAGE, SPARSE_CHEETAH, TREASURE_MOUNTAIN, main, multi_stage_stage, sparse_cheetah_exit,
+    treasure_mountain_strategy,
 )
+from training.plots import plot_label
 
 
 def segment(start, end, steps):

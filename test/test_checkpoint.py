@@ -168,6 +168,20 @@ def test_the_command_writes_a_loadable_checkpoint_for_every_env(tmp_path, env_id
     assert out.action.shape[0] == 1
 
 
+def test_the_command_writes_a_pearl_agent_the_evaluators_and_the_node_load(tmp_path, capsys):
+    from fastadapt_ros.checkpoint import load_deployable, load_pearl_agent
+    from fastadapt_ros.make_checkpoint import main
+    from fastadapt_ros.pearl import PearlAgent
+
+    main(["--env", "SparsePointRobot", "--algorithm", "pearl", "--out", str(tmp_path / "pearl.safetensors")])
+    agent, info = load_pearl_agent(tmp_path / "pearl.safetensors")
+    assert isinstance(agent, PearlAgent) and info.algorithm == "pearl" and info.env_id == "SparsePointRobot"
+    assert info.extra["untrained"] and info.extra["episodes_per_task"] == info.training_config["eval_episodes"]
+    assert isinstance(load_deployable(tmp_path / "pearl.safetensors")[0], PearlAgent)
+    with pytest.raises(CheckpointError, match="PEARL checkpoint"):
+        load_checkpoint(tmp_path / "pearl.safetensors")
+
+
 def test_a_write_clears_what_a_killed_write_of_the_same_file_left(cheetah):
     agent, info = load_checkpoint(cheetah)
     # What SIGKILL mid-write leaves: the old-style temporary file and a scratch directory

@@ -152,6 +152,36 @@ def test_pearl_refuses_discrete_actions_in_one_line(tmp_path, capsys):
     assert "Gridworld has discrete actions" in error and not (tmp_path / "run").exists()
 
 
+def test_the_evaluation_rollouts_posterior_is_the_product_over_the_tasks_transitions_so_far():
+    from training.pearl import posterior_sampling_rollout
+
+    agent = tiny_agent().eval()
+    tasks = np.array([[0.5], [2.5]])
+    rollout = posterior_sampling_rollout(agent, "HalfCheetahVel", 2, 2, seed=3, fixed_tasks=tasks)
+    np.testing.assert_array_equal(rollout.tasks, tasks)
+    horizon = 200
+    assert rollout.obs.shape[:2] == (2 * (horizon + 1), 2) and rollout.returns.shape == (2, 2)
+    second_start = horizon + 1  # the message that starts episode 2 carries no transition
+    for episode, first in enumerate((1, second_start + 1)):
+        np.testing.assert_allclose(rollout.returns[:, episode], rollout.rewards[first:first + horizon].sum(0),
+                                   rtol=1e-5)
+    as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    transitions = [k for k in range(1, len(rollout.obs)) if k != second_start]
+    contexts = agent.context(as_tensor(rollout.obs[[k - 1 for k in transitions]]),
+                             as_tensor(rollout.actions[transitions]),  # HalfCheetah's bounds are [-1, 1]
+                             as_tensor(rollout.rewards[transitions]), as_tensor(rollout.obs[transitions]))
+    np.testing.assert_array_equal(rollout.means[0], 0.0)
+    np.testing.assert_array_equal(rollout.logvars[0], 0.0)
+    for message in (1, 57, horizon, second_start, 2 * horizon + 1):
+        seen = contexts[:sum(k <= message for k in transitions)].transpose(0, 1)  # [tasks, N, C]
+        with torch.no_grad():
+            mean, variance = agent.posterior(seen)
+        np.testing.assert_allclose(rollout.means[message], mean.numpy(), rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(rollout.logvars[message], variance.log().numpy(), rtol=1e-3, atol=1e-4)
+    again = posterior_sampling_rollout(agent, "HalfCheetahVel", 2, 2, seed=3, fixed_tasks=tasks)
+    np.testing.assert_array_equal(again.returns, rollout.returns)
+
+
 def test_the_node_side_agent_draws_z_per_episode_from_the_posterior_of_the_task_so_far():
     from fastadapt_ros.online_agent import PearlOnlineAgent
     from fastadapt_ros.wire_format import Transition, encode_transition

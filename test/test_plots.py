@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 
+import numpy as np
 import pytest
 from matplotlib import image
 
@@ -65,3 +66,31 @@ def test_the_learning_curve_sums_test_episodes_only_for_several(tmp_path, monkey
     monkeypatch.setattr(plots, "_save", legend_of)
     plots.plot_learning_curve(run)
     assert labels == ["training BAMDP return (sampled actions)"] + curves
+
+
+def test_paths_are_drawn_episode_by_episode_each_from_its_start(tmp_path, monkeypatch):
+    from fastadapt_ros.agent import Agent
+    from fastadapt_ros.architecture import default_architecture
+    from sim_bridge.registry import make_env
+    from training.evaluate import test_rollout
+
+    env = make_env("SparsePointRobot")
+    agent = Agent(default_architecture("SparsePointRobot"), env.observation_spec, env.action_spec)
+    rollout = test_rollout(agent, "SparsePointRobot", 2, 3, seed=0, deterministic=False)
+    drawn = []
+    draw, *layout = plots.PATH_PLOTS["SparsePointRobot"]
+
+    def recording_draw(ax, episodes, task):
+        drawn.append((episodes, task))
+        draw(ax, episodes, task)
+
+    monkeypatch.setitem(plots.PATH_PLOTS, "SparsePointRobot", (recording_draw, *layout))
+    plots.plot_paths("SparsePointRobot", [rollout], tmp_path / "paths.png", ["agent"], episodes=2)
+    assert len(drawn) == 2 and (tmp_path / "paths.png").is_file()
+    for i, (episodes, task) in enumerate(drawn):
+        np.testing.assert_array_equal(task, rollout.tasks[i])
+        assert len(episodes) == 2 and all(len(e) == env.horizon + 1 for e in episodes)
+        for k, positions in enumerate(episodes):
+            np.testing.assert_allclose(positions[0], 0.0, atol=1e-6)  # every episode starts at the origin
+            start = k * (env.horizon + 1)
+            np.testing.assert_array_equal(positions, rollout.obs[start:start + env.horizon + 1, i, :2])

@@ -102,12 +102,6 @@ def report(checkpoint: Path, tasks: int, seed: int) -> tuple[str, CheckpointInfo
     return "\n".join(lines), info, rollout
 
 
-def plot_label(checkpoint: Path, frames: int) -> str:
-    """The run's name (a snapshot's run is two folders up) and how far it had trained."""
-    run = checkpoint.parent.parent if checkpoint.parent.name == "snapshots" else checkpoint.parent
-    return f"{run.name or checkpoint.stem}\n{frames:.3g} frames".replace("e+0", "e")
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m training.behaviour_report", description=__doc__.splitlines()[0])
     parser.add_argument("checkpoints", type=Path, nargs="+")
@@ -116,6 +110,8 @@ def main(argv=None) -> None:
     parser.add_argument("--plot", type=Path, help="draw the paths on six tasks into this file (Treasure Mountain, "
                                                   "multi-stage Gridworld; all checkpoints of one environment)")
     args = parser.parse_args(argv)
+    from training.plots import plot_label
+
     rollouts, labels, env_ids = [], [], set()
     for checkpoint in args.checkpoints:
         text, info, rollout = report(checkpoint, args.tasks, args.seed)

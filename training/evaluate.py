@@ -338,7 +338,7 @@ def evaluate_gradient_adaptation(path: str, args: argparse.Namespace,
 def evaluate_pearl_agent(path: str, args: argparse.Namespace,
                          parser: argparse.ArgumentParser) -> tuple[list[str], np.ndarray]:
     """A PEARL checkpoint: each episode's return under posterior sampling (``training.pearl``)."""
-    from training.pearl import posterior_sampling_returns
+    from training.pearl import posterior_sampling_rollout
 
     if args.each_task or args.train_tasks or args.later_lr_factor is not None:
         parser.error("--each-task, --train-tasks and --later-lr-factor are not for PEARL agents: they are "
@@ -349,7 +349,8 @@ def evaluate_pearl_agent(path: str, args: argparse.Namespace,
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     tasks = args.tasks or info.training_config["eval_tasks"]
     episodes = args.episodes or int(info.extra.get("episodes_per_task", 3))
-    returns = posterior_sampling_returns(agent, info.env_id, tasks, episodes, args.seed, deterministic=not args.sample)
+    returns = posterior_sampling_rollout(agent, info.env_id, tasks, episodes, args.seed,
+                                         deterministic=not args.sample).returns
     print(f"{info.env_id}, pearl, {info.frames} frames; {tasks} new tasks, {'sampled' if args.sample else 'mean'} "
           "actions, z drawn from the prior in episode 1 and from the posterior of the episodes before in each later")
     for k in range(episodes):

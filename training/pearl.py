@@ -30,10 +30,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
-from fastadapt_ros.pearl import PearlAgent, PearlArchitecture, mlp
+from fastadapt_ros.pearl import MIN_VARIANCE, PearlAgent, PearlArchitecture, mlp
 from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.registry import make_env
 from training.config import RunConfigRecord
+from training.evaluate import HELD_OUT_SEED_OFFSET, TestRollout, task_set
 from training.run_control import RunSetupError
 from training.run_loop import LoopSchedule, run_iterations
 from training.run_logger import RunLogger
@@ -42,8 +43,6 @@ from training.vae import gaussian_kl
 from training.vec_env import VecBAMDP
 
 TRAINING_STATE = "training_state.safetensors"
-#: Seeds the held-out tasks of the evaluations, apart from the training tasks' draws.
-EVAL_SEED_OFFSET = 1_000_003
 
 
 @dataclass(frozen=True)
@@ -374,33 +373,59 @@ class PearlTrainer:
 
 
 @torch.no_grad()
-def posterior_sampling_returns(agent: PearlAgent, env_id: str, tasks: int, episodes: int, seed: int,
-                               deterministic: bool = True) -> np.ndarray:
-    """Returns [tasks, episodes] of posterior sampling on held-out tasks: z drawn from the prior for
-    the first episode, from the posterior of the task's transitions so far for each later one;
-    ``deterministic``: the policy's mean actions."""
-    generator = torch.Generator().manual_seed(seed + EVAL_SEED_OFFSET)
-    envs = VecBAMDP(env_id, tasks, episodes, seed + EVAL_SEED_OFFSET, held_out=True)
+def posterior_sampling_rollout(agent: PearlAgent, env_id: str, tasks: int | None, episodes: int, seed: int,
+                               deterministic: bool = True, fixed_tasks: np.ndarray | None = None,
+                               train_tasks: bool = False) -> TestRollout:
+    """Posterior sampling on ``tasks`` held-out tasks (or training tasks; None: each task of the
+    finite set once; or ``fixed_tasks``): z drawn from the prior for the first episode, from the
+    posterior of the task's transitions so far for each later one; ``deterministic``: the policy's
+    mean actions. Laid out as ``training.evaluate.test_rollout``'s, on the same tasks and resets
+    for the same seed, with the posterior after each message as the belief (kept as running sums
+    of the factors' precisions, as the node keeps it)."""
+    if tasks is None:
+        fixed_tasks = task_set(env_id, train_tasks)
+        tasks = len(fixed_tasks)
+    generator = torch.Generator().manual_seed(seed + HELD_OUT_SEED_OFFSET)
+    envs = VecBAMDP(env_id, tasks, episodes, seed + HELD_OUT_SEED_OFFSET, held_out=not train_tasks,
+                    fixed_tasks=fixed_tasks)
+    n, latent = len(envs), agent.arch.latent_dim
+    precision, weighted_means = torch.zeros(n, latent), torch.zeros(n, latent)
+
+    def posterior() -> tuple[torch.Tensor, torch.Tensor]:
+        empty = precision == 0  # no transitions yet: the prior
+        variance = torch.where(empty, 1.0, 1.0 / precision.clamp(min=MIN_VARIANCE))
+        return torch.where(empty, 0.0, variance * weighted_means), variance
+
     obs, _ = envs.start_tasks()
-    returns = np.zeros((tasks, episodes))
-    seen: list[torch.Tensor] = []  # context rows [tasks, C] per step, and which were transitions
-    valid: list[torch.Tensor] = []
+    no_action = torch.zeros(n, agent.action_spec.size)
+    trace, rewards, actions = [(obs, *posterior())], [np.zeros(n)], [no_action]
+    returns, successes = np.zeros((n, episodes)), np.zeros((n, episodes), dtype=bool)
     for episode in range(episodes):
-        if episode == 0:
-            mean, variance = agent.prior(tasks)
-        else:
-            mean, variance = agent.posterior(torch.stack(seen, 1), torch.stack(valid, 1).float())
-        z = agent.sample_z(mean, variance, generator)
+        z = agent.sample_z(*posterior(), generator)
         for _ in range(envs.horizon):
             squashed = agent.act(obs, z, deterministic, generator)
-            next_obs, reward, _ = envs.step(agent.applied_action(squashed))
+            applied = agent.applied_action(squashed)
+            next_obs, reward, _ = envs.step(applied)
             returns[:, episode] += reward.numpy()
-            seen.append(agent.context(obs, squashed, reward, next_obs))
-            valid.append(envs.stepped.clone())
+            if envs.reports_success:
+                successes[:, episode] |= [info["success"] for info in envs.last_infos]
+            # An env whose episode ended early waits it out: no transition adds a factor.
+            mean, variance = agent.factors(agent.context(obs, squashed, reward, next_obs))
+            factor_precision = envs.stepped[:, None] / variance.clamp(min=MIN_VARIANCE)
+            precision += factor_precision
+            weighted_means += factor_precision * mean
             obs = next_obs
+            trace.append((obs, *posterior()))
+            rewards.append(reward.numpy())
+            actions.append(applied)
         if episode + 1 < episodes:
             obs, _ = envs.next_episodes()
-    return returns
+            trace.append((obs, *posterior()))
+            rewards.append(np.zeros(n))
+            actions.append(no_action)
+    trace_obs, trace_means, trace_variances = (np.stack([entry[i].numpy() for entry in trace]) for i in range(3))
+    return TestRollout(returns, envs.tasks().numpy(), trace_obs, trace_means, np.log(trace_variances),
+                       np.stack(rewards), torch.stack(actions).numpy(), successes if envs.reports_success else None)
 
 
 def train(config: PearlConfig, run_dir: Path, log=print, resume: bool = False) -> PearlTrainer:
@@ -431,8 +456,8 @@ def train(config: PearlConfig, run_dir: Path, log=print, resume: bool = False) -
         trainer.save(run_dir / "agent.safetensors")
 
     def evaluate() -> dict:
-        returns = posterior_sampling_returns(trainer.agent, config.env_id, config.eval_tasks, config.eval_episodes,
-                                             config.seed)
+        returns = posterior_sampling_rollout(trainer.agent, config.env_id, config.eval_tasks, config.eval_episodes,
+                                             config.seed).returns
         return {f"eval/episode_{i + 1}": float(v) for i, v in enumerate(returns.mean(0))}
 
     schedule = LoopSchedule(config.iterations, config.log_interval, config.eval_interval, config.save_period_s)

@@ -68,15 +68,28 @@ def plot_learning_curve(run_dir: Path, reference: float | None = None, out: Path
     return _save(fig, (out or run_dir) / "learning_curve.png")
 
 
-def plot_episode_returns(rollout: TestRollout, path: Path, trained_episodes: int) -> Path:
-    stats = np.array([confidence_interval(rollout.returns[:, k]) for k in range(rollout.returns.shape[1])])
+def plot_label(checkpoint: Path, frames: int) -> str:
+    """A checkpoint's name in a legend: its run's (a snapshot's run is two folders up) and how far it had trained."""
+    run = checkpoint.parent.parent if checkpoint.parent.name == "snapshots" else checkpoint.parent
+    return f"{run.name or checkpoint.stem}\n{frames:.3g} frames".replace("e+0", "e")
+
+
+def plot_episode_returns(rollouts: list[TestRollout], path: Path, trained_episodes: int | None,
+                         labels: list[str] | None = None) -> Path:
+    """The return in each episode of the task, with its 95% CI over the tasks: one line per rollout;
+    a line after the episodes the agents trained on (``trained_episodes``, where they share it)."""
     fig, ax = plt.subplots(figsize=(6, 4))
-    k = np.arange(1, len(stats) + 1)
-    ax.errorbar(k, stats[:, 0], yerr=[stats[:, 0] - stats[:, 1], stats[:, 2] - stats[:, 0]], marker="o", capsize=3)
-    ax.axvline(trained_episodes + 0.5, color="grey", linestyle=":", label="trained for")
+    for j, rollout in enumerate(rollouts):
+        stats = np.array([confidence_interval(rollout.returns[:, k]) for k in range(rollout.returns.shape[1])])
+        k = np.arange(1, len(stats) + 1)
+        ax.errorbar(k, stats[:, 0], yerr=[stats[:, 0] - stats[:, 1], stats[:, 2] - stats[:, 0]], marker="o",
+                    markersize=3, capsize=3, label=None if labels is None else labels[j])
+    if trained_episodes is not None:
+        ax.axvline(trained_episodes + 0.5, color="grey", linestyle=":", label="trained for")
     ax.set_xlabel("episode k of the task")
     ax.set_ylabel("return (95% CI)")
-    ax.set_xticks(k)
+    if len(k) <= 12:
+        ax.set_xticks(k)
     ax.legend()
     ax.grid(alpha=0.3)
     return _save(fig, path)
@@ -157,21 +170,27 @@ def plot_gridworld_belief(agent: Agent, rollout: TestRollout, path: Path, horizo
     return _save(fig, path)
 
 
-def _draw_treasure_mountain(ax, positions: np.ndarray, task: np.ndarray) -> None:
+def _draw_episodes(ax, episodes: list[np.ndarray], **style) -> None:
+    """Each episode's path in a colour of its own (episode 1 in C0)."""
+    for k, positions in enumerate(episodes):
+        ax.plot(positions[:, 0], positions[:, 1], color=f"C{k % 10}", label=f"episode {k + 1}", **style)
+
+
+def _draw_treasure_mountain(ax, episodes: list[np.ndarray], task: np.ndarray) -> None:
     from sim_bridge.treasure_mountain import MOUNTAIN_RADIUS, MOUNTAIN_TOP_RADIUS, START, WALL
 
     angles = np.linspace(0, 2 * np.pi, 200)
     ax.plot(np.cos(angles), np.sin(angles), color="grey", linestyle=":", linewidth=1)
     ax.add_patch(plt.Circle((0, 0), MOUNTAIN_RADIUS, color="tan", alpha=0.5))
     ax.add_patch(plt.Circle((0, 0), MOUNTAIN_TOP_RADIUS, color="saddlebrown", alpha=0.8))
-    ax.plot(positions[:, 0], positions[:, 1], color="C0", linewidth=1.2)
+    _draw_episodes(ax, episodes, linewidth=1.2)
     ax.plot(*START, marker="o", color="k", markersize=4)
     ax.plot(*task, marker="*", color="gold", markeredgecolor="k", markersize=12)
     ax.set_xlim(-WALL, WALL)
     ax.set_ylim(-WALL, WALL)
 
 
-def _draw_multi_stage_gridworld(ax, positions: np.ndarray, task: np.ndarray) -> None:
+def _draw_multi_stage_gridworld(ax, episodes: list[np.ndarray], task: np.ndarray) -> None:
     from sim_bridge.multi_stage_gridworld import FLOOR, START, WIDTH
 
     for x, y in FLOOR:
@@ -179,26 +198,43 @@ def _draw_multi_stage_gridworld(ax, positions: np.ndarray, task: np.ndarray) -> 
     for k, (x, y) in enumerate(task.reshape(3, 2)):
         ax.text(x, y, f"G{k + 1}", ha="center", va="center", fontsize=7, weight="bold", color=f"C{k + 1}")
     # A small drift along the path separates steps that go back over the same cells.
-    drift = np.linspace(-0.25, 0.25, len(positions))
-    ax.plot(positions[:, 0] + drift, positions[:, 1] + drift, color="C0", linewidth=1, alpha=0.8)
+    drift = np.linspace(-0.25, 0.25, len(episodes[0]))[:, None]
+    _draw_episodes(ax, [positions + drift for positions in episodes], linewidth=1, alpha=0.8)
     ax.plot(*START, marker="o", color="k", markersize=3)
     ax.set_xlim(-0.6, WIDTH - 0.4)
     ax.set_ylim(-0.6, 2.6)
 
 
+def _draw_sparse_point_robot(ax, episodes: list[np.ndarray], task: np.ndarray) -> None:
+    from sim_bridge.point_robot import GOAL_RADIUS
+
+    angles = np.linspace(0, np.pi, 100)
+    ax.plot(np.cos(angles), np.sin(angles), color="grey", linestyle=":", linewidth=1)  # where goals lie
+    ax.add_patch(plt.Circle(task, GOAL_RADIUS, color="gold", alpha=0.4))  # where the reward is
+    _draw_episodes(ax, episodes, linewidth=1.2)
+    ax.plot(0, 0, marker="o", color="k", markersize=4)
+    ax.set_xlim(-1.3, 1.3)
+    ax.set_ylim(-0.3, 1.3)
+
+
 #: Environments whose agent's path is drawn by ``plot_paths``: (draw one task, tasks per row, panel size, title).
 PATH_PLOTS = {
     "TreasureMountain": (_draw_treasure_mountain, 6, (2.2, 2.4),
-                         "Treasure Mountain: path from the start (dot) in one episode; treasure (star), "
+                         "Treasure Mountain: paths from the start (dot), one colour an episode; treasure (star), "
                          "mountain top (dark)"),
     "MultiStageGridworld": (_draw_multi_stage_gridworld, 3, (4.4, 1.4),
-                            "Multi-stage Gridworld: path from the start (dot) in one episode; goals G1-G3, "
+                            "Multi-stage Gridworld: paths from the start (dot), one colour an episode; goals G1-G3, "
                             "open in order"),
+    "SparsePointRobot": (_draw_sparse_point_robot, 3, (3.0, 2.0),
+                         "Sparse 2D navigation: paths from the origin (dot); the goal's rewarding disc (gold) "
+                         "on the semicircle of goals"),
 }
 
 
-def plot_paths(env_id: str, rollouts: list[TestRollout], path: Path, labels: list[str], tasks: int = 6) -> Path:
-    """Paths on the first ``tasks`` held-out tasks (fewer if fewer ran), one block of rows per rollout set."""
+def plot_paths(env_id: str, rollouts: list[TestRollout], path: Path, labels: list[str], tasks: int = 6,
+               episodes: int | None = None) -> Path:
+    """Paths on the first ``tasks`` held-out tasks (fewer if fewer ran), one block of rows per rollout
+    set; the first ``episodes`` of each task (default all), each in its colour."""
     draw, columns, (width, height), title = PATH_PLOTS[env_id]
     tasks = min(tasks, *(len(rollout.tasks) for rollout in rollouts))
     columns = min(columns, tasks)
@@ -213,10 +249,14 @@ def plot_paths(env_id: str, rollouts: list[TestRollout], path: Path, labels: lis
             if i >= tasks:
                 ax.axis("off")
                 continue
-            draw(ax, rollout.obs[:, i, :2], rollout.tasks[i])
+            ran = rollout.returns.shape[1]
+            per_episode = rollout.obs[:, i, :2].reshape(ran, -1, 2)  # each episode's start and steps
+            draw(ax, list(per_episode[:episodes]), rollout.tasks[i])
             ax.set_aspect("equal")
             if i == 0:
                 ax.set_ylabel(label, fontsize=8)
+                if min(ran, episodes or ran) > 1:
+                    ax.legend(fontsize=6, loc="lower left")
     fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 
@@ -307,7 +347,7 @@ def write_run_plots(run_dir: Path, tasks: int = 32, seed: int = 0, reference: fl
     rollout = test_rollout(agent, info.env_id, tasks, default_eval_episodes(trained), seed, deterministic=True)
     env = make_env(info.env_id)
     paths = [plot_learning_curve(run_dir, reference, out, None if checkpoint is None else info.frames),
-             plot_episode_returns(rollout, out / "episode_returns.png", trained)]
+             plot_episode_returns([rollout], out / "episode_returns.png", trained)]
     if not agent.is_oracle and agent.arch.belief_input != "none":
         paths.append(plot_belief_rollout(rollout, out / "belief_rollout.png", env.task_names))
         if agent.action_decoder is not None and task_set_size(info.env_id):  # a belief over other agents' types
