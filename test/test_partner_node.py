@@ -158,3 +158,49 @@ def test_the_partner_node_refuses_malformed_transitions_and_counts_them(ros):
     wait_for(lambda: len(sender.moves) == 1, 10, "the partner's one move")
     assert partner.transitions_rejected == 3 and partner.moves_sent == 1
     assert list(sender.moves[0].data) == [float(STRAIGHT)] and array_label(sender.moves[0]) == step_label(0, 7)
+
+
+class TransitionCapture(Node):
+    """Every step's (reward, observation) the sim sends the agent, by step (a re-send overwrites it alike)."""
+
+    def __init__(self, obs_size: int, **kwargs):
+        super().__init__("transition_capture", **kwargs)
+        self.seen: dict[int, tuple] = {}
+        self.create_subscription(Float64MultiArray, ri.TRANSITION_TOPIC, lambda msg: self._keep(msg, obs_size),
+                                 ri.STREAM_QOS)
+
+    def _keep(self, msg, obs_size):
+        tr = decode_transition(msg.data, obs_size)
+        self.seen[tr.step] = (tr.reward, tuple(tr.obs))
+
+
+def test_a_treasure_hunt_partner_node_plays_the_game_its_built_in_twin_plays(ros, tmp_path):
+    from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+    from sim_bridge.registry import make_env
+    from sim_bridge.treasure_hunt import HORIZON, PARTNER_TYPES
+
+    kind = "alternating"  # the partner with the most memory: which colour it banked last
+    checkpoint = make_untrained_checkpoint("TreasureHunt", tmp_path / "agent.safetensors", seed=2)
+    obs_size = make_env("TreasureHunt").observation_spec.size
+    games = []
+    for sim_partner, node_partner in ((kind, None), (PARTNER_TYPES[0], kind)):  # built in, then the node's
+        policy = ros.start(PolicyNode, parameter_overrides=[Parameter("checkpoint", value=str(checkpoint))])
+        capture = ros.start(TransitionCapture, obs_size=obs_size)
+        partner = None if node_partner is None else ros.start(
+            PartnerNode, parameter_overrides=[Parameter("env", value="TreasureHunt"),
+                                              Parameter("strategy", value=node_partner)])
+        sim = ros.start(SimNode, parameter_overrides=[
+            Parameter("env", value="TreasureHunt"), Parameter("partner", value=partner is not None),
+            Parameter("task", value=[float(PARTNER_TYPES.index(sim_partner))]), Parameter("seed", value=5),
+            Parameter("max_episodes", value=1), Parameter("min_subscribers", value=2)])
+        wait_for(sim.finished.is_set, 60, f"a Treasure Hunt game against {node_partner or sim_partner}")
+        assert sim.partner_moves_rejected == 0 and sim.actions_rejected == 0
+        wait_for(lambda: len(capture.seen) == HORIZON + 1, 10, "every transition captured")
+        games.append((sim.episode_returns, [capture.seen[step] for step in sorted(capture.seen)]))
+        for node in (sim, partner, capture, policy):
+            if node is not None:
+                ros.stop(node)
+    (built_in_returns, built_in), (node_returns, node_game) = games
+    assert node_game == built_in and node_returns == built_in_returns
+    # The partner moved and the game is not a standstill: the comparison saw its moves.
+    assert len({obs for _, obs in built_in}) > HORIZON // 2

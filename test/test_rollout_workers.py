@@ -73,3 +73,27 @@ def test_too_many_rollout_workers_is_one_line_and_writes_nothing(tmp_path, capsy
         meta_train.main(["--env", "HalfCheetahDir", "--set", "rollout_workers=17", "--out", str(tmp_path / "run")])
     assert "rollout_workers must be between 0 and the 16 environments, got 17" in str(stopped.value.code)
     assert not (tmp_path / "run").exists()
+
+
+def test_rollout_workers_step_meta_worlds_goals_and_successes_as_one_process_does(ray_instance):
+    from training.rollout_workers import RemoteVecBAMDP
+    from training.vec_env import VecBAMDP
+
+    # Each worker builds the benchmark's goal sets itself: its share must draw the same goals.
+    env_id = "ML1ReachRewardV1Horizon150FixedObject"  # reach's goals, in short episodes
+    local, remote = VecBAMDP(env_id, 5, 2, seed=7), RemoteVecBAMDP(env_id, 5, 2, seed=7, workers=2)
+    generator = torch.Generator().manual_seed(0)
+    starts = [envs.start_tasks() for envs in (local, remote)]
+    torch.testing.assert_close(starts[0], starts[1], rtol=0, atol=0)
+    torch.testing.assert_close(local.tasks(), remote.tasks(), rtol=0, atol=0)
+    assert len(torch.unique(local.tasks(), dim=0)) == 5
+    for episode in range(2):
+        for _ in range(local.horizon):
+            actions = torch.rand(5, local.action_spec.size, generator=generator) * 2 - 1
+            stepped = [envs.step(actions) for envs in (local, remote)]
+            torch.testing.assert_close(stepped[0][:2], stepped[1][:2], rtol=0, atol=0)
+            assert stepped[0][2] == stepped[1][2]
+            assert local.last_infos == remote.last_infos  # success among them
+        if episode == 0:
+            torch.testing.assert_close(local.next_episodes(), remote.next_episodes(), rtol=0, atol=0)
+    torch.testing.assert_close(local.tasks(), remote.tasks(), rtol=0, atol=0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import math
 import os
 import re
 import signal
@@ -17,6 +18,7 @@ import numpy as np
 import pytest
 
 from training import sweep, sweep_report
+from training.config import default_config
 from training.run_control import RunLock
 from training.run_progress import read_rows
 from training.training_state import saved_counters
@@ -296,3 +298,32 @@ def test_the_report_aggregates_each_configs_own_metric_across_seeds_and_pairs_on
     with pytest.raises(ValueError, match="give both one --metric"):
         sweep_report.paired_seeds("Nav-varibad", "Nav-cavia", configs, metrics)
     assert sweep_report.paired_seeds("Nav-varibad", "Nav-varibad", configs, metrics) == [0, 1, 2]
+
+
+def test_the_paired_comparison_prints_each_seeds_difference_its_t_interval_and_the_seeds_above(tmp_path):
+    from scipy import stats
+
+    for label, finals in (("A", (5.0, 9.0, 4.0, 7.0)), ("B", (3.0, 9.5, 1.0, 4.0))):
+        for seed, final in enumerate(finals):
+            write_progress(tmp_path / label / f"seed{seed}", ["eval/episode_1"], [[100, 0.0], [200, final]])
+    write_progress(tmp_path / "B" / "seed7", ["eval/episode_1"], [[200, 100.0]])  # no partner: left out
+    configs, metrics = sweep_report.load_sweep(tmp_path, None)
+    seeds = sweep_report.paired_seeds("A", "B", configs, metrics)
+    assert seeds == [0, 1, 2, 3]
+    lines = []
+    sweep_report.compare("A", "B", seeds, configs, echo=lines.append)
+    differences = np.array([2.0, -0.5, 3.0, 3.0])
+    half = stats.t.ppf(0.975, 3) * differences.std(ddof=1) / 2
+    assert lines[1] == "  per seed: +2.000, -0.500, +3.000, +3.000"
+    assert lines[2] == (f"  mean difference {differences.mean():.3f}  95% CI [{differences.mean() - half:.3f}, "
+                        f"{differences.mean() + half:.3f}] over 4 seed(s); A above on 3 of 4")
+
+
+def test_the_progress_line_gives_frames_iterations_rate_and_the_latest_test_return(tmp_path):
+    run = sweep.expand(["Gridworld"], ["varibad"], None, ["num_frames=4800"], [], [0], cpus_per_run=1)[0]
+    assert sweep.progress_summary(run, tmp_path) == "no iteration logged yet"
+    write_progress(run.run_dir(tmp_path), ["fps", "eval/episode_1"], [[1200, 900.0, -3.5], [2400, 1100.0, ""]])
+    ppo = default_config("Gridworld").ppo
+    planned = math.ceil(4800 / (ppo.num_processes * ppo.num_steps))
+    assert sweep.progress_summary(run, tmp_path) == \
+        f"       2,400 frames  iteration 2/{planned}    1,100 frames/s  eval/episode_1 -3.50"

@@ -10,7 +10,7 @@ from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.registry import ENV_IDS, make_env
 from training.vec_env import VecBAMDP
 
-MUJOCO = ("HalfCheetahDir", "HalfCheetahVel", "AntDir", "AntGoal")
+MUJOCO = ("HalfCheetahDir", "HalfCheetahVel", "AntDir", "AntGoal", "HumanoidDir", "WalkerRandParams")
 
 
 @pytest.fixture(scope="module")
@@ -180,10 +180,23 @@ def test_ant_goal_is_uniform_over_the_disc(envs):
 
 
 @pytest.mark.parametrize("env_id", MUJOCO)
-def test_mujoco_joint_states_name_the_joints(envs, env_id):
-    names, positions, velocities = envs[env_id].joint_state()
-    assert len(names) == len(positions) == len(velocities) > 0
-    assert "root" not in names  # the free joint is not a JointState joint
+def test_mujoco_joint_states_are_every_joint_but_a_free_one_read_by_name(envs, env_id):
+    import mujoco
+
+    env = envs[env_id]
+    env.reset(seed=3)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    names, positions, velocities = env.joint_state()
+    model, data = env.model, env.data
+    free = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    assert names == [model.joint(j).name for j in range(model.njnt) if model.joint(j).name not in free]
+    assert len(names) == len(positions) == len(velocities) > 0 and "root" not in names
+    for name, position, velocity in zip(names, positions, velocities):
+        assert position == data.joint(name).qpos[0] and velocity == data.joint(name).qvel[0]
+    # Every actuated joint is reported: what a joint controller on the robot would command.
+    actuated = {model.joint(int(model.actuator_trnid[a, 0])).name for a in range(model.nu)}
+    assert actuated <= set(names)
 
 
 def test_bamdp_keeps_the_task_across_k_episodes_and_resets_between(envs):
