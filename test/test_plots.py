@@ -94,3 +94,13 @@ def test_paths_are_drawn_episode_by_episode_each_from_its_start(tmp_path, monkey
             np.testing.assert_allclose(positions[0], 0.0, atol=1e-6)  # every episode starts at the origin
             start = k * (env.horizon + 1)
             np.testing.assert_array_equal(positions, rollout.obs[start:start + env.horizon + 1, i, :2])
+
+
+def test_the_snapshot_plot_draws_the_return_the_sweep_picks_by_where_it_is_not_episode_ones(tmp_path, monkeypatch):
+    drawn = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: drawn.append(fig) or path)
+    one_episode = [{"frames": f, "return_1": r, "return_trained": r} for f, r in ((1, 2.0), (2, 3.0))]
+    four_episodes = [{"frames": f, "return_1": 4.0, "return_trained": r} for f, r in ((1, 36.5), (2, 37.2))]
+    plots.plot_snapshot_sweeps({"cheetah": one_episode, "grid": four_episodes}, tmp_path / "sweep.png")
+    lines = {line.get_label(): list(line.get_ydata()) for line in drawn[0].axes[0].get_lines()}
+    assert lines == {"cheetah": [2.0, 3.0], "grid": [4.0, 4.0], "grid, the trained episodes together": [36.5, 37.2]}

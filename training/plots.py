@@ -297,7 +297,9 @@ def plot_seed_curves(curves: dict[str, np.ndarray], path: Path, ylabel: str) -> 
 
 def plot_snapshot_sweeps(sweeps: dict[str, list[dict]], path: Path) -> Path:
     """Each run's snapshots evaluated on the same tasks (``training.snapshot_sweep``): the
-    episode-1 return with its 95% interval, and where every run has it the success rate per episode."""
+    episode-1 return with its 95% interval, the return over the trained episodes (what the sweep
+    picks by) dashed where it is not episode 1's, and where every run has it the success rate per
+    episode."""
     with_success = all("success_1" in row for rows in sweeps.values() for row in rows)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4)) if with_success else plt.subplots(figsize=(7, 4))
     return_ax, success_ax = (axes[0], axes[1]) if with_success else (axes, None)
@@ -307,12 +309,15 @@ def plot_snapshot_sweeps(sweeps: dict[str, list[dict]], path: Path) -> Path:
         if all("return_1_low" in row for row in rows):  # draws, not each task once
             return_ax.fill_between(frames, [row["return_1_low"] for row in rows],
                                    [row["return_1_high"] for row in rows], color=color, alpha=0.2)
+        if any(row["return_trained"] != row["return_1"] for row in rows):  # trained on several episodes
+            return_ax.plot(frames, [row["return_trained"] for row in rows], color=color, linestyle="--",
+                           label=f"{label}, the trained episodes together")
         if success_ax is not None:
             success_ax.plot(frames, [row["success_1"] for row in rows], color=color, label=f"{label}, episode 1")
             if all("success_2" in row for row in rows):
                 success_ax.plot(frames, [row["success_2"] for row in rows], color=color, linestyle=":",
                                 label=f"{label}, episode 2")
-    return_ax.set(xlabel="frames", ylabel="return, episode 1 (95% CI)")
+    return_ax.set(xlabel="frames", ylabel="return: episode 1 (95% CI); trained episodes (dashed)")
     if success_ax is not None:
         success_ax.set(xlabel="frames", ylabel="success rate", ylim=(-0.02, 1.02))
     for ax in np.atleast_1d(axes):

@@ -114,7 +114,8 @@ def main(argv=None) -> None:
     parser.add_argument("run_dirs", type=Path, nargs="+")
     add_task_arguments(parser, default_tasks=50)
     parser.add_argument("--from-frames", type=int, default=0, help="leave out snapshots from before this many frames")
-    parser.add_argument("--plot", type=Path, help="draw the runs' episode-1 success (or return) over frames here")
+    parser.add_argument("--plot", type=Path, help="draw the runs' episode-1 success and return, and the return over "
+                                                  "the trained episodes, over frames here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     sweeps = {}
