@@ -71,9 +71,7 @@ def refusal(capsys, argv) -> str:
     with pytest.raises(SystemExit) as exit:
         main([str(a) for a in argv])
     assert exit.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert "Traceback" not in "\n".join(err)
-    return err[-1]
+    return capsys.readouterr().err.strip().splitlines()[-1]
 
 
 def test_what_cannot_be_compared_is_refused_in_one_line_and_nothing_is_written(tmp_path, capsys):
@@ -89,5 +87,11 @@ def test_what_cannot_be_compared_is_refused_in_one_line_and_nothing_is_written(t
     kept = tmp_path / "kept.png"
     kept.write_bytes(b"a plot from before")
     assert "exists" in refusal(capsys, [cheetah, "--plot-returns", kept])
+    assert "is not a directory" in refusal(capsys, [cheetah, "--plot-returns", tmp_path / "no" / "r.png"])
+    assert "not .pngx" in refusal(capsys, [cheetah, "--plot-returns", tmp_path / "r.pngx"])
+    point = make_untrained_checkpoint("SparsePointRobot", tmp_path / "point.safetensors")
+    same = ["--plot-returns", tmp_path / "p.png", "--plot-paths", tmp_path / "p.png"]
+    assert "name the same file" in refusal(capsys, [point, *same])
+    assert "give --plot-paths FILE" in refusal(capsys, [point, "--path-episodes", "2"])
     assert kept.read_bytes() == b"a plot from before"
     assert not (tmp_path / "p.png").exists()

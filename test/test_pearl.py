@@ -138,6 +138,18 @@ def test_a_pearl_run_carried_without_its_replay_buffers_refills_them_and_goes_on
     assert resumed["rl_buffers"]["size"].min() >= 200 and "carried_at_frames" not in resumed  # refilled once
 
 
+def test_evaluating_pearl_takes_the_task_set_options_of_the_other_agents(tmp_path, capsys):
+    from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
+
+    path = str(make_untrained_checkpoint("HalfCheetahVel", tmp_path / "pearl.safetensors", algorithm="pearl"))
+    evaluate.main([path, "--train-tasks", "--tasks", "2", "--episodes", "2"])
+    out = capsys.readouterr().out
+    assert "2 training tasks" in out and "episode 2: return" in out and "first 2 episode(s) together" in out
+    with pytest.raises(SystemExit) as exit:
+        evaluate.main([path, "--each-task"])
+    assert exit.value.code == 2 and "no finite task set" in capsys.readouterr().err.splitlines()[-1]
+
+
 def test_pearl_refuses_no_initial_steps_in_one_line(tmp_path):
     with pytest.raises(SystemExit, match="error: num_initial_steps must be positive, got 0$"):
         meta_train.main(["--env", "HalfCheetahVel", "--algorithm", "pearl", "--out", str(tmp_path / "run"),
@@ -180,6 +192,28 @@ def test_the_evaluation_rollouts_posterior_is_the_product_over_the_tasks_transit
         np.testing.assert_allclose(rollout.logvars[message], variance.log().numpy(), rtol=1e-3, atol=1e-4)
     again = posterior_sampling_rollout(agent, "HalfCheetahVel", 2, 2, seed=3, fixed_tasks=tasks)
     np.testing.assert_array_equal(again.returns, rollout.returns)
+
+
+def test_the_evaluation_rollouts_posterior_takes_no_factor_while_a_fallen_walker_waits():
+    from training.pearl import posterior_sampling_rollout
+
+    rollout = posterior_sampling_rollout(tiny_agent("WalkerRandParams").eval(), "WalkerRandParams", 3, 2, seed=0)
+    horizon, fell = 200, 0
+    for i in range(3):
+        episode_1 = slice(0, horizon + 1)
+        obs, rewards, means = rollout.obs[episode_1, i], rollout.rewards[episode_1, i], rollout.means[episode_1, i]
+        waits = [k for k in range(2, horizon + 1) if np.array_equal(obs[k], obs[k - 1]) and rewards[k] == 0]
+        if not waits:
+            continue
+        fell += 1
+        fall = waits[0] - 1  # the step it fell at still adds its factor
+        assert waits == list(range(fall + 1, horizon + 1))
+        assert all(not np.array_equal(means[k], means[k - 1]) for k in range(1, fall + 1))
+        np.testing.assert_array_equal(means[fall:], np.broadcast_to(means[fall], means[fall:].shape))
+        # The next episode starts from that posterior and adds factors again.
+        np.testing.assert_array_equal(rollout.means[horizon + 1, i], means[fall])
+        assert not np.array_equal(rollout.means[horizon + 2, i], means[fall])
+    assert fell > 0  # a fall was seen: the wait was tested
 
 
 def test_the_node_side_agent_draws_z_per_episode_from_the_posterior_of_the_task_so_far():

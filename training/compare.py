@@ -5,13 +5,15 @@
 
 Every checkpoint is of one environment: belief agents (variBAD, HyperX, RL², the oracles) act
 through ``training.evaluate.test_rollout``, PEARL by posterior sampling
-(``training.pearl.posterior_sampling_rollout``), all on the same tasks with the same resets (one
-seed). It prints each agent's return in each episode k of the task with its 95% CI over the
-tasks, and each later agent's paired difference from the first: the per-task difference's mean
-and CI, narrower than the two intervals because the tasks are shared. Where each task of a finite
-set runs once and every agent is deterministic (no PEARL, whose z is sampled), the figures are
-exact and carry no interval. CAVIA and MAML adapt by gradient steps on fresh episodes, not within
-a task's episodes: ``training.evaluate`` reports them.
+(``training.pearl.posterior_sampling_rollout``), all on the same tasks from the same starts (one
+seed; what an env draws as it steps, Treasure Hunt's coins, follows what each agent did). It
+prints each agent's return in each episode k of the task with its 95% CI over the tasks (and
+success rate, where the env reports one), and each later agent's paired difference from the
+first: the per-task differences' mean and CI, which is narrower than the agents' own where their
+returns rise and fall together over the tasks. Where each task of a finite set runs once and
+every agent is deterministic (no PEARL, whose z is sampled), the figures are exact and carry no
+interval. CAVIA and MAML adapt by gradient steps on fresh episodes, not within a task's
+episodes: ``training.evaluate`` reports them.
 
 ``--plot-returns`` draws the returns per episode, one line per agent (figure 6.5);
 ``--plot-paths`` the agents' paths on the first tasks, every episode in its colour (figure 6.4 for
@@ -23,14 +25,14 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint, load_pearl_agent, \
     read_checkpoint_info
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
-from training.evaluate import (NoTaskSet, TestRollout, add_task_arguments, confidence_interval, default_eval_episodes,
-                               describe_tasks, positive_int, resolve_tasks, test_rollout)
+from training.evaluate import (NoTaskSet, TestRollout, add_task_arguments, default_eval_episodes, describe_mean,
+                               describe_success, describe_tasks, positive_int, resolve_tasks, test_rollout,
+                               trained_episodes)
 
 
 @dataclass
@@ -40,11 +42,6 @@ class Compared:
     rollout: TestRollout
     #: The user's name for it, if any.
     label: str | None = None
-
-
-def trained_episodes(info: CheckpointInfo) -> int:
-    """Episodes per task the agent trained on, as ``training.evaluate`` reads them."""
-    return int(info.extra.get("episodes_per_task", 3 if info.algorithm == "pearl" else 1))
 
 
 def read_infos(paths: list[Path]) -> list[CheckpointInfo]:
@@ -72,12 +69,10 @@ def roll_out(path: Path, info: CheckpointInfo, tasks: int | None, episodes: int,
     return test_rollout(agent, info.env_id, tasks, episodes, seed, deterministic, train_tasks=train_tasks)
 
 
-def figure(values: np.ndarray, exact: bool) -> str:
-    """A mean over tasks, with its 95% CI unless exact."""
-    if exact:
-        return f"{values.mean():9.3f}"
-    mean, low, high = confidence_interval(values)
-    return f"{mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]"
+def describe_agent(info: CheckpointInfo) -> str:
+    if info.algorithm == "pearl":
+        return f"pearl, {info.frames:,} frames, z drawn anew each episode"
+    return f"{info.algorithm}, {info.frames:,} frames, trained on {trained_episodes(info)} episode(s) per task"
 
 
 def report(compared: list[Compared], exact: bool, echo=print) -> None:
@@ -85,20 +80,29 @@ def report(compared: list[Compared], exact: bool, echo=print) -> None:
     first = compared[0]
     for j, entry in enumerate(compared):
         name = entry.path if entry.label is None else f"{entry.label} ({entry.path})"
-        echo(f"[{j + 1}] {name}: {entry.info.algorithm}, {entry.info.frames:,} frames, "
-             f"trained on {trained_episodes(entry.info)} episode(s) per task")
+        echo(f"[{j + 1}] {name}: {describe_agent(entry.info)}")
         for k in range(entry.rollout.returns.shape[1]):
-            line = f"  episode {k + 1}: return {figure(entry.rollout.returns[:, k], exact)}"
+            line = f"  episode {k + 1}: return {describe_mean(entry.rollout.returns[:, k], exact)}"
             if j > 0:
                 difference = entry.rollout.returns[:, k] - first.rollout.returns[:, k]
-                line += f"   minus [1]: {figure(difference, exact)}"
-            echo(line)
+                line += f"   minus [1]: {describe_mean(difference, exact)}"
+            echo(line + describe_success(entry.rollout, k))
 
 
-def refuse_existing(parser: argparse.ArgumentParser, *paths: Path | None) -> None:
-    for path in paths:
-        if path is not None and path.exists():
-            parser.error(f"{path} exists; give another file name (nothing was written)")
+def plot_file_error(path: Path) -> str | None:
+    """Why a plot cannot be written to ``path`` (checked before the rollouts), or None."""
+    import matplotlib.pyplot as plt
+
+    if path.exists():
+        return f"{path} exists; give another file name (nothing was written)"
+    if not path.parent.is_dir():
+        return f"{path.parent} is not a directory to write {path.name} into"
+    probe = plt.figure()
+    formats = sorted(probe.canvas.get_supported_filetypes())
+    plt.close(probe)
+    if path.suffix.lstrip(".").lower() not in formats:
+        return f"{path}: matplotlib writes {', '.join('.' + f for f in formats)}, not {path.suffix or 'no suffix'}"
+    return None
 
 
 def main(argv=None) -> None:
@@ -107,7 +111,8 @@ def main(argv=None) -> None:
                         help="agents of one environment, the first the one the others are compared to")
     add_task_arguments(parser, default_tasks=100)
     parser.add_argument("--episodes", type=positive_int,
-                        help="episodes per task (default: the most any agent's evaluation runs, 1.5 x trained)")
+                        help="episodes per task (default: 1.5 x the most any agent trained on, PEARL's its "
+                             "evaluations' episodes, at least one more)")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the mean/mode")
     parser.add_argument("--labels", nargs="+", help="the agents' names in the report and plots (default: run "
                                                     "name and frames)")
@@ -121,7 +126,15 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     if args.labels is not None and len(args.labels) != len(args.checkpoints):
         parser.error(f"{len(args.labels)} labels for {len(args.checkpoints)} checkpoints")
-    refuse_existing(parser, args.plot_returns, args.plot_paths)
+    if args.path_episodes is not None and args.plot_paths is None:
+        parser.error("--path-episodes says how many episodes --plot-paths draws; give --plot-paths FILE")
+    plots = [path for path in (args.plot_returns, args.plot_paths) if path is not None]
+    if len(plots) == 2 and plots[0].resolve() == plots[1].resolve():
+        parser.error("--plot-returns and --plot-paths name the same file")
+    for path in plots:
+        error = plot_file_error(path)
+        if error:
+            parser.error(error)
     try:
         infos = read_infos(args.checkpoints)
     except CheckpointError as error:

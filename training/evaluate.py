@@ -148,6 +148,12 @@ def _rollout(agent, env_id, num_tasks, episodes, seed, deterministic, train_task
                        successes if envs.reports_success else None)
 
 
+def trained_episodes(info) -> int:
+    """The episodes per task a checkpoint's agent was trained for (a BAMDP's k); for PEARL, which
+    trains on single episodes, the episodes its evaluations ran."""
+    return int(info.extra.get("episodes_per_task", 3 if info.algorithm == "pearl" else 1))
+
+
 def default_eval_episodes(trained_episodes: int) -> int:
     """More episodes than trained: 1.5 x, and at least one more."""
     return max(trained_episodes + 1, math.ceil(1.5 * trained_episodes))
@@ -220,16 +226,24 @@ def describe_tasks(tasks: int | None, train_tasks: bool) -> str:
     return f"each {kind} task once" if tasks is None else f"{tasks} {kind} tasks"
 
 
+def describe_mean(values: np.ndarray, exact: bool) -> str:
+    """A mean over tasks: exact, or with its 95% CI."""
+    if exact:
+        return f"{values.mean():9.3f}"
+    mean, low, high = confidence_interval(values)
+    return f"{mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]"
+
+
+def describe_success(rollout: TestRollout, episode: int) -> str:
+    """The episode's success rate, where the env reports success."""
+    return "" if rollout.successes is None else f"  success {rollout.successes[:, episode].mean():6.1%}"
+
+
 def report(rollout: TestRollout, trained: int, exact: bool, task_names: tuple[str, ...], echo=print) -> None:
     """Per-episode means (exact, or with 95% CIs over tasks), and for an exact evaluation each task's returns."""
     returns = rollout.returns
     for k in range(returns.shape[1]):
-        success = "" if rollout.successes is None else f"  success {rollout.successes[:, k].mean():6.1%}"
-        if exact:
-            echo(f"  episode {k + 1}: return {returns[:, k].mean():9.3f}{success}")
-        else:
-            mean, low, high = confidence_interval(returns[:, k])
-            echo(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]{success}")
+        echo(f"  episode {k + 1}: return {describe_mean(returns[:, k], exact)}{describe_success(rollout, k)}")
     together = returns[:, :trained].sum(1)
     if exact:
         echo(f"  first {trained} episode(s) together: {together.mean():.3f} (exact: each task once, "
@@ -295,7 +309,7 @@ def evaluate_belief_agent(path: str, args: argparse.Namespace,
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     if args.later_lr_factor is not None:
         parser.error("--later-lr-factor is for CAVIA and MAML agents")
-    trained = int(info.extra.get("episodes_per_task", 1))
+    trained = trained_episodes(info)
     episodes = args.episodes or default_eval_episodes(trained)
     deterministic = not args.sample
     try:
@@ -340,23 +354,26 @@ def evaluate_pearl_agent(path: str, args: argparse.Namespace,
     """A PEARL checkpoint: each episode's return under posterior sampling (``training.pearl``)."""
     from training.pearl import posterior_sampling_rollout
 
-    if args.each_task or args.train_tasks or args.later_lr_factor is not None:
-        parser.error("--each-task, --train-tasks and --later-lr-factor are not for PEARL agents: they are "
-                     "evaluated on --tasks new tasks of --episodes each")
+    if args.later_lr_factor is not None:
+        parser.error("--later-lr-factor is for CAVIA and MAML agents")
     try:
         agent, info = load_pearl_agent(path)
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
-    tasks = args.tasks or info.training_config["eval_tasks"]
-    episodes = args.episodes or int(info.extra.get("episodes_per_task", 3))
-    returns = posterior_sampling_rollout(agent, info.env_id, tasks, episodes, args.seed,
-                                         deterministic=not args.sample).returns
-    print(f"{info.env_id}, pearl, {info.frames} frames; {tasks} new tasks, {'sampled' if args.sample else 'mean'} "
-          "actions, z drawn from the prior in episode 1 and from the posterior of the episodes before in each later")
-    for k in range(episodes):
-        mean, low, high = confidence_interval(returns[:, k])
-        print(f"  episode {k + 1}: return {mean:9.2f}  95% CI [{low:9.2f}, {high:9.2f}]")
-    return [f"episode {k + 1}" for k in range(episodes)], returns
+    # Draws of z make every figure a sample, each task once too: the default stays the run's draws.
+    tasks = None if args.each_task else args.tasks or info.training_config["eval_tasks"]
+    episodes = args.episodes or trained_episodes(info)
+    try:
+        rollout = posterior_sampling_rollout(agent, info.env_id, tasks, episodes, args.seed,
+                                             deterministic=not args.sample, train_tasks=args.train_tasks)
+    except NoTaskSet as error:
+        parser.error(str(error))
+    print(f"{info.env_id}, pearl, {info.frames} frames; {describe_tasks(tasks, args.train_tasks)}, "
+          f"{'sampled' if args.sample else 'mean'} actions, z drawn from the prior in episode 1 and from the "
+          "posterior of the episodes before in each later")
+    report(rollout, episodes, exact=False, task_names=make_env(info.env_id).task_names)
+    names = [f"episode {k + 1}" for k in range(episodes)] + [f"first {episodes} episode(s) together"]
+    return names, np.column_stack([rollout.returns, rollout.returns.sum(1)])
 
 
 def report_across_agents(names: list[str], values: list[np.ndarray], echo=print) -> None:

@@ -383,6 +383,8 @@ def posterior_sampling_rollout(agent: PearlAgent, env_id: str, tasks: int | None
     for the same seed, with the posterior after each message as the belief (kept as running sums
     of the factors' precisions, as the node keeps it)."""
     if tasks is None:
+        if fixed_tasks is not None:
+            raise ValueError("fixed_tasks are the tasks to run; leave tasks at their number")
         fixed_tasks = task_set(env_id, train_tasks)
         tasks = len(fixed_tasks)
     generator = torch.Generator().manual_seed(seed + HELD_OUT_SEED_OFFSET)

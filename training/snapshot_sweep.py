@@ -29,7 +29,7 @@ import torch
 
 from fastadapt_ros.checkpoint import load_checkpoint, read_checkpoint_info
 from training.evaluate import (
-    NoTaskSet, add_task_arguments, confidence_interval, describe_tasks, resolve_tasks, test_rollout,
+    NoTaskSet, add_task_arguments, confidence_interval, describe_tasks, resolve_tasks, test_rollout, trained_episodes,
 )
 
 
@@ -64,7 +64,7 @@ def evaluate_checkpoint(path: Path, tasks: int | None, seed: int, train_tasks: b
     """One row: the checkpoint's frames, episode-1 return with its 95% interval, the return over the
     trained episodes (``return_trained``), success per episode."""
     agent, info = load_checkpoint(path)
-    episodes = int(info.extra.get("episodes_per_task", 1))
+    episodes = trained_episodes(info)
     rollout = test_rollout(agent, info.env_id, tasks, episodes, seed, deterministic=True, train_tasks=train_tasks)
     mean, low, high = confidence_interval(rollout.returns[:, 0])
     row = {"frames": info.frames, "checkpoint": str(path), "return_1": mean,
