@@ -3,7 +3,7 @@
 
 - ``SparsePointRobot`` (thesis section 6.3.2): the goal is uniform on the upper half of the unit
   circle; the reward is sparse, 1 - distance within ``GOAL_RADIUS`` of the goal (so it grows
-  towards the goal), 0 elsewhere.
+  towards the goal), 0 elsewhere; each step's info has the dense reward, minus the distance.
 - ``Navigation2D`` (thesis section 5.3, from Finn et al. 2017): the goal is uniform in
   [-0.5, 0.5]^2 and the reward is minus the distance to it. Finn et al.'s version ends an
   episode within 0.01 of the goal on both axes; here every episode has its 100 steps, as all
@@ -48,6 +48,9 @@ class _PointRobotDynamics(BatchedDynamics):
 class SparsePointRobotDynamics(_PointRobotDynamics):
     reward = staticmethod(sparse_goal_reward)
 
+    def infos(self) -> dict[str, np.ndarray]:
+        return {"dense_reward": dense_goal_reward(self._positions, self._goals)}
+
 
 class Navigation2DDynamics(_PointRobotDynamics):
     reward = staticmethod(dense_goal_reward)
@@ -80,6 +83,7 @@ class SparsePointRobot(_PointRobot):
     env_id = "SparsePointRobot"
     Dynamics = SparsePointRobotDynamics
     default_episodes_per_task = 3
+    reports_dense_reward = True
 
     def sample_task(self, rng: np.random.Generator) -> np.ndarray:
         angle = rng.uniform(0.0, np.pi)

@@ -26,6 +26,9 @@ class TaskEnv(gym.Env, abc.ABC):
     task_names: tuple[str, ...]
     #: Every step's info carries a ``success`` flag (Meta-World's benchmarks).
     reports_success: bool = False
+    #: A sparse-reward distribution whose every step's info also carries the dense reward it was
+    #: sparsified from, as ``dense_reward`` (what PEARL's critics learn from there).
+    reports_dense_reward: bool = False
     #: Moves of the other agent the agent plays with, whose move every step's info carries as
     #: ``other_action``, and its reward as ``other_reward`` (the multi-agent settings of thesis
     #: chapter 7); 0: there is none. Such an env's ``step(action, other_action)`` takes the other

@@ -150,6 +150,24 @@ def test_evaluating_pearl_takes_the_task_set_options_of_the_other_agents(tmp_pat
     assert exit.value.code == 2 and "no finite task set" in capsys.readouterr().err.splitlines()[-1]
 
 
+def test_on_the_sparse_point_robot_the_critics_learn_the_dense_reward_and_the_context_sees_the_sparse():
+    from sim_bridge.point_robot import dense_goal_reward, sparse_goal_reward
+
+    config = apply_overrides(default_pearl_config("SparsePointRobot"), ["num_train_tasks=2", "num_threads=1"])
+    assert config.dense_rl_rewards  # PEARL's sparse-point-robot config: sparse_rewards
+    trainer = PearlTrainer(config)
+    trainer.collect(0, 150, "prior", context_too=True)
+    rl, context = trainer.rl_buffers.data, trainer.context_buffers.data
+    goal = trainer.tasks[0]
+    np.testing.assert_array_equal(rl["next_obs"][0, :150], context["next_obs"][0, :150])
+    np.testing.assert_allclose(rl["rewards"][0, :150], dense_goal_reward(rl["next_obs"][0, :150], goal), rtol=1e-5)
+    np.testing.assert_allclose(context["rewards"][0, :150], sparse_goal_reward(context["next_obs"][0, :150], goal),
+                               rtol=1e-5, atol=1e-6)
+    assert (rl["rewards"][0, :150] < 0).all() and (context["rewards"][0, :150] >= 0).all()
+    with pytest.raises(ValueError, match="HalfCheetahVel reports no dense reward"):
+        PearlTrainer(apply_overrides(default_pearl_config("HalfCheetahVel"), ["dense_rl_rewards=true"]))
+
+
 def test_pearl_refuses_no_initial_steps_in_one_line(tmp_path):
     with pytest.raises(SystemExit, match="error: num_initial_steps must be positive, got 0$"):
         meta_train.main(["--env", "HalfCheetahVel", "--algorithm", "pearl", "--out", str(tmp_path / "run"),

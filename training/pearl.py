@@ -77,6 +77,10 @@ class PearlConfig(RunConfigRecord):
     #: Scales the rewards in the Bellman target: SAC's inverse entropy weight.
     reward_scale: float = 5.0
     kl_lambda: float = 0.1
+    #: PEARL's ``sparse_rewards``: on a sparse-reward distribution that reports the dense reward
+    #: (``TaskEnv.reports_dense_reward``), the critics learn from the dense one while the encoder's
+    #: context, the evaluations and the logged returns take the sparse one the agent acts under.
+    dense_rl_rewards: bool = False
     #: SAC's penalties on the policy's pre-squash mean and log standard deviation.
     policy_mean_reg: float = 1e-3
     policy_std_reg: float = 1e-3
@@ -118,7 +122,7 @@ _PEARL_SETTINGS: dict[str, dict[str, Any]] = {
     "SparsePointRobot": dict(num_train_tasks=80, num_initial_steps=200, num_tasks_sample=10, num_steps_prior=100,
                              num_steps_posterior=900, num_extra_rl_steps_posterior=0, num_train_steps_per_itr=1000,
                              embedding_batch_size=1024, discount=0.9, reward_scale=100.0, kl_lambda=1.0,
-                             eval_tasks=20, eval_episodes=5),
+                             dense_rl_rewards=True, eval_tasks=20, eval_episodes=5),
 }
 
 
@@ -235,6 +239,8 @@ class PearlTrainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
         env = make_env(config.env_id)
+        if config.dense_rl_rewards and not env.reports_dense_reward:
+            raise ValueError(f"dense_rl_rewards: {config.env_id} reports no dense reward beside its own")
         self.observation_spec, self.action_spec = env.observation_spec, env.action_spec
         self.agent = PearlAgent(config.architecture, env.observation_spec, env.action_spec)
         obs, actions, latent = env.observation_spec.size, env.action_spec.size, config.architecture.latent_dim
@@ -277,9 +283,11 @@ class PearlTrainer:
                 result_next = env.step(self.agent.applied_action(squashed).numpy().astype(np.float64))
                 transition = {"obs": result.obs, "actions": squashed.numpy(), "rewards": result_next.reward,
                               "next_obs": result_next.obs, "terminals": float(result_next.terminated)}
-                self.rl_buffers.add(task, transition)
                 if context_too:
                     self.context_buffers.add(task, transition)
+                if self.config.dense_rl_rewards:
+                    transition["rewards"] = result_next.info["dense_reward"]
+                self.rl_buffers.add(task, transition)
                 episode_return += result_next.reward
                 result, taken = result_next, taken + 1
             returns.append(episode_return)
