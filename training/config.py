@@ -135,6 +135,24 @@ class RunConfigRecord:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):
+        """The config ``to_dict`` wrote; an unknown field is a ValueError. A field of a type with a
+        ``from_dict`` of its own (an architecture) is rebuilt by it, another dataclass field from
+        its keywords."""
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown config fields {', '.join(sorted(unknown))}")
+        hints = typing.get_type_hints(cls)
+        values = dict(data)
+        for name, value in data.items():
+            hint = hints[name]
+            if hasattr(hint, "from_dict"):
+                values[name] = hint.from_dict(value)
+            elif dataclasses.is_dataclass(hint):
+                values[name] = hint(**value)
+        return cls(**values)
+
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
 

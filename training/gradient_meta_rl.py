@@ -16,11 +16,9 @@ tasks), ``last.safetensors`` the latest.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -73,19 +71,6 @@ class GradientMetaConfig(RunConfigRecord):
     env_threads: int = 1
     #: As TrainConfig.rollout_workers: the training episodes' environments in Ray actors.
     rollout_workers: int = 0
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "GradientMetaConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown config fields {', '.join(sorted(unknown))}")
-        values = dict(data)
-        if "policy" in values:
-            values["policy"] = ContextPolicyArchitecture.from_dict(values["policy"])
-        if "trpo" in values:
-            values["trpo"] = TRPOConfig(**values["trpo"])
-        return cls(**values)
 
 
 def default_gradient_config(env_id: str, algorithm: str) -> GradientMetaConfig:

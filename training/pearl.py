@@ -19,7 +19,6 @@ transitions through five 300-unit networks.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -94,16 +93,6 @@ class PearlConfig(RunConfigRecord):
     log_interval: int = 1
     save_period_s: float = 300.0
     num_threads: int = 2
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "PearlConfig":
-        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown config fields {', '.join(sorted(unknown))}")
-        values = dict(data)
-        if "architecture" in values:
-            values["architecture"] = PearlArchitecture.from_dict(values["architecture"])
-        return cls(**values)
 
 
 #: PEARL's configs per distribution, over its defaults (above).
