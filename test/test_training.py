@@ -232,7 +232,7 @@ def test_a_resumed_run_continues_and_matches_an_uninterrupted_one(tmp_path, env_
     steps = {"Gridworld": 60, "ML1Reach": 1000, "GameOfChicken": 130}.get(env_id, 400)
     small = ["ppo.num_processes=2", f"ppo.num_steps={steps}", "log_interval=1", "save_period_s=0",
              "eval_interval=1000", "vae.precollect_len=0", "ppo.epochs=2", "vae.batch_num_trajs=2",
-             "vae.buffer_size=3", "num_threads=1"]
+             "vae.buffer_size=3", "num_threads=1", "vae.pretrain_len=3"]  # MeLIBA's Chicken pretrains 5,000 updates
     def config(iterations):
         # The same total for both runs: HyperX anneals its weights over it.
         return apply_overrides(default_config(env_id, algorithm), small + [f"num_frames={iterations * 2 * steps}"])
