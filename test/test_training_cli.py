@@ -12,7 +12,7 @@ import torch
 from fastadapt_ros.make_checkpoint import make_untrained_checkpoint
 from sim_bridge.gridworld import GOAL_CELLS, GOAL_REWARD, STEP_REWARD, Gridworld
 from training import evaluate, meta_train
-from training.config import TrainConfig
+from training.config import TrainConfig, apply_overrides, default_config
 from training.run_control import RunBusy, RunLock
 from training.run_logger import RunLogger
 
@@ -271,3 +271,28 @@ def test_a_resumed_runs_earlier_rows_are_on_disk_before_its_first_new_row(tmp_pa
     resumed.log({"iteration": 3, "frames": 30, "fps": 1.0, "wall_s": 3.5})
     resumed.close()
     assert (tmp_path / "progress.csv").read_text().splitlines()[-1] == "3,30,1.0,3.5"
+
+
+def test_a_mistake_on_the_carry_run_command_line_is_one_line_and_overwrites_nothing(tmp_path, capsys):
+    from training import carry_run
+
+    run = tmp_path / "run"
+    meta_train.train(apply_overrides(default_config("Gridworld", "varibad"), SMALL), run, log=lambda line: None,
+                     plots=False)
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / meta_train.TRAINING_STATE).write_bytes(b"not a training state")
+    earlier = tmp_path / "earlier"
+    earlier.mkdir()
+    (earlier / "config.json").write_text("an earlier carried run's")
+    for argv, message in [([str(tmp_path / "none"), str(tmp_path / "out")], "no training state to resume from"),
+                          ([str(tmp_path / "junk"), str(tmp_path / "out")], "not a readable training state"),
+                          ([str(run), str(run)], "carry the run to another directory"),
+                          ([str(run), str(earlier)], f"{earlier} already holds files: remove it first")]:
+        code, _, err = run_main(carry_run.main, argv, capsys)
+        line = one_error_line(err)
+        assert code == 2 and line.startswith("python -m training.carry_run: error: ") and message in line, line
+    assert not (tmp_path / "out").exists()
+    assert [p.name for p in earlier.iterdir()] == ["config.json"]
+    assert (earlier / "config.json").read_text() == "an earlier carried run's"
+    carry_run.main([str(run), str(tmp_path / "out")])
+    assert "--resume" in capsys.readouterr().out and (tmp_path / "out" / meta_train.TRAINING_STATE).is_file()

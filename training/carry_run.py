@@ -20,6 +20,7 @@ import argparse
 import shutil
 from pathlib import Path
 
+from fastadapt_ros.checkpoint import CheckpointError
 from training.meta_train import TRAINING_STATE
 from training.training_state import load_training_state, save_training_state
 
@@ -54,6 +55,9 @@ def carry_run(run_dir: Path, out_dir: Path) -> Path:
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     if out_dir.resolve() == run_dir.resolve():
         raise ValueError("carry the run to another directory: it would overwrite its own buffers")
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise ValueError(f"{out_dir} already holds files: remove it first (an earlier carry of this run is "
+                         "replaced only by hand)")
     state = load_training_state(run_dir / TRAINING_STATE)
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in COPIED:
@@ -66,7 +70,10 @@ def main(argv=None) -> None:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("out_dir", type=Path)
     args = parser.parse_args(argv)
-    path = carry_run(args.run_dir, args.out_dir)
+    try:
+        path = carry_run(args.run_dir, args.out_dir)
+    except (ValueError, CheckpointError) as error:
+        parser.error(str(error))
     print(f"{path}: {path.stat().st_size / 1e6:.1f} MB (was "
           f"{(args.run_dir / TRAINING_STATE).stat().st_size / 1e6:.1f} MB); --resume {args.out_dir} continues it")
 
