@@ -3,7 +3,12 @@ lost to a re-run, an exact figure where the task set is finite, a progress rate 
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -296,3 +301,23 @@ def test_a_mistake_on_the_carry_run_command_line_is_one_line_and_overwrites_noth
     assert (earlier / "config.json").read_text() == "an earlier carried run's"
     carry_run.main([str(run), str(tmp_path / "out")])
     assert "--resume" in capsys.readouterr().out and (tmp_path / "out" / meta_train.TRAINING_STATE).is_file()
+
+
+@pytest.mark.parametrize("module,agents", [("training.evaluate", 1), ("training.compare", 2)])
+def test_ctrl_c_ends_an_evaluation_with_one_line_not_a_traceback(module, agents, tmp_path):
+    paths = [str(make_untrained_checkpoint("HalfCheetahDir", tmp_path / f"agent{seed}.safetensors", seed=seed))
+             for seed in range(agents)]
+    # 300 tasks take half a minute (0.4 GB), far longer than a signal takes. SIGINT as in a terminal: a shell's
+    # background job, which this test may be, ignores it, and so would the command.
+    process = subprocess.Popen([sys.executable, "-m", module, *paths, "--tasks", "300"],
+                               cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        assert "HalfCheetahDir" in process.stdout.readline()  # its header: it is rolling out now
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 130
+    assert "Traceback" not in err and err.strip() == f"python -m {module}: interrupted"

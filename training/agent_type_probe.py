@@ -17,6 +17,7 @@ import torch
 
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
 from training.evaluate import positive_int, test_rollout
+from training.run_control import run_command
 
 
 def fit_logistic_regression(features: np.ndarray, labels: np.ndarray, classes: int, c: float = 1.0,
@@ -86,4 +87,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

@@ -26,6 +26,7 @@ import numpy as np
 from sim_bridge.half_cheetah import SPARSE_HALF_WIDTH
 from sim_bridge.multi_stage_gridworld import GOAL_REWARDS
 from sim_bridge.treasure_mountain import MOUNTAIN_TOP_RADIUS, TREASURE_RADIUS
+from training.run_control import run_command
 
 if TYPE_CHECKING:
     from fastadapt_ros.checkpoint import CheckpointInfo
@@ -129,4 +130,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

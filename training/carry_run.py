@@ -22,6 +22,7 @@ from pathlib import Path
 
 from fastadapt_ros.checkpoint import CheckpointError
 from training.meta_train import TRAINING_STATE
+from training.run_control import run_command
 from training.training_state import load_training_state, save_training_state
 
 COPIED = ("config.json", "progress.csv", "agent.safetensors")
@@ -79,4 +80,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

@@ -33,6 +33,7 @@ from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from training.evaluate import (NoTaskSet, TestRollout, add_task_arguments, default_eval_episodes, describe_mean,
                                describe_success, describe_tasks, positive_int, resolve_tasks, test_rollout,
                                trained_episodes)
+from training.run_control import run_command
 
 
 @dataclass
@@ -152,6 +153,10 @@ def main(argv=None) -> None:
     labels = args.labels or [plot_label(path, info.frames) for path, info in zip(args.checkpoints, infos)]
     trained = [trained_episodes(info) for info in infos]
     episodes = args.episodes or max(default_eval_episodes(t) for t in trained)
+    exact = tasks is None and deterministic and all(info.algorithm != "pearl" for info in infos)
+    print(f"{env_id}; {describe_tasks(tasks, args.train_tasks)}, the same for every agent, {episodes} episodes each; "
+          f"{'deterministic' if deterministic else 'sampled'} actions"
+          + ("; exact: each task once" if exact else "; means with 95% CIs over the tasks"))
     compared = []
     for j, (path, info) in enumerate(zip(args.checkpoints, infos)):
         try:
@@ -159,10 +164,6 @@ def main(argv=None) -> None:
         except (CheckpointError, NoTaskSet) as error:
             parser.exit(2, f"{parser.prog}: error: {error}\n")
         compared.append(Compared(path, info, rollout, None if args.labels is None else args.labels[j]))
-    exact = tasks is None and deterministic and all(info.algorithm != "pearl" for info in infos)
-    print(f"{env_id}; {describe_tasks(tasks, args.train_tasks)}, the same for every agent, {episodes} episodes each; "
-          f"{'deterministic' if deterministic else 'sampled'} actions"
-          + ("; exact: each task once" if exact else "; means with 95% CIs over the tasks"))
     report(compared, exact)
     rollouts = [entry.rollout for entry in compared]
     if args.plot_returns is not None:
@@ -173,4 +174,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

@@ -33,6 +33,7 @@ from fastadapt_ros.checkpoint import (CheckpointError, load_checkpoint, load_con
                                       read_checkpoint_info)
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import make_env
+from training.run_control import run_command
 from training.vec_env import VecBAMDP, refuse_early_ends
 
 #: Offsets the task seed so evaluation tasks are fresh draws, not the training tasks' stream.
@@ -387,4 +388,4 @@ def report_across_agents(names: list[str], values: list[np.ndarray], echo=print)
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

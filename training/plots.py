@@ -23,6 +23,7 @@ from fastadapt_ros.agent import Agent  # noqa: E402
 from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
 from fastadapt_ros.wire_format import latent_names  # noqa: E402
 from training.evaluate import TestRollout, confidence_interval  # noqa: E402
+from training.run_control import run_command  # noqa: E402
 
 
 def _column(rows, key):
@@ -397,4 +398,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

@@ -4,8 +4,19 @@ from __future__ import annotations
 import fcntl
 import os
 import signal
+import sys
 import threading
 from pathlib import Path
+
+
+def run_command(main) -> None:
+    """Runs the ``main`` of a ``python -m`` command that trains nothing (an evaluation, a report):
+    Ctrl-C ends it with one line and the shell's status for it, 130, rather than a traceback."""
+    try:
+        main()
+    except KeyboardInterrupt:
+        print(f"python -m {sys.modules['__main__'].__spec__.name}: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 class TrainingStopped(Exception):

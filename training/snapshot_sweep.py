@@ -31,6 +31,7 @@ from fastadapt_ros.checkpoint import load_checkpoint, read_checkpoint_info
 from training.evaluate import (
     NoTaskSet, add_task_arguments, confidence_interval, describe_tasks, resolve_tasks, test_rollout, trained_episodes,
 )
+from training.run_control import run_command
 
 
 def sweep_file(run_dir: Path, tasks: int | None, seed: int, train_tasks: bool) -> Path:
@@ -140,4 +141,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from training.evaluate import t_interval
+from training.run_control import run_command
 from training.run_progress import headline_metric, metric_series, read_rows
 from training.sweep import SWEEP_FILE
 
@@ -153,4 +154,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)
