@@ -22,17 +22,57 @@ def fake_run(directory, evals, success=False):
     return directory
 
 
-def test_compare_draws_every_run_and_refuses_a_run_without_evaluations(tmp_path, capsys):
+def refusal(argv, capsys) -> str:
+    """The one line a refused ``--compare`` prints."""
+    with pytest.raises(SystemExit) as stopped:
+        main(argv)
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and "Traceback" not in err
+    return err.strip().splitlines()[-1]
+
+
+def test_compare_draws_every_run_and_refuses_what_it_cannot_draw_in_one_line(tmp_path, capsys):
     a = fake_run(tmp_path / "a", [(1000, 0.0), (2000, 5.0)])
     b = fake_run(tmp_path / "b", [(1000, 1.0), (2000, ""), (3000, 9.0)])
     main(["--compare", str(a), str(b), "--out", str(tmp_path / "curves.png")])
     assert capsys.readouterr().out.strip() == str(tmp_path / "curves.png")
     assert image.imread(tmp_path / "curves.png").shape[:2] == (400, 700)
+    drawn = (tmp_path / "curves.png").read_bytes()
     empty = fake_run(tmp_path / "empty", [(1000, "")])
-    with pytest.raises(ValueError, match="empty has no held-out evaluations"):
-        main(["--compare", str(a), str(empty), "--out", str(tmp_path / "other.png")])
-    with pytest.raises(SystemExit):
-        main(["--compare", str(a)])
+    assert "empty has no held-out evaluations" in refusal(
+        ["--compare", str(a), str(empty), "--out", str(tmp_path / "other.png")], capsys)
+    assert "none has no held-out evaluations" in refusal(
+        ["--compare", str(a), str(tmp_path / "none"), "--out", str(tmp_path / "other.png")], capsys)
+    assert "curves.png exists" in refusal(["--compare", str(a), str(b), "--out", str(tmp_path / "curves.png")],
+                                          capsys)
+    assert (tmp_path / "curves.png").read_bytes() == drawn and not (tmp_path / "other.png").exists()
+    assert "--compare needs --out FILE" in refusal(["--compare", str(a)], capsys)
+
+
+def gradient_run(directory, evals):
+    """A CAVIA or MAML run's rows: its held-out return before and after its steps, every few iterations."""
+    directory.mkdir()
+    with open(directory / "progress.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, ["iteration", "frames", "return/after", "eval/after_0_steps", "eval/after_1_steps"])
+        writer.writeheader()
+        for i, value in enumerate(evals):
+            writer.writerow({"iteration": i + 1, "frames": 320000 * (i + 1), "return/after": -1.0,
+                             "eval/after_0_steps": "" if value == "" else value - 40, "eval/after_1_steps": value})
+    return directory
+
+
+def test_compare_draws_cavia_and_maml_after_one_step_and_refuses_to_mix_them_with_belief_agents(tmp_path, capsys,
+                                                                                              monkeypatch):
+    cavia = gradient_run(tmp_path / "cavia", [-120.0, "", -100.0])
+    maml = gradient_run(tmp_path / "maml", [-110.0, -95.0, ""])
+    drawn = {}
+    monkeypatch.setattr(plots, "_save", lambda fig, path: drawn.update(
+        ylabel=fig.axes[0].get_ylabel(), lines=[line.get_ydata().tolist() for line in fig.axes[0].lines]) or path)
+    main(["--compare", str(cavia), str(maml), "--out", str(tmp_path / "figure_5_7.png")])
+    assert drawn == {"ylabel": "test return after one step", "lines": [[-120.0, -100.0], [-110.0, -95.0]]}
+    varibad = fake_run(tmp_path / "varibad", [(1000, 0.0)])
+    line = refusal(["--compare", str(cavia), str(varibad), "--out", str(tmp_path / "mixed.png")], capsys)
+    assert "eval/after_1_steps" in line and "eval/episode_1" in line and "compare runs of one kind" in line
 
 
 def test_compare_adds_the_success_rate_where_every_run_reports_it(tmp_path):

@@ -90,22 +90,6 @@ def report(compared: list[Compared], exact: bool, echo=print) -> None:
             echo(line + describe_success(entry.rollout, k))
 
 
-def plot_file_error(path: Path) -> str | None:
-    """Why a plot cannot be written to ``path`` (checked before the rollouts), or None."""
-    import matplotlib.pyplot as plt
-
-    if path.exists():
-        return f"{path} exists; give another file name (nothing was written)"
-    if not path.parent.is_dir():
-        return f"{path.parent} is not a directory to write {path.name} into"
-    probe = plt.figure()
-    formats = sorted(probe.canvas.get_supported_filetypes())
-    plt.close(probe)
-    if path.suffix.lstrip(".").lower() not in formats:
-        return f"{path}: matplotlib writes {', '.join('.' + f for f in formats)}, not {path.suffix or 'no suffix'}"
-    return None
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m training.compare", description=__doc__.splitlines()[0])
     parser.add_argument("checkpoints", nargs="+", type=Path, metavar="CHECKPOINT",
@@ -129,6 +113,8 @@ def main(argv=None) -> None:
         parser.error(f"{len(args.labels)} labels for {len(args.checkpoints)} checkpoints")
     if args.path_episodes is not None and args.plot_paths is None:
         parser.error("--path-episodes says how many episodes --plot-paths draws; give --plot-paths FILE")
+    from training.plots import PATH_PLOTS, plot_episode_returns, plot_file_error, plot_label, plot_paths
+
     plots = [path for path in (args.plot_returns, args.plot_paths) if path is not None]
     if len(plots) == 2 and plots[0].resolve() == plots[1].resolve():
         parser.error("--plot-returns and --plot-paths name the same file")
@@ -141,8 +127,6 @@ def main(argv=None) -> None:
     except CheckpointError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     env_id = infos[0].env_id
-    from training.plots import PATH_PLOTS, plot_episode_returns, plot_label, plot_paths
-
     if args.plot_paths is not None and env_id not in PATH_PLOTS:
         parser.error(f"--plot-paths draws agents of {', '.join(sorted(PATH_PLOTS))}; these are of {env_id}")
     deterministic = not args.sample

@@ -24,6 +24,7 @@ from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint  # noqa: E
 from fastadapt_ros.wire_format import latent_names  # noqa: E402
 from training.evaluate import TestRollout, confidence_interval  # noqa: E402
 from training.run_control import run_command  # noqa: E402
+from training.run_progress import headline_metric, read_rows  # noqa: E402
 
 
 def _column(rows, key):
@@ -263,16 +264,24 @@ def plot_paths(env_id: str, rollouts: list[TestRollout], path: Path, labels: lis
 
 
 def plot_runs_compared(run_dirs: list[Path], path: Path, labels: list[str] | None = None) -> Path:
-    """The held-out episode-1 return of several runs over frames, in one plot (ablations); where
-    every run evaluates success (Meta-World), their episode-1 test success rate beside it."""
-    runs = [list(csv.DictReader(open(run_dir / "progress.csv"))) for run_dir in run_dirs]
+    """Several runs' held-out return over frames, in one plot (ablations, figure 5.7): in episode 1
+    for belief agents, after one step for CAVIA and MAML; where every run evaluates success
+    (Meta-World), their episode-1 test success rate beside it."""
+    runs = [read_rows(run_dir) for run_dir in run_dirs]
+    metrics = []
     for run_dir, rows in zip(run_dirs, runs):
-        if _column(rows, "eval/episode_1") is None:
+        metric = headline_metric(rows)
+        if metric is None or _column(rows, metric) is None:
             raise ValueError(f"{run_dir} has no held-out evaluations in its progress.csv yet")
+        metrics.append(metric)
+    if len(set(metrics)) > 1:
+        raise ValueError(f"{run_dirs[0]} is judged by {metrics[0]}, {run_dirs[metrics.index(metrics[-1])]} by "
+                         f"{metrics[-1]}: compare runs of one kind (belief agents, or CAVIA and MAML)")
     with_success = all(_column(rows, "eval/success_1") is not None for rows in runs)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4)) if with_success else plt.subplots(figsize=(7, 4))
     axes = np.atleast_1d(axes)
-    panels = [("eval/episode_1", "test return, episode 1"), ("eval/success_1", "test success rate, episode 1")]
+    returns = "test return, episode 1" if metrics[0] == "eval/episode_1" else "test return after one step"
+    panels = [(metrics[0], returns), ("eval/success_1", "test success rate, episode 1")]
     for ax, (key, ylabel) in zip(axes, panels):
         for rows, label in zip(runs, labels or [d.name for d in run_dirs]):
             ax.plot(*_column(rows, key), label=label)
@@ -325,6 +334,20 @@ def plot_snapshot_sweeps(sweeps: dict[str, list[dict]], path: Path) -> Path:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def plot_file_error(path: Path) -> str | None:
+    """Why a plot cannot be written to ``path`` (checked before the rollouts), or None."""
+    if path.exists():
+        return f"{path} exists; give another file name (nothing was written)"
+    if not path.parent.is_dir():
+        return f"{path.parent} is not a directory to write {path.name} into"
+    probe = plt.figure()
+    formats = sorted(probe.canvas.get_supported_filetypes())
+    plt.close(probe)
+    if path.suffix.lstrip(".").lower() not in formats:
+        return f"{path}: matplotlib writes {', '.join('.' + f for f in formats)}, not {path.suffix or 'no suffix'}"
+    return None
 
 
 def _save(fig, path: Path) -> Path:
@@ -382,7 +405,13 @@ def main(argv=None) -> None:
     if args.compare:
         if args.out is None:
             parser.error("--compare needs --out FILE")
-        print(plot_runs_compared(args.run_dirs, args.out))
+        error = plot_file_error(args.out)
+        if error:
+            parser.error(error)
+        try:
+            print(plot_runs_compared(args.run_dirs, args.out))
+        except ValueError as error:
+            parser.error(str(error))
         return
     if args.agent is not None and len(args.run_dirs) != 1:
         parser.error("--agent takes one RUN_DIR, the run the checkpoint comes from")
