@@ -158,6 +158,18 @@ def use_fast_discovery_profile(environ) -> str | None:
     return str(profile)
 
 
+def warn_of_undeclared_overrides(node) -> None:
+    """rclpy drops a ``-p name:=value`` (or params-file entry) for a parameter the node never
+    declares, so a misspelt name would leave the default in force without a word: warn of each,
+    with the node's own names (a warning, not a refusal: a params file's ``/**`` section is
+    meant for several nodes at once)."""
+    # rclpy keeps the overrides and the declared parameters only in these attributes.
+    undeclared = sorted(set(node._parameter_overrides) - set(node._parameters))
+    for name in undeclared:
+        node.get_logger().warning(f"ignoring -p {name}: not a parameter of this node (its parameters: "
+                                  f"{', '.join(sorted(node._parameters))})")
+
+
 def run_node(make_node, args=None, finished=lambda node: False, startup_errors=()) -> None:
     """A node's ``main``: spin until Ctrl-C or SIGTERM, an external shutdown or ``finished(node)``.
 
@@ -179,6 +191,7 @@ def run_node(make_node, args=None, finished=lambda node: False, startup_errors=(
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
             executor = SingleThreadedExecutor()
             node = make_node()
+            warn_of_undeclared_overrides(node)
         except (RCLError, ValueError, ParameterException, *startup_errors) as e:
             # Under the name it was run by: sim_node for `ros2 run` and for `python -m sim_bridge.sim_node`.
             rclpy.logging.get_logger(Path(sys.argv[0]).stem).fatal(f"cannot start: {e}")

@@ -114,3 +114,27 @@ def test_a_recorder_told_to_wait_for_no_publisher_records_transition_at_once(ros
         proc.kill()
         proc.wait()
     assert first.endswith(f"/diagnostics to {tmp_path / 'run.mcap'}\n"), first  # not "; /transition once ..."
+
+
+@pytest.mark.parametrize("module, started", [("sim_bridge.sim_node", "waiting for actions"),
+                                             ("fastadapt_ros.policy_node", "loaded ")])
+def test_a_misspelt_parameter_is_named_in_a_warning_not_silently_dropped(ros_domain, module, started):
+    # rclpy drops an override of a parameter the node never declares: `checkpont:=...` would leave the
+    # default checkpoint acting without a word.
+    proc = run_node(module, "-p", "checkpont:=elsewhere.safetensors", "-p", "seed:=3")
+    try:
+        seen = []
+        for line in proc.stdout:
+            seen.append(line)
+            if started in line:
+                break
+        proc.send_signal(signal.SIGINT)
+        out = "".join(seen) + proc.communicate(timeout=20)[0]
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, out
+    (warning,) = [line for line in out.splitlines() if "checkpont" in line]
+    assert "[WARN]" in warning and "ignoring -p checkpont: not a parameter of this node" in warning, warning
+    assert "seed" in warning.split("its parameters: ")[1]  # it lists the node's own, to spot the right name
+    assert sum("ignoring" in line for line in out.splitlines()) == 1  # seed is declared: no word of it
