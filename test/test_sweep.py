@@ -183,7 +183,8 @@ def test_a_run_whose_worker_is_killed_resumes_from_its_training_state(tmp_path):
     assert saved_counters(run_dir / "training_state.safetensors")["iteration"] == 60
 
 
-def test_sigterm_stops_a_background_sweep_with_its_runs_saved_and_the_same_command_continues_it(tmp_path):
+def test_sigterm_stops_a_background_sweep_with_its_runs_saved_and_the_same_command_continues_it_or_a_carry(
+        tmp_path):
     sweep_dir, out = tmp_path / "sweep", tmp_path / "sweep.out"
     run_dir = sweep_dir / "Gridworld-varibad" / "seed0"
     command = sweep_command(sweep_dir, 120 * 60, "--set", "save_period_s=3600")  # no save but the stop's
@@ -198,11 +199,21 @@ def test_sigterm_stops_a_background_sweep_with_its_runs_saved_and_the_same_comma
     saved = saved_counters(run_dir / "training_state.safetensors")["iteration"]
     assert saved >= 3 and "stopped by SIGTERM" in (run_dir.parent / "seed0.log").read_text()
     assert "1 stopped" in out.read_text()
-    again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True,
-                           env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)})
-    assert again.returncode == 0 and "1 stopped" in again.stdout, again.stdout
-    assert f"resuming {run_dir} at iteration {saved}," in (run_dir.parent / "seed0.log").read_text()
-    assert [int(row["iteration"]) for row in read_rows(run_dir)] == list(range(1, 61))
+    # Carried to another machine without its buffers (training.carry_run SWEEP_DIR), it goes on there too.
+    from training import carry_run
+
+    carried = tmp_path / "carried"
+    carry_run.main([str(sweep_dir), str(carried)])
+    assert (carried / sweep.SWEEP_FILE).read_text() == (sweep_dir / sweep.SWEEP_FILE).read_text()
+    assert (carried / "Gridworld-varibad" / "seed0.log").read_text() == (run_dir.parent / "seed0.log").read_text()
+    assert saved_counters(carried / "Gridworld-varibad" / "seed0" / "training_state.safetensors")["iteration"] == saved
+    for where, run in ((carried, carried / "Gridworld-varibad" / "seed0"), (sweep_dir, run_dir)):
+        again = subprocess.run([str(where) if arg == str(sweep_dir) else arg for arg in command], cwd=ROOT,
+                               capture_output=True, text=True,
+                               env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)})
+        assert again.returncode == 0 and "1 stopped" in again.stdout, again.stdout
+        assert f"resuming {run} at iteration {saved}," in (run.parent / "seed0.log").read_text()
+        assert [int(row["iteration"]) for row in read_rows(run)] == list(range(1, 61))
 
 
 def test_the_sweep_expands_env_algorithm_grid_and_seeds_into_run_directories():

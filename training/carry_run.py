@@ -1,6 +1,7 @@
 """Copy a run's resumable core to another place (another machine), without its replay buffers.
 
     python -m training.carry_run RUN_DIR OUT_DIR
+    python -m training.carry_run SWEEP_DIR OUT_DIR   # every run of a sweep that has a save, and its logs
 
 A training state is mostly its buffers, the VAE's recent trajectories and HyperX's recent
 hyper-states: without them Treasure Mountain's 50 MB is 3.6 MB (sparse HalfCheetahDir's is
@@ -17,12 +18,14 @@ from there: SAC is off-policy, but its replay then holds only data of the later 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 from pathlib import Path
 
 from fastadapt_ros.checkpoint import CheckpointError
 from training.meta_train import TRAINING_STATE
 from training.run_control import run_command
+from training.sweep import SWEEP_FILE
 from training.training_state import load_training_state, save_training_state
 
 COPIED = ("config.json", "progress.csv", "agent.safetensors")
@@ -52,13 +55,37 @@ def without_buffers(state: dict) -> dict:
     return carried
 
 
-def carry_run(run_dir: Path, out_dir: Path) -> Path:
-    run_dir, out_dir = Path(run_dir), Path(out_dir)
-    if out_dir.resolve() == run_dir.resolve():
+def _refuse_to_overwrite(source: Path, out_dir: Path) -> None:
+    if out_dir.resolve() == source.resolve():
         raise ValueError("carry the run to another directory: it would overwrite its own buffers")
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise ValueError(f"{out_dir} already holds files: remove it first (an earlier carry of this run is "
                          "replaced only by hand)")
+
+
+def carry_sweep(sweep_dir: Path, out_dir: Path) -> list[Path]:
+    """Every run of ``training.sweep``'s SWEEP_DIR that has a save, carried as ``carry_run`` does
+    into the same layout under OUT_DIR, with the sweep's record and the runs' logs: the same sweep
+    command on OUT_DIR skips its finished runs and resumes the others (a run not yet saved starts
+    anew). Returns the training states written."""
+    sweep_dir, out_dir = Path(sweep_dir), Path(out_dir)
+    _refuse_to_overwrite(sweep_dir, out_dir)
+    names = json.loads((sweep_dir / SWEEP_FILE).read_text())["runs"]
+    saved = [name for name in names if (sweep_dir / name / TRAINING_STATE).is_file()]
+    for name in saved:  # each readable before anything is written
+        load_training_state(sweep_dir / name / TRAINING_STATE)
+    carried = [carry_run(sweep_dir / name, out_dir / name) for name in saved]
+    for name in saved:
+        log = (sweep_dir / name).with_suffix(".log")
+        if log.is_file():
+            shutil.copy2(log, (out_dir / name).with_suffix(".log"))
+    shutil.copy2(sweep_dir / SWEEP_FILE, out_dir / SWEEP_FILE)
+    return carried
+
+
+def carry_run(run_dir: Path, out_dir: Path) -> Path:
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    _refuse_to_overwrite(run_dir, out_dir)
     state = load_training_state(run_dir / TRAINING_STATE)
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in COPIED:
@@ -71,12 +98,18 @@ def main(argv=None) -> None:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("out_dir", type=Path)
     args = parser.parse_args(argv)
+    sweep = (args.run_dir / SWEEP_FILE).is_file()
     try:
-        path = carry_run(args.run_dir, args.out_dir)
+        paths = carry_sweep(args.run_dir, args.out_dir) if sweep else [carry_run(args.run_dir, args.out_dir)]
     except (ValueError, CheckpointError) as error:
         parser.error(str(error))
-    print(f"{path}: {path.stat().st_size / 1e6:.1f} MB (was "
-          f"{(args.run_dir / TRAINING_STATE).stat().st_size / 1e6:.1f} MB); --resume {args.out_dir} continues it")
+    for path in paths:
+        source = args.run_dir / path.parent.relative_to(args.out_dir) / TRAINING_STATE
+        print(f"{path}: {path.stat().st_size / 1e6:.1f} MB (was {source.stat().st_size / 1e6:.1f} MB)")
+    if sweep:
+        print(f"{len(paths)} run(s) of the sweep carried; the same training.sweep command on {args.out_dir} goes on")
+    else:
+        print(f"--resume {args.out_dir} continues it")
 
 
 if __name__ == "__main__":
