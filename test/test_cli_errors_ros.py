@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 
 import pytest
 import torch
@@ -122,19 +123,23 @@ def test_a_misspelt_parameter_is_named_in_a_warning_not_silently_dropped(ros_dom
     # rclpy drops an override of a parameter the node never declares: `checkpont:=...` would leave the
     # default checkpoint acting without a word.
     proc = run_node(module, "-p", "checkpont:=elsewhere.safetensors", "-p", "seed:=3")
+    watchdog = threading.Timer(30, proc.kill)  # a node that will not stop fails the test, not hangs it
+    watchdog.start()
     try:
         seen = []
-        for line in proc.stdout:
+        for line in proc.stdout:  # to the end, through this one reader: a second one would lose what it holds
             seen.append(line)
             if started in line:
-                break
-        proc.send_signal(signal.SIGINT)
-        out = "".join(seen) + proc.communicate(timeout=20)[0]
+                proc.send_signal(signal.SIGINT)
+        out = "".join(seen)
     finally:
+        watchdog.cancel()
         proc.kill()
         proc.wait()
     assert proc.returncode == 0, out
-    (warning,) = [line for line in out.splitlines() if "checkpont" in line]
+    warnings = [line for line in out.splitlines() if "checkpont" in line]
+    assert len(warnings) == 1, out
+    (warning,) = warnings
     assert "[WARN]" in warning and "ignoring -p checkpont: not a parameter of this node" in warning, warning
     assert "seed" in warning.split("its parameters: ")[1]  # it lists the node's own, to spot the right name
     assert sum("ignoring" in line for line in out.splitlines()) == 1  # seed is declared: no word of it
