@@ -26,7 +26,7 @@ from fastadapt_ros.checkpoint import CheckpointError
 from training.meta_train import TRAINING_STATE
 from training.run_control import run_command
 from training.sweep import SWEEP_FILE
-from training.training_state import load_training_state, save_training_state
+from training.training_state import load_training_state, save_training_state, saved_counters
 
 COPIED = ("config.json", "progress.csv", "agent.safetensors")
 
@@ -72,8 +72,8 @@ def carry_sweep(sweep_dir: Path, out_dir: Path) -> list[Path]:
     _refuse_to_overwrite(sweep_dir, out_dir)
     names = json.loads((sweep_dir / SWEEP_FILE).read_text())["runs"]
     saved = [name for name in names if (sweep_dir / name / TRAINING_STATE).is_file()]
-    for name in saved:  # each readable before anything is written
-        load_training_state(sweep_dir / name / TRAINING_STATE)
+    for name in saved:  # each one's header readable before anything is written (no tensor loaded twice)
+        saved_counters(sweep_dir / name / TRAINING_STATE)
     carried = [carry_run(sweep_dir / name, out_dir / name) for name in saved]
     for name in saved:
         log = (sweep_dir / name).with_suffix(".log")

@@ -274,9 +274,10 @@ def plot_runs_compared(run_dirs: list[Path], path: Path, labels: list[str] | Non
         if metric is None or _column(rows, metric) is None:
             raise ValueError(f"{run_dir} has no held-out evaluations in its progress.csv yet")
         metrics.append(metric)
-    if len(set(metrics)) > 1:
-        raise ValueError(f"{run_dirs[0]} is judged by {metrics[0]}, {run_dirs[metrics.index(metrics[-1])]} by "
-                         f"{metrics[-1]}: compare runs of one kind (belief agents, or CAVIA and MAML)")
+    other = next((i for i, metric in enumerate(metrics) if metric != metrics[0]), None)
+    if other is not None:
+        raise ValueError(f"{run_dirs[0]} is judged by {metrics[0]}, {run_dirs[other]} by {metrics[other]}: "
+                         "compare runs of one kind (belief agents, or CAVIA and MAML)")
     with_success = all(_column(rows, "eval/success_1") is not None for rows in runs)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4)) if with_success else plt.subplots(figsize=(7, 4))
     axes = np.atleast_1d(axes)

@@ -15,7 +15,8 @@ def run_command(main) -> None:
     try:
         main()
     except KeyboardInterrupt:
-        print(f"python -m {sys.modules['__main__'].__spec__.name}: interrupted", file=sys.stderr)
+        spec = sys.modules["__main__"].__spec__  # None when run as a script path
+        print(f"{f'python -m {spec.name}' if spec else Path(sys.argv[0]).name}: interrupted", file=sys.stderr)
         raise SystemExit(130) from None
 
 
