@@ -117,6 +117,18 @@ def write_safetensors_atomically(path, tensors: dict[str, torch.Tensor], metadat
     return path
 
 
+def read_safetensors(path, with_tensors: bool = True) -> tuple[dict[str, str], dict[str, torch.Tensor] | None]:
+    """A safetensors file's metadata and (optionally) its tensors; safetensors' own errors for a damaged file.
+
+    It reads through NumPy: safetensors' torch path calls torch from native code that swallows a
+    KeyboardInterrupt and fails with an unrelated error, so a Ctrl-C mid-load would read as damage.
+    """
+    with safe_open(str(path), framework="numpy") as f:
+        metadata = f.metadata() or {}
+        tensors = {k: torch.from_numpy(f.get_tensor(k)) for k in f.keys()} if with_tensors else None
+    return metadata, tensors
+
+
 def read_checkpoint_info(path) -> CheckpointInfo:
     return _open(path)[1]
 
@@ -221,9 +233,7 @@ def _open(path, with_tensors: bool = False):
             "safetensors (to convert one you trust: torch.load it with weights_only=True, load the weights "
             "into an Agent and write that with fastadapt_ros.checkpoint.save_checkpoint)")
     try:
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()} if with_tensors else None
+        metadata, tensors = read_safetensors(path, with_tensors)
     except Exception as e:  # safetensors raises several types for a damaged file
         raise CheckpointError(f"{path}: not a readable safetensors file: {e}") from e
     if METADATA_KEY not in metadata:

@@ -3,6 +3,11 @@ from __future__ import annotations
 
 import json
 import pickle
+import random
+import signal
+import subprocess
+import sys
+import time
 import zipfile
 
 import pytest
@@ -257,3 +262,27 @@ def test_the_architecture_round_trip_keeps_normalised_actions(cheetah, tmp_path)
     half_box = SpaceSpec.box(load_checkpoint(cheetah)[1].action_space.names, -0.5, 0.5)
     _, loaded, _ = _round_trip_with_policy_option(cheetah, tmp_path, "normalised_actions", half_box)
     torch.testing.assert_close(loaded.applied_action(torch.full((1, 6), 0.8)), torch.full((1, 6), 0.4))
+
+
+def test_ctrl_c_during_a_load_is_an_interrupt_not_a_damaged_file(cheetah):
+    # Native code between the file and the tensors can swallow the KeyboardInterrupt and fail with an
+    # unrelated error, which would read as damage. A child loads in a loop; each Ctrl-C must come out as one.
+    child = ("import sys\nfrom fastadapt_ros.checkpoint import CheckpointError, load_checkpoint\n"
+             "print('loading', flush=True)\nfor _ in range(int(sys.argv[2])):\n"
+             "    try:\n        while True:\n            load_checkpoint(sys.argv[1])\n"
+             "    except KeyboardInterrupt:\n        print('interrupted', flush=True)\n"
+             "    except CheckpointError as error:\n        print(error, flush=True)\n")
+    signals = 60
+    process = subprocess.Popen([sys.executable, "-c", child, str(cheetah), str(signals)], stdout=subprocess.PIPE,
+                               text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        assert process.stdout.readline() == "loading\n"
+        outcomes = []
+        for _ in range(signals):
+            time.sleep(random.uniform(0.01, 0.05))
+            process.send_signal(signal.SIGINT)
+            outcomes.append(process.stdout.readline().strip())
+        process.wait(timeout=30)
+    finally:
+        process.kill()
+    assert outcomes == ["interrupted"] * signals

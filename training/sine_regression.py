@@ -28,9 +28,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from safetensors import SafetensorError, safe_open
+from safetensors import SafetensorError
 from safetensors.torch import save_file
 
+from fastadapt_ros.checkpoint import read_safetensors
 from fastadapt_ros.gradient_adaptation import METHODS, ContextNetwork, adapt
 
 AMPLITUDE = (0.1, 5.0)
@@ -158,9 +159,7 @@ def save_model(model: ContextNetwork, config: SineConfig, path: Path, iteration:
 
 def load_model(path: Path) -> tuple[ContextNetwork, SineConfig]:
     try:
-        with safe_open(str(path), "pt") as f:
-            metadata = f.metadata() or {}
-            state = {k: f.get_tensor(k) for k in f.keys()}
+        metadata, state = read_safetensors(path)
     except (OSError, SafetensorError) as error:
         raise ValueError(f"{path}: not a readable safetensors file ({error})") from None
     if "sine_config" not in metadata:

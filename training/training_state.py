@@ -12,9 +12,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import safe_open
 
-from fastadapt_ros.checkpoint import CheckpointError, write_safetensors_atomically
+from fastadapt_ros.checkpoint import CheckpointError, read_safetensors, write_safetensors_atomically
 
 FORMAT = "fastadapt_ros.training_state"
 FORMAT_VERSION = 1
@@ -85,8 +84,7 @@ def _read_header(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"{path}: no training state to resume from")
     try:
-        with safe_open(str(path), framework="pt") as f:
-            header = json.loads((f.metadata() or {})["training_state"])
+        header = json.loads(read_safetensors(path, with_tensors=False)[0]["training_state"])
     except Exception as e:  # a damaged file: say so rather than resume from garbage
         raise CheckpointError(f"{path}: not a readable training state: {e}") from e
     if header.get("format") != FORMAT or header.get("format_version") != FORMAT_VERSION:
@@ -98,8 +96,7 @@ def load_training_state(path) -> dict[str, Any]:
     path = Path(path)
     header = _read_header(path)
     try:
-        with safe_open(str(path), framework="pt") as f:
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        tensors = read_safetensors(path)[1]
     except Exception as e:
         raise CheckpointError(f"{path}: not a readable training state: {e}") from e
     return _restore(header["state"], tensors)
