@@ -66,10 +66,11 @@ class SimNode(Node):
             "task", [float("nan")],
             _describe(f"fixed task {list(self.env.task_names)} for every task; [nan] samples each task"),
         ).value
-        if self.declare_parameter(
-                "held_out_tasks", False,
-                _describe("sample the benchmark's held-out test tasks (Meta-World's test goals); "
-                          "other distributions have one task set")).value:
+        held_out = self.declare_parameter(
+            "held_out_tasks", False,
+            _describe("sample the benchmark's held-out test tasks (Meta-World's test goals); "
+                      "other distributions have one task set")).value
+        if held_out:
             self.env.use_held_out_tasks()
         outside_support = self.declare_parameter(
             "allow_task_outside_support", False,
@@ -146,9 +147,11 @@ class SimNode(Node):
         self._first_result = self.bamdp.start_task()
         if not self._min_subscribers:
             self._publish(self._first_result)
+        tasks_said = (f"fixed at {fixed_task}" if fixed_task
+                      else "sampled from the held-out tasks" if held_out else "sampled")
         self.get_logger().info(
             f"{env_id} (stream {self.stream_id}): {episodes} episode(s) per task of {self.env.horizon} steps, "
-            f"task {'fixed at ' + str(fixed_task) if fixed_task else 'sampled'}; waiting for actions on "
+            f"task {tasks_said}; waiting for actions on "
             f"'{self.resolve_topic_name(ri.ACTION_TOPIC)}'"
             + (f" and the partner's moves on '{self.resolve_topic_name(ri.PARTNER_ACTION_TOPIC)}'"
                if self._partner else "")

@@ -338,7 +338,7 @@ def test_each_task_evaluation_without_a_benchmark_task_set_is_a_clear_error(tmp_
     assert "no finite task set" in capsys.readouterr().err
 
 
-def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks):
+def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks, capfd):
     from rclpy.parameter import Parameter
 
     from sim_bridge.sim_node import SimNode
@@ -347,6 +347,7 @@ def test_sim_node_serves_the_test_goals_when_asked(ros, benchmarks):
     sim = ros.start(SimNode, parameter_overrides=[Parameter("env", value="ML1Reach"),
                                                   Parameter("held_out_tasks", value=True)])
     assert tuple(sim.bamdp.task) in test
+    assert "task sampled from the held-out tasks;" in capfd.readouterr().err  # and it says so
 
 
 def test_sim_node_reports_which_episodes_succeeded(ros):

@@ -356,8 +356,12 @@ def test_a_run_started_from_a_snapshot_takes_its_agent_and_nothing_else(tmp_path
     assert info.frames == 120 and info.algorithm == "varibad"
     assert agent.obs_normaliser.count.item() == pytest.approx(2 * taken["obs_normaliser.count"].item())
     assert any(not torch.equal(value, taken[f"policy.{name}"]) for name, value in agent.policy.state_dict().items())
-    with pytest.raises(ValueError, match="architecture differs"):
-        flipped = str(not config.architecture.policy.separate_critic).lower()
+    flipped = str(not config.architecture.policy.separate_critic).lower()
+    kept = str(config.architecture.policy.separate_critic).lower()
+    # It names what to --set, and only that: the field that differs, with the checkpoint's value.
+    with pytest.raises(ValueError, match=r"architecture differs from the run's \(--set it to the checkpoint's\): "
+                                         rf"architecture\.policy\.separate_critic: {kept} \(checkpoint\), "
+                                         rf"{flipped} \(run\)$"):
         Trainer(apply_overrides(config, [f"architecture.policy.separate_critic={flipped}"])).start_from(snapshot)
     with pytest.raises(ValueError, match="other observations or actions"):
         Trainer(replace(config, env_id="SparsePointRobot")).start_from(snapshot)
@@ -425,6 +429,18 @@ def test_resume_refuses_a_damaged_training_state(tmp_path):
     state.write_bytes(state.read_bytes()[:1000])
     with pytest.raises(RunSetupError, match="not a readable training state"):
         train(config, tmp_path, log=lambda line: None, plots=False, resume=True)
+
+
+def test_resume_with_another_architecture_names_the_field_that_differs(tmp_path):
+    config = apply_overrides(default_config("Gridworld"), ["ppo.num_processes=2", "num_frames=120", "log_interval=1",
+                                                           "eval_interval=1000"])
+    train(config, tmp_path, log=lambda line: None, plots=False)
+    wider = apply_overrides(config, ["num_frames=240", "architecture.encoder.gru_hidden_size=7"])
+    before = {path: path.read_bytes() for path in tmp_path.rglob("*") if path.is_file()}
+    with pytest.raises(RunSetupError, match=r"saved architecture differs from the config's: "
+                                            r"architecture\.encoder\.gru_hidden_size: \d+ \(saved\), 7 \(now\)$"):
+        train(wider, tmp_path, log=lambda line: None, plots=False, resume=True)
+    assert {path: path.read_bytes() for path in tmp_path.rglob("*") if path.is_file()} == before
 
 
 @pytest.mark.parametrize("env_id,algorithm", [("Gridworld", "varibad"), ("HalfCheetahDir", "varibad"),

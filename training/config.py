@@ -464,6 +464,24 @@ def _table_b4_meta_world_settings(base: TrainConfig) -> TrainConfig:
     )
 
 
+def config_differences(a: dict, b: dict, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """Where two nested config dicts differ: (dotted key, a's value, b's value), by key."""
+    found = []
+    for key in sorted(set(a) | set(b)):
+        if isinstance(a.get(key), dict) and isinstance(b.get(key), dict):
+            found += config_differences(a[key], b[key], f"{prefix}{key}.")
+        elif a.get(key) != b.get(key):
+            found.append((f"{prefix}{key}", a.get(key), b.get(key)))
+    return found
+
+
+def describe_differences(a: dict, b: dict, prefix: str, a_name: str, b_name: str, most: int = 4) -> str:
+    """``config_differences`` in words, values as ``--set`` takes them: "x.y: true (a_name), false (b_name)"."""
+    found = config_differences(a, b, prefix)
+    said = [f"{key}: {json.dumps(x)} ({a_name}), {json.dumps(y)} ({b_name})" for key, x, y in found[:most]]
+    return "; ".join(said + ([f"{len(found) - most} more"] if len(found) > most else []))
+
+
 def apply_overrides(config, overrides: list[str]):
     """Apply ``section.field=value`` strings to a config (``TrainConfig`` or
     ``GradientMetaConfig``); values are parsed as JSON when they can be."""

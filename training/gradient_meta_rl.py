@@ -29,7 +29,7 @@ from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
 from fastadapt_ros.context_policy import ContextPolicy, ContextPolicyArchitecture, Episodes
 from fastadapt_ros.gradient_adaptation import METHODS
 from sim_bridge.registry import make_env
-from training.config import RunConfigRecord
+from training.config import RunConfigRecord, describe_differences
 from training.run_control import RunSetupError
 from training.run_loop import LoopSchedule, run_iterations
 from training.run_logger import RunLogger
@@ -258,8 +258,10 @@ class GradientMetaTrainer:
                 "envs": self.sampler.envs.rng_states()}
 
     def load_training_state(self, state: dict) -> None:
-        if GradientMetaConfig.from_dict(state["config"]).policy != self.config.policy:
-            raise ValueError("the run's saved policy architecture differs from the config's")
+        saved = GradientMetaConfig.from_dict(state["config"]).policy
+        if saved != self.config.policy:
+            raise ValueError("the run's saved policy architecture differs from the config's: " + describe_differences(
+                saved.to_dict(), self.config.policy.to_dict(), "policy.", "saved", "now"))
         self.iteration, self.frames, self.wall_s = state["iteration"], state["frames"], state["wall_s"]
         self.policy.load_state_dict(state["policy"])
         self.best_return, self.best_frames, self.best_state = (state["best_return"], state["best_frames"],

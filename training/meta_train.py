@@ -1,4 +1,4 @@
-"""Meta-train a variBAD (or HyperX, MeLIBA, RL², oracle) agent.
+"""Meta-train a variBAD (or HyperX, MeLIBA, RL², oracle; CAVIA, MAML, PEARL) agent.
 
     python -m training.meta_train --env Gridworld [--algorithm hyperx] [--set ppo.lr=3e-4 ...] [--out runs/NAME]
 
@@ -32,7 +32,7 @@ from fastadapt_ros.agent import Agent
 from fastadapt_ros.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint, save_checkpoint
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
 from sim_bridge.registry import ENV_IDS
-from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides, default_config
+from training.config import ALGORITHMS, TABLES, TrainConfig, apply_overrides, default_config, describe_differences
 from training import exploration, gradient_meta_rl, meliba, pearl, ppo, vae
 from training.allocator import keep_freed_memory
 from training.exploration import ExplorationBonuses
@@ -323,8 +323,10 @@ class Trainer:
         }
 
     def load_training_state(self, state: dict, log=print) -> None:
-        if TrainConfig.from_dict(state["config"]).architecture != self.config.architecture:
-            raise ValueError("the run's saved architecture differs from the config's")
+        saved = TrainConfig.from_dict(state["config"]).architecture
+        if saved != self.config.architecture:
+            raise ValueError("the run's saved architecture differs from the config's: " + describe_differences(
+                saved.to_dict(), self.config.architecture.to_dict(), "architecture.", "saved", "now"))
         self.frames, self.iteration = state["frames"], state["iteration"]
         self.env_frames = state.get("env_frames", self.frames)  # a save from before the count: no early ends
         self.agent.load_state_dict(state["agent"])
@@ -352,7 +354,10 @@ class Trainer:
         """Take the agent of the checkpoint at ``path``: it must have this run's architecture and spaces."""
         agent, info = load_checkpoint(path)
         if info.architecture != self.config.architecture:
-            raise ValueError(f"{path}: its agent's architecture differs from the run's")
+            raise ValueError(f"{path}: its agent's architecture differs from the run's (--set it to the "
+                             "checkpoint's): " + describe_differences(info.architecture.to_dict(),
+                                                                       self.config.architecture.to_dict(),
+                                                                       "architecture.", "checkpoint", "run"))
         if (info.observation_space, info.action_space) != (self.envs.observation_spec, self.envs.action_spec):
             raise ValueError(f"{path}: its agent acts on other observations or actions than {self.config.env_id}'s")
         self.agent.load_state_dict(agent.state_dict())  # in place: the optimisers keep their parameters
@@ -484,7 +489,8 @@ def parse_arguments(argv=None) -> tuple[RunConfig, Path, bool, bool]:
     parser.add_argument("--out", type=Path, help="run directory (default runs/ENV-ALGORITHM-seedN)")
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in the run directory")
     parser.add_argument("--resume", type=Path, metavar="RUN_DIR",
-                        help="continue the run in RUN_DIR from its last save (--set num_frames=N extends it)")
+                        help="continue the run in RUN_DIR from its last save (--set num_frames=N extends it; "
+                             "CAVIA, MAML, PEARL: --set iterations=N)")
     parser.add_argument("--init-from", type=Path, metavar="CHECKPOINT",
                         help="start a new run from this checkpoint's agent (sets init_from)")
     parser.add_argument("--show-config", action="store_true",

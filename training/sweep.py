@@ -39,7 +39,7 @@ from pathlib import Path
 
 from fastadapt_ros.checkpoint import CheckpointError
 from fastadapt_ros.gradient_adaptation import METHODS as GRADIENT_METHODS
-from training.config import TABLES, apply_overrides
+from training.config import TABLES, apply_overrides, config_differences
 from training.evaluate import positive_int
 from training.meta_train import (ALL_ALGORITHMS, TRAINING_STATE, RunConfig, config_class, holds_a_run, new_run_config,
                                  planned_iterations)
@@ -161,7 +161,7 @@ def run_state(run: SweepRun, sweep_dir: Path) -> str:
     except ValueError:
         raise SweepError(f"{config_path} is not a run's config; move {run_dir} away") from None
     wanted = json.loads(run.config_json)
-    differ = [key for key in _differences(wanted, held) if key not in RESOURCE_FIELDS]
+    differ = [key for key, _, _ in config_differences(wanted, held) if key not in RESOURCE_FIELDS]
     if differ:
         raise SweepError(f"{run_dir} holds a run of another config ({', '.join(differ[:4])} differ): "
                          "give the sweep its own directory, or move that run away")
@@ -177,16 +177,6 @@ def run_state(run: SweepRun, sweep_dir: Path) -> str:
 def _config(run: SweepRun) -> RunConfig:
     data = json.loads(run.config_json)
     return config_class(data["algorithm"]).from_dict(data)
-
-
-def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
-    keys = []
-    for key in sorted(set(a) | set(b)):
-        if isinstance(a.get(key), dict) and isinstance(b.get(key), dict):
-            keys += _differences(a[key], b[key], f"{prefix}{key}.")
-        elif a.get(key) != b.get(key):
-            keys.append(f"{prefix}{key}")
-    return keys
 
 
 def train_in_worker(run_dir: str, log_path: str, new_argv: list[str], resources: list[str], threads: int) -> int:
