@@ -372,7 +372,10 @@ class SimNode(Node):
         # is ever outstanding and no in-flight action is paired with the wrong step.
         self._restart_request = what
         response.success = True
-        response.message = f"{what} starts at the next action (step {self.steps_published - 1} pending)"
+        response.message = (f"{what} starts at the next action (step {self.steps_published - 1} pending)"
+                            if self.steps_published else
+                            f"{what} starts at the first action (the first transition waits for "
+                            f"{self._min_subscribers} subscriber(s))")
         return response
 
     def _on_reset_episode(self, request, response):

@@ -57,7 +57,7 @@ def test_services_reset_the_episode_and_start_a_new_task_at_the_next_action(ros)
         step += 1
         wait_for(lambda: step in fake.transitions, 10, f"step {step}")
     response = call(fake, "/sim_node/reset_episode")
-    assert response.success and "next action" in response.message
+    assert response.success and response.message == "episode reset starts at the next action (step 3 pending)"
     fake.act([2.0], step=step)
     step += 1
     wait_for(lambda: step in fake.transitions, 10, "the reset")
@@ -71,6 +71,15 @@ def test_services_reset_the_episode_and_start_a_new_task_at_the_next_action(ros)
     assert tr.episode_start and tr.new_task and tr.task == 1 and tr.episode == 0
     wait_for(lambda: len(fake.task_msgs) == 2, 10, "the second task on the task topic")
     assert len(sim.episode_returns) == 1  # the cut-short episode; the reset one had no step yet
+
+
+def test_a_request_before_the_loop_starts_says_so(ros):
+    fake = ros.start(FakePolicy)
+    sim = start_sim(ros, min_subscribers=3)  # one listens: the loop does not start
+    response = call(fake, "/sim_node/new_task")
+    assert response.success and response.message == ("new task starts at the first action (the first transition "
+                                                     "waits for 3 subscriber(s))")
+    assert sim.steps_published == 0
 
 
 def test_loop_survives_a_policy_node_that_starts_late_and_restarts(ros):
