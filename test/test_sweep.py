@@ -216,6 +216,35 @@ def test_sigterm_stops_a_background_sweep_with_its_runs_saved_and_the_same_comma
         assert [int(row["iteration"]) for row in read_rows(run)] == list(range(1, 61))
 
 
+class QueueOnlyRay:
+    """Ray as the driver sees it while its tasks wait for CPUs: submitted, cancelled, none started."""
+
+    def remote(self, **options):
+        return lambda function: type("Task", (), {"remote": staticmethod(lambda *args: object())})
+
+    def cancel(self, ref):
+        pass
+
+    def wait(self, refs, num_returns, timeout):
+        return refs, []
+
+
+def test_a_stop_counts_only_the_runs_that_started_and_reports_the_others_as_their_directories_are(tmp_path):
+    runs = sweep.expand(["Gridworld"], ["varibad"], None, [], [], [0, 1, 2], cpus_per_run=1)
+    said = []
+    driver = sweep.Sweep(QueueOnlyRay(), runs, {run: "new" for run in runs}, tmp_path, cpus_per_run=1,
+                         max_retries=0, report_every=60, echo=said.append)
+    for run in runs:
+        driver.submit(run)
+    runs[0].log_path(tmp_path).write_text("--- started\n")  # a worker took seed 0 up; 1 and 2 still wait
+    driver.stop()
+    assert said == ["stopping 1 run(s) after their current iterations, saved (Ctrl-C again to stop at once, "
+                    "from their last saves); 2 not started"]
+    assert [driver.state[run] for run in runs] == ["stopped", "new", "new"]
+    driver.report()
+    assert said[1] == f"sweep {tmp_path}: 1 stopped, 2 new"
+
+
 def test_the_sweep_expands_env_algorithm_grid_and_seeds_into_run_directories():
     runs = sweep.expand(["Gridworld"], ["varibad", "rl2"], None, ["num_frames=480"],
                         ["ppo.lr=0.001", "vae.lr=0.01", "ppo.lr=0.0003"], [3, 4], cpus_per_run=2)

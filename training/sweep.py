@@ -317,28 +317,36 @@ class Sweep:
         self.submit(run)
 
     def _finished_now(self, run: SweepRun) -> bool:
+        return self._on_disk(run) == "finished"
+
+    def _on_disk(self, run: SweepRun) -> str | None:
+        """What its directory holds: a new, stopped or finished run; None (said) where it changed under the sweep."""
         try:
-            return run_state(run, self.sweep_dir) == "finished"
-        except SweepError as error:  # its directory changed under the sweep
+            return run_state(run, self.sweep_dir)
+        except SweepError as error:
             self.echo(f"{run.name}: {error}")
-            return False
+            return None
 
     def failed(self) -> list[SweepRun]:
         return [run for run in self.runs if self.state[run] == "failed"]
 
     def stop(self) -> None:
-        """Stop the running runs after their current iterations, saved; a second Ctrl-C stops at once."""
-        self.echo(f"stopping {len(self.running)} run(s) after their current iterations, saved "
-                  "(Ctrl-C again to stop at once, from their last saves)")
+        """Stop the running runs after their current iterations, saved; a second Ctrl-C stops at once.
+        A run still waiting for a worker is only taken off the queue: it stays as it was."""
+        waiting = sum(self._shown_state(run) == "queued" for run in self.running.values())
+        self.echo(f"stopping {len(self.running) - waiting} run(s) after their current iterations, saved "
+                  "(Ctrl-C again to stop at once, from their last saves)"
+                  + (f"; {waiting} not started" if waiting else ""))
         for ref in self.running:
             self.ray.cancel(ref)
         self.ray.wait(list(self.running), num_returns=len(self.running), timeout=None)
-        for run in self.running.values():
-            self.state[run] = "stopped"
+        for run in self.running.values():  # one that started while the others stopped is stopped too
+            self.state[run] = (self._on_disk(run) or "stopped") if self._shown_state(run) == "queued" else "stopped"
 
     def report(self) -> None:
         counts = Counter(self._shown_state(run) for run in self.runs)
-        shown = [f"{counts[s]} {s}" for s in ("finished", "running", "queued", "stopped", "failed") if counts[s]]
+        shown = [f"{counts[s]} {s}" for s in ("finished", "running", "queued", "stopped", "new", "failed")
+                 if counts[s]]
         self.echo(f"sweep {self.sweep_dir}: " + ", ".join(shown))
         width = max(len(run.name) for run in self.runs)
         for run in self.runs:
