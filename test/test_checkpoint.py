@@ -7,6 +7,7 @@ import random
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 import zipfile
 
@@ -267,11 +268,19 @@ def test_the_architecture_round_trip_keeps_normalised_actions(cheetah, tmp_path)
 def test_ctrl_c_during_a_load_is_an_interrupt_not_a_damaged_file(cheetah):
     # Native code between the file and the tensors can swallow the KeyboardInterrupt and fail with an
     # unrelated error, which would read as damage. A child loads in a loop; each Ctrl-C must come out as one.
-    child = ("import sys\nfrom fastadapt_ros.checkpoint import CheckpointError, load_checkpoint\n"
-             "print('loading', flush=True)\nfor _ in range(int(sys.argv[2])):\n"
-             "    try:\n        while True:\n            load_checkpoint(sys.argv[1])\n"
-             "    except KeyboardInterrupt:\n        print('interrupted', flush=True)\n"
-             "    except CheckpointError as error:\n        print(error, flush=True)\n")
+    child = textwrap.dedent("""
+        import sys
+        from fastadapt_ros.checkpoint import CheckpointError, load_checkpoint
+        print("loading", flush=True)
+        for _ in range(int(sys.argv[2])):
+            try:
+                while True:
+                    load_checkpoint(sys.argv[1])
+            except KeyboardInterrupt:
+                print("interrupted", flush=True)
+            except CheckpointError as error:
+                print(error, flush=True)
+        """)
     signals = 60
     process = subprocess.Popen([sys.executable, "-c", child, str(cheetah), str(signals)], stdout=subprocess.PIPE,
                                text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
@@ -279,6 +288,7 @@ def test_ctrl_c_during_a_load_is_an_interrupt_not_a_damaged_file(cheetah):
         assert process.stdout.readline() == "loading\n"
         outcomes = []
         for _ in range(signals):
+            # Not a wait for anything: a random delay lands each signal somewhere else in the load loop.
             time.sleep(random.uniform(0.01, 0.05))
             process.send_signal(signal.SIGINT)
             outcomes.append(process.stdout.readline().strip())

@@ -332,7 +332,7 @@ class Sweep:
 
     def stop(self) -> None:
         """Stop the running runs after their current iterations, saved; a second Ctrl-C stops at once.
-        A run still waiting for a worker is only taken off the queue: it stays as it was."""
+        A run still waiting for a worker is only taken off the queue, and reported as its directory is."""
         waiting = sum(self._shown_state(run) == "queued" for run in self.running.values())
         self.echo(f"stopping {len(self.running) - waiting} run(s) after their current iterations, saved "
                   "(Ctrl-C again to stop at once, from their last saves)"
