@@ -76,6 +76,16 @@ def product_of_gaussians(means: torch.Tensor, variances: torch.Tensor,
     return mean, variance
 
 
+def squashed_sample(mean: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None = None):
+    """A sample u ↦ tanh(u) in [-1, 1]^A of the Gaussian (mean, std) [B, A], reparameterised, and its
+    log-probability [B]."""
+    pre_tanh = mean + std * torch.randn(mean.shape, generator=generator)
+    log_prob = torch.distributions.Normal(mean, std).log_prob(pre_tanh).sum(-1)
+    # The change of variables through tanh, in a form that stays finite at saturation.
+    log_prob = log_prob - (2 * (torch.log(torch.tensor(2.0)) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
+    return torch.tanh(pre_tanh), log_prob
+
+
 class PearlAgent(nn.Module):
     """The deployable part of a PEARL agent: context encoder and policy (the critics train it)."""
 
@@ -119,13 +129,7 @@ class PearlAgent(nn.Module):
 
     def sample_action(self, obs: torch.Tensor, z: torch.Tensor, generator: torch.Generator | None = None):
         """A squashed sample u ↦ tanh(u) in [-1, 1]^A (reparameterised) and its log-probability [B]."""
-        mean, std = self.policy_distribution(obs, z)
-        pre_tanh = mean + std * torch.randn(mean.shape, generator=generator)
-        squashed = torch.tanh(pre_tanh)
-        log_prob = torch.distributions.Normal(mean, std).log_prob(pre_tanh).sum(-1)
-        # The change of variables through tanh, in a form that stays finite at saturation.
-        log_prob = log_prob - (2 * (torch.log(torch.tensor(2.0)) - pre_tanh - F.softplus(-2 * pre_tanh))).sum(-1)
-        return squashed, log_prob
+        return squashed_sample(*self.policy_distribution(obs, z), generator)
 
     def act(self, obs: torch.Tensor, z: torch.Tensor, deterministic: bool,
             generator: torch.Generator | None = None) -> torch.Tensor:

@@ -72,6 +72,26 @@ def test_the_encoder_learns_from_the_critics_and_the_bottleneck_but_not_the_acto
     assert all(g is not None for g in torch.autograd.grad(losses["kl"], encoder))
 
 
+def test_the_actors_loss_reaches_the_policy_through_the_critics_but_computes_no_gradient_for_their_weights():
+    config = apply_overrides(default_pearl_config("HalfCheetahVel"), TINY)
+    trainer = PearlTrainer(config)
+    trainer.collect_iteration()
+    agent, critics = trainer.agent, trainer.critics
+    obs, z = trainer.rl_buffers.sample(np.array([0, 1]), 8, trainer.rng)["obs"].flatten(0, 1), torch.randn(16, 5)
+    policy, q_weights = list(agent.policy.parameters()), [*critics.q1.parameters(), *critics.q2.parameters()]
+    loss = actor_losses(agent, critics, config, obs, z, torch.Generator().manual_seed(3))["policy"]
+    assert all(w.requires_grad for w in q_weights)  # the critics' own loss still trains them
+    assert all(g is None for g in torch.autograd.grad(loss, q_weights, retain_graph=True, allow_unused=True))
+    # The same loss with the critics' weights left trainable has the same gradient for the policy.
+    pre_mean, std = agent.policy_distribution(obs, z)
+    actions, log_prob = agent.sample_action(obs, z, torch.Generator().manual_seed(3))
+    reference = ((log_prob - torch.min(*critics.q(obs, actions, z))).mean()
+                 + config.policy_mean_reg * pre_mean.pow(2).mean() + config.policy_std_reg * std.log().pow(2).mean())
+    torch.testing.assert_close(reference, loss)
+    for got, want in zip(torch.autograd.grad(loss, policy), torch.autograd.grad(reference, policy)):
+        torch.testing.assert_close(got, want)
+
+
 def test_a_fallen_walker_is_a_terminal_transition_in_the_buffers():
     config = apply_overrides(default_pearl_config("WalkerRandParams"), TINY)
     assert config.architecture.context_next_obs  # its dynamics vary: the context sees s'

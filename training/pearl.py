@@ -19,6 +19,7 @@ transitions through five 300-unit networks.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from fastadapt_ros.checkpoint import CheckpointInfo, save_checkpoint
-from fastadapt_ros.pearl import MIN_VARIANCE, PearlAgent, PearlArchitecture, mlp
+from fastadapt_ros.pearl import MIN_VARIANCE, PearlAgent, PearlArchitecture, mlp, squashed_sample
 from sim_bridge.bamdp import MultiEpisodeEnv
 from sim_bridge.registry import make_env
 from training.config import RunConfigRecord
@@ -205,13 +206,28 @@ def critic_losses(agent: PearlAgent, critics: Critics, config: PearlConfig, cont
     return {"kl": kl, "q": F.mse_loss(q1, target) + F.mse_loss(q2, target)}, z, flat["obs"]
 
 
+@contextmanager
+def constant_weights(*modules: nn.Module):
+    """The modules' weights as constants in the graphs built within: gradients pass through them to
+    their inputs, and none is computed for the weights."""
+    weights = [w for module in modules for w in module.parameters() if w.requires_grad]
+    for weight in weights:
+        weight.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for weight in weights:
+            weight.requires_grad_(True)
+
+
 def actor_losses(agent: PearlAgent, critics: Critics, config: PearlConfig, obs: torch.Tensor, z: torch.Tensor,
                  generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """SAC's value and policy losses at states ``obs`` with z held fixed (no gradient to the encoder)."""
     z = z.detach()
     pre_mean, std = agent.policy_distribution(obs, z)
-    new_actions, log_prob = agent.sample_action(obs, z, generator)
-    new_q = torch.min(*critics.q(obs, new_actions, z))
+    new_actions, log_prob = squashed_sample(pre_mean, std, generator)
+    with constant_weights(critics.q1, critics.q2):  # the policy's loss trains the policy alone
+        new_q = torch.min(*critics.q(obs, new_actions, z))
     value_loss = F.mse_loss(critics.v(obs, z), (new_q - log_prob).detach())
     policy_loss = ((log_prob - new_q).mean() + config.policy_mean_reg * pre_mean.pow(2).mean()
                    + config.policy_std_reg * std.log().pow(2).mean())
@@ -321,7 +337,7 @@ class PearlTrainer:
         return {f"pearl/{name}_loss": value.item() for name, value in losses.items()}
 
     def _step(self, names: tuple[str, ...], loss: torch.Tensor) -> None:
-        for optimiser in self.optimisers.values():  # the policy's loss reaches the critics' weights too
+        for optimiser in self.optimisers.values():
             optimiser.zero_grad()
         loss.backward()
         for name in names:
