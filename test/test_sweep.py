@@ -359,6 +359,17 @@ def test_the_paired_comparison_prints_each_seeds_difference_its_t_interval_and_t
                         f"{differences.mean() + half:.3f}] over 4 seed(s); A above on 3 of 4")
 
 
+def test_a_config_of_one_seed_is_reported_without_an_interval_rather_than_nan(tmp_path):
+    write_progress(tmp_path / "A" / "seed0", ["eval/episode_1"], [[100, -5.0], [200, -2.5]])
+    configs, metrics = sweep_report.load_sweep(tmp_path, None)
+    lines = []
+    sweep_report.report_config("A", configs["A"], metrics["A"], echo=lines.append)
+    assert not any("nan" in line for line in lines)
+    assert lines[3:6] == ["           200     -2.500             no interval  1",
+                          "  last evaluation per seed: seed 0 -2.500 (200 frames)",
+                          "  last evaluations: -2.500 on one seed: no interval across seeds"]
+
+
 def test_the_progress_line_gives_frames_iterations_rate_and_the_latest_test_return(tmp_path):
     run = sweep.expand(["Gridworld"], ["varibad"], None, ["num_frames=4800"], [], [0], cpus_per_run=1)[0]
     assert sweep.progress_summary(run, tmp_path) == "no iteration logged yet"

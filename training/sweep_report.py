@@ -75,6 +75,8 @@ def finals(runs: list[SeedRun]) -> dict[int, tuple[int, float]]:
 
 def describe_interval(values) -> str:
     mean, low, high = t_interval(values)
+    if len(values) < 2:
+        return f"{mean:.3f} on one seed: no interval across seeds"
     return f"{mean:.3f}  95% CI [{low:.3f}, {high:.3f}] over {len(values)} seed(s)"
 
 
@@ -82,7 +84,8 @@ def report_config(label: str, runs: list[SeedRun], metric: str, echo=print) -> N
     echo(f"{label}: {metric}, seeds {', '.join(str(run.seed) for run in runs)}")
     echo(f"  {'frames':>12}  {'mean':>9}  {'95% CI across seeds':>22}  seeds")
     for frames, mean, low, high, n in curve(runs):
-        echo(f"  {int(frames):>12,}  {mean:9.3f}  [{low:9.3f}, {high:9.3f}]  {int(n)}")
+        interval = f"[{low:9.3f}, {high:9.3f}]" if n > 1 else f"{'no interval':>22}"
+        echo(f"  {int(frames):>12,}  {mean:9.3f}  {interval}  {int(n)}")
     last = finals(runs)
     if last:
         echo("  last evaluation per seed: " + ", ".join(f"seed {seed} {value:.3f} ({frames:,} frames)"
